@@ -1,0 +1,3 @@
+from rehabdata.cli import main
+
+raise SystemExit(main())

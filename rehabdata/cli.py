@@ -1,0 +1,122 @@
+"""The ``rehab`` command line.
+
+Subcommands live in :mod:`rehabdata.commands`, one module each, discovered at start-up. A module
+defines ``register(subparsers)``, which adds its parser(s) and sets ``func`` (``args -> dict |
+None``) and optionally ``render`` (``(result, args) -> None``) with ``set_defaults``. With
+``--json`` the result is printed as exactly one JSON object on stdout; progress goes to stderr.
+
+Exit codes: 0 success, 2 a user's mistake (one line on stderr, no traceback), 1 a failed check
+(``func`` may return ``{"ok": False, ...}``), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import pkgutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rehabdata import __version__, commands
+from rehabdata.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one clear line, exit 2
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    """Give a subcommand the ``--json`` flag."""
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "to_dict"):
+        return o.to_dict()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(obj, default=_default, allow_nan=False, indent=None)
+
+
+def _clean(o: Any) -> Any:
+    """Replace non-finite floats with None so the JSON is strict."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def _render_default(result: dict[str, Any], args: argparse.Namespace) -> None:
+    for k, v in result.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        print(f"{k}: {v}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="rehab",
+        description="Drive, record, analyse and replay home upper-limb rehabilitation robots.",
+    )
+    parser.add_argument("--version", action="version", version=f"rehabdata {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"rehabdata.commands.{info.name}")
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.parse_args([*(argv or sys.argv[1:]), "--help"])
+        return 2
+    try:
+        result = func(args)
+    except UserError as e:
+        sys.stderr.write(f"rehab: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("rehab: interrupted\n")
+        return 130
+    code = 0
+    if isinstance(result, dict) and result.get("ok") is False:
+        code = 1
+    if result is None:
+        return code
+    if getattr(args, "json", False):
+        sys.stdout.write(dumps(_clean(result)) + "\n")
+    else:
+        render = getattr(args, "render", None) or _render_default
+        render(result, args)
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,301 @@
+"""Typed configuration loaded from TOML and validated on load.
+
+Every value is a field of a frozen dataclass with its unit and allowed range in the field
+metadata (see :func:`spec`). :func:`load_config` reads a TOML file, rejects unknown keys,
+wrong types and out-of-range values with a :class:`~rehabdata.errors.ConfigError` whose message
+names the file, the dotted key, the value and the allowed range. The defaults reproduce the
+five-bar prototype of ``shared/ROBOTS.md``.
+
+Other layers add their own sections by declaring a dataclass here (one place, one schema).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rehabdata.errors import ConfigError
+
+
+def spec(default: Any, *, lo: float | None = None, hi: float | None = None, unit: str = "",
+         doc: str = "", choices: tuple | None = None) -> Any:
+    """A dataclass field with its allowed range (inclusive), unit, choices and description."""
+    meta = {"lo": lo, "hi": hi, "unit": unit, "doc": doc, "choices": choices}
+    if isinstance(default, (list, dict, tuple)) and not isinstance(default, tuple):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Geometry, limits and mechanics of the robot (ROBOTS.md)."""
+
+    model: str = spec("fivebar", choices=("fivebar", "serial2r"), doc="robot kind")
+    l1: float = spec(0.300, lo=0.05, hi=1.0, unit="m", doc="proximal link length")
+    l2: float = spec(0.300, lo=0.05, hi=1.0, unit="m", doc="distal link length")
+    mount: str = spec("tabletop", choices=("tabletop", "vertical"),
+                      doc="serial2r mounting plane; the five-bar is always table-top")
+    joint_min_deg: float = spec(-45.0, lo=-180.0, hi=180.0, unit="deg", doc="lower joint limit")
+    joint_max_deg: float = spec(225.0, lo=0.0, hi=360.0, unit="deg", doc="upper joint limit")
+    stop_min_deg: float = spec(30.0, lo=0.0, hi=90.0, unit="deg",
+                               doc="five-bar proximal-distal angle stop, lower")
+    stop_max_deg: float = spec(150.0, lo=90.0, hi=180.0, unit="deg",
+                               doc="five-bar proximal-distal angle stop, upper")
+    elbow: str = spec("up", choices=("up", "down"), doc="serial2r elbow branch (theta2 > 0: up)")
+    gear_ratio: float = spec(11.0, lo=1.0, hi=200.0, doc="motor turns per joint turn")
+    encoder_cpr: int = spec(8192, lo=64, hi=1 << 24, unit="counts/rev",
+                            doc="encoder counts per motor revolution (quadrature)")
+    imu_radius: float = spec(0.300, lo=0.0, hi=1.0, unit="m",
+                             doc="distance of each IMU from the base joint along the proximal link")
+    rotor_inertia: float = spec(5.0e-5, lo=0.0, hi=1e-2, unit="kg m^2",
+                                doc="motor rotor inertia (reflected by gear_ratio^2)")
+    link_mass: float = spec(0.25, lo=0.0, hi=10.0, unit="kg", doc="mass of each link")
+    handle_mass: float = spec(0.20, lo=0.0, hi=5.0, unit="kg", doc="handle mass")
+    viscous_friction: float = spec(0.05, lo=0.0, hi=10.0, unit="N m s/rad",
+                                   doc="joint-side viscous friction")
+    coulomb_friction: float = spec(0.03, lo=0.0, hi=5.0, unit="N m",
+                                   doc="joint-side Coulomb friction")
+    backlash_deg: float = spec(0.05, lo=0.0, hi=5.0, unit="deg", doc="gearbox backlash")
+    motor_torque_max: float = spec(0.45, lo=0.0, hi=10.0, unit="N m",
+                                   doc="peak motor torque before the gearbox")
+    has_force_sensor: bool = spec(False, doc="a handle force sensor is fitted (serial2r)")
+    has_emg: bool = spec(False, doc="surface EMG channels are fitted (serial2r)")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor noise specifications, the Kalman filter's noise parameters come from here."""
+
+    accel_noise: float = spec(0.05, lo=0.0, hi=10.0, unit="m/s^2",
+                              doc="accelerometer white noise, standard deviation per sample")
+    accel_bias: float = spec(0.05, lo=0.0, hi=5.0, unit="m/s^2",
+                             doc="accelerometer bias, standard deviation at power-on")
+    accel_bias_walk: float = spec(1e-3, lo=0.0, hi=1.0, unit="m/s^2/sqrt(s)",
+                                  doc="accelerometer bias random walk")
+    accel_range: float = spec(16 * 9.80665, lo=1.0, hi=1000.0, unit="m/s^2",
+                              doc="accelerometer full scale (saturation)")
+    gyro_noise: float = spec(0.01, lo=0.0, hi=10.0, unit="rad/s", doc="gyro white noise")
+    force_noise: float = spec(0.2, lo=0.0, hi=10.0, unit="N", doc="handle force sensor noise")
+    emg_rest_noise: float = spec(5.0, lo=0.0, hi=1000.0, unit="uV", doc="resting EMG noise")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Control loop settings."""
+
+    rate_hz: float = spec(250.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate")
+    spin_us: float = spec(1000.0, lo=0.0, hi=5000.0, unit="us",
+                          doc="sleep until this long before each deadline, then spin")
+    ramp_s: float = spec(0.5, lo=0.0, hi=10.0, unit="s", doc="torque ramp-in at start")
+    stale_ms: float = spec(20.0, lo=1.0, hi=1000.0, unit="ms",
+                           doc="board state older than this is stale: zero torque")
+    realtime: bool = spec(True, doc="ask for SCHED_FIFO, affinity and mlockall when allowed")
+    ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Hard limits the safety limiter enforces last, before torques leave."""
+
+    max_joint_torque: float = spec(4.0, lo=0.0, hi=50.0, unit="N m", doc="per-joint torque limit")
+    max_handle_force: float = spec(30.0, lo=0.0, hi=200.0, unit="N", doc="handle force limit")
+    max_speed: float = spec(1.0, lo=0.05, hi=5.0, unit="m/s", doc="handle speed limit")
+    joint_margin_deg: float = spec(5.0, lo=0.0, hi=45.0, unit="deg",
+                                   doc="soft wall starts this far inside the joint limits/stops")
+    soft_wall_stiffness: float = spec(20.0, lo=0.0, hi=500.0, unit="N m/rad",
+                                      doc="joint-space soft wall stiffness")
+    workspace_margin: float = spec(0.02, lo=0.0, hi=0.2, unit="m",
+                                   doc="workspace boundary wall thickness")
+    min_dexterity: float = spec(0.2, lo=0.0, hi=1.0,
+                                doc="below this dexterity the singularity guard acts")
+    max_stiffness: float = spec(2000.0, lo=0.0, hi=20000.0, unit="N/m",
+                                doc="largest virtual stiffness accepted (also passivity bound)")
+    device_damping: float = spec(2.0, lo=0.0, hi=100.0, unit="N s/m",
+                                 doc="identified physical damping b of the device at the handle")
+
+
+@dataclass(frozen=True)
+class PatientConfig:
+    """Patient prescription (pseudonymous)."""
+
+    patient_id: str = spec("P000", doc="pseudonymous patient id, e.g. P001")
+    sessions_per_week: int = spec(3, lo=0, hi=21, doc="prescribed sessions per week")
+    minutes_per_session: float = spec(30.0, lo=1.0, hi=240.0, unit="min",
+                                      doc="prescribed active minutes per session")
+    side: str = spec("right", choices=("right", "left"), doc="affected arm")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole effective configuration."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    patient: PatientConfig = field(default_factory=PatientConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """A short stable hash of the effective configuration (for manifests)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _type_of(cls: type, name: str) -> Any:
+    return typing.get_type_hints(cls)[name]
+
+
+def _range_text(meta: dict[str, Any]) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    lo, hi, unit = meta.get("lo"), meta.get("hi"), meta.get("unit", "")
+    unit = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"[{lo:g}, {hi:g}]{unit}"
+    if lo is not None:
+        return f">= {lo:g}{unit}"
+    if hi is not None:
+        return f"<= {hi:g}{unit}"
+    return "any"
+
+
+def _coerce(value: Any, typ: Any, where: str, meta: dict[str, Any]) -> Any:
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {value!r} must be true or false")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} = {value!r} must be an integer in {_range_text(meta)}")
+    elif typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} = {value!r} must be a number in {_range_text(meta)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} = {value!r} must be finite")
+    elif typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r} must be a string")
+    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
+    if choices and value not in choices:
+        raise ConfigError(f"{where} = {value!r} is not allowed; expected {_range_text(meta)}")
+    if lo is not None and value < lo or hi is not None and value > hi:
+        raise ConfigError(f"{where} = {value!r} is out of range {_range_text(meta)}")
+    return value
+
+
+def build(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build dataclass ``cls`` from a TOML table, validating every key (recursively)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'} must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{where}.{key}" if where else key
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{dotted}: unknown key; known keys here: {known}")
+        typ = _type_of(cls, key)
+        if dataclasses.is_dataclass(typ):
+            kwargs[key] = build(typ, value, dotted)
+        elif typing.get_origin(typ) in (dict, types.GenericAlias) or typ is dict:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{dotted} must be a table")
+            kwargs[key] = value
+        else:
+            kwargs[key] = _coerce(value, typ, dotted, dict(fields[key].metadata))
+    obj = cls(**kwargs)
+    check = getattr(obj, "validate", None)
+    if check is not None:
+        check(where)
+    return obj
+
+
+def _cross_check(cfg: Config) -> None:
+    r = cfg.robot
+    if r.joint_min_deg >= r.joint_max_deg:
+        raise ConfigError(
+            f"robot.joint_min_deg = {r.joint_min_deg} must be below robot.joint_max_deg = "
+            f"{r.joint_max_deg}"
+        )
+    if r.stop_min_deg >= r.stop_max_deg:
+        raise ConfigError(
+            f"robot.stop_min_deg = {r.stop_min_deg} must be below robot.stop_max_deg = "
+            f"{r.stop_max_deg}"
+        )
+    if r.model == "fivebar" and r.mount != "tabletop":
+        raise ConfigError(f"robot.mount = {r.mount!r}: the five-bar is only table-top")
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    cfg = build(Config, data)
+    _cross_check(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a TOML config; ``None`` gives the defaults (the five-bar prototype).
+
+    Raises :class:`ConfigError` with the file name, dotted key, value and allowed range.
+    """
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read: {e}") from None
+    try:
+        return config_from_dict(data)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def serial2r_config(mount: str = "tabletop") -> Config:
+    """Defaults for the serial 2R arm (ROBOTS.md section 2)."""
+    return config_from_dict(
+        {
+            "robot": {
+                "model": "serial2r",
+                "l1": 0.20,
+                "l2": 0.20,
+                "mount": mount,
+                "joint_min_deg": 0.0,
+                "joint_max_deg": 180.0,
+                "imu_radius": 0.20,
+                "has_force_sensor": True,
+                "has_emg": True,
+            }
+        }
+    )
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[dict[str, Any]]:
+    """Every key with its default, unit, range and description (for docs and `config show`)."""
+    rows: list[dict[str, Any]] = []
+    for f in dataclasses.fields(cls):
+        typ = _type_of(cls, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(typ):
+            rows += describe(typ, key + ".")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        meta = dict(f.metadata)
+        rows.append({"key": key, "default": default, "unit": meta.get("unit", ""),
+                     "range": _range_text(meta), "doc": meta.get("doc", "")})
+    return rows
