@@ -25,8 +25,15 @@ from typing import Any
 from rehabdata.errors import ConfigError
 
 
-def spec(default: Any, *, lo: float | None = None, hi: float | None = None, unit: str = "",
-         doc: str = "", choices: tuple | None = None) -> Any:
+def spec(
+    default: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    unit: str = "",
+    doc: str = "",
+    choices: tuple | None = None,
+) -> Any:
     """A dataclass field with its allowed range (inclusive), unit, choices and description."""
     meta = {"lo": lo, "hi": hi, "unit": unit, "doc": doc, "choices": choices}
     if isinstance(default, (list, dict, tuple)) and not isinstance(default, tuple):
@@ -41,31 +48,54 @@ class RobotConfig:
     model: str = spec("fivebar", choices=("fivebar", "serial2r"), doc="robot kind")
     l1: float = spec(0.300, lo=0.05, hi=1.0, unit="m", doc="proximal link length")
     l2: float = spec(0.300, lo=0.05, hi=1.0, unit="m", doc="distal link length")
-    mount: str = spec("tabletop", choices=("tabletop", "vertical"),
-                      doc="serial2r mounting plane; the five-bar is always table-top")
+    mount: str = spec(
+        "tabletop",
+        choices=("tabletop", "vertical"),
+        doc="serial2r mounting plane; the five-bar is always table-top",
+    )
     joint_min_deg: float = spec(-45.0, lo=-180.0, hi=180.0, unit="deg", doc="lower joint limit")
     joint_max_deg: float = spec(225.0, lo=0.0, hi=360.0, unit="deg", doc="upper joint limit")
-    stop_min_deg: float = spec(30.0, lo=0.0, hi=90.0, unit="deg",
-                               doc="five-bar proximal-distal angle stop, lower")
-    stop_max_deg: float = spec(150.0, lo=90.0, hi=180.0, unit="deg",
-                               doc="five-bar proximal-distal angle stop, upper")
+    stop_min_deg: float = spec(
+        30.0, lo=0.0, hi=90.0, unit="deg", doc="five-bar proximal-distal angle stop, lower"
+    )
+    stop_max_deg: float = spec(
+        150.0, lo=90.0, hi=180.0, unit="deg", doc="five-bar proximal-distal angle stop, upper"
+    )
     elbow: str = spec("up", choices=("up", "down"), doc="serial2r elbow branch (theta2 > 0: up)")
     gear_ratio: float = spec(11.0, lo=1.0, hi=200.0, doc="motor turns per joint turn")
-    encoder_cpr: int = spec(8192, lo=64, hi=1 << 24, unit="counts/rev",
-                            doc="encoder counts per motor revolution (quadrature)")
-    imu_radius: float = spec(0.300, lo=0.0, hi=1.0, unit="m",
-                             doc="distance of each IMU from the base joint along the proximal link")
-    rotor_inertia: float = spec(5.0e-5, lo=0.0, hi=1e-2, unit="kg m^2",
-                                doc="motor rotor inertia (reflected by gear_ratio^2)")
+    encoder_cpr: int = spec(
+        8192,
+        lo=64,
+        hi=1 << 24,
+        unit="counts/rev",
+        doc="encoder counts per motor revolution (quadrature)",
+    )
+    imu_radius: float = spec(
+        0.300,
+        lo=0.0,
+        hi=1.0,
+        unit="m",
+        doc="distance of each IMU from the base joint along the proximal link",
+    )
+    rotor_inertia: float = spec(
+        5.0e-5,
+        lo=0.0,
+        hi=1e-2,
+        unit="kg m^2",
+        doc="motor rotor inertia (reflected by gear_ratio^2)",
+    )
     link_mass: float = spec(0.25, lo=0.0, hi=10.0, unit="kg", doc="mass of each link")
     handle_mass: float = spec(0.20, lo=0.0, hi=5.0, unit="kg", doc="handle mass")
-    viscous_friction: float = spec(0.05, lo=0.0, hi=10.0, unit="N m s/rad",
-                                   doc="joint-side viscous friction")
-    coulomb_friction: float = spec(0.03, lo=0.0, hi=5.0, unit="N m",
-                                   doc="joint-side Coulomb friction")
+    viscous_friction: float = spec(
+        0.05, lo=0.0, hi=10.0, unit="N m s/rad", doc="joint-side viscous friction"
+    )
+    coulomb_friction: float = spec(
+        0.03, lo=0.0, hi=5.0, unit="N m", doc="joint-side Coulomb friction"
+    )
     backlash_deg: float = spec(0.05, lo=0.0, hi=5.0, unit="deg", doc="gearbox backlash")
-    motor_torque_max: float = spec(0.45, lo=0.0, hi=10.0, unit="N m",
-                                   doc="peak motor torque before the gearbox")
+    motor_torque_max: float = spec(
+        0.45, lo=0.0, hi=10.0, unit="N m", doc="peak motor torque before the gearbox"
+    )
     has_force_sensor: bool = spec(False, doc="a handle force sensor is fitted (serial2r)")
     has_emg: bool = spec(False, doc="surface EMG channels are fitted (serial2r)")
 
@@ -74,14 +104,22 @@ class RobotConfig:
 class SensorConfig:
     """Sensor noise specifications, the Kalman filter's noise parameters come from here."""
 
-    accel_noise: float = spec(0.05, lo=0.0, hi=10.0, unit="m/s^2",
-                              doc="accelerometer white noise, standard deviation per sample")
-    accel_bias: float = spec(0.05, lo=0.0, hi=5.0, unit="m/s^2",
-                             doc="accelerometer bias, standard deviation at power-on")
-    accel_bias_walk: float = spec(1e-3, lo=0.0, hi=1.0, unit="m/s^2/sqrt(s)",
-                                  doc="accelerometer bias random walk")
-    accel_range: float = spec(16 * 9.80665, lo=1.0, hi=1000.0, unit="m/s^2",
-                              doc="accelerometer full scale (saturation)")
+    accel_noise: float = spec(
+        0.05,
+        lo=0.0,
+        hi=10.0,
+        unit="m/s^2",
+        doc="accelerometer white noise, standard deviation per sample",
+    )
+    accel_bias: float = spec(
+        0.05, lo=0.0, hi=5.0, unit="m/s^2", doc="accelerometer bias, standard deviation at power-on"
+    )
+    accel_bias_walk: float = spec(
+        1e-3, lo=0.0, hi=1.0, unit="m/s^2/sqrt(s)", doc="accelerometer bias random walk"
+    )
+    accel_range: float = spec(
+        16 * 9.80665, lo=1.0, hi=1000.0, unit="m/s^2", doc="accelerometer full scale (saturation)"
+    )
     gyro_noise: float = spec(0.01, lo=0.0, hi=10.0, unit="rad/s", doc="gyro white noise")
     force_noise: float = spec(0.2, lo=0.0, hi=10.0, unit="N", doc="handle force sensor noise")
     emg_rest_noise: float = spec(5.0, lo=0.0, hi=1000.0, unit="uV", doc="resting EMG noise")
@@ -92,11 +130,17 @@ class ControlConfig:
     """Control loop settings."""
 
     rate_hz: float = spec(250.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate")
-    spin_us: float = spec(1000.0, lo=0.0, hi=5000.0, unit="us",
-                          doc="sleep until this long before each deadline, then spin")
+    spin_us: float = spec(
+        1000.0,
+        lo=0.0,
+        hi=5000.0,
+        unit="us",
+        doc="sleep until this long before each deadline, then spin",
+    )
     ramp_s: float = spec(0.5, lo=0.0, hi=10.0, unit="s", doc="torque ramp-in at start")
-    stale_ms: float = spec(20.0, lo=1.0, hi=1000.0, unit="ms",
-                           doc="board state older than this is stale: zero torque")
+    stale_ms: float = spec(
+        20.0, lo=1.0, hi=1000.0, unit="ms", doc="board state older than this is stale: zero torque"
+    )
     realtime: bool = spec(True, doc="ask for SCHED_FIFO, affinity and mlockall when allowed")
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 
@@ -108,18 +152,36 @@ class SafetyConfig:
     max_joint_torque: float = spec(4.0, lo=0.0, hi=50.0, unit="N m", doc="per-joint torque limit")
     max_handle_force: float = spec(30.0, lo=0.0, hi=200.0, unit="N", doc="handle force limit")
     max_speed: float = spec(1.0, lo=0.05, hi=5.0, unit="m/s", doc="handle speed limit")
-    joint_margin_deg: float = spec(5.0, lo=0.0, hi=45.0, unit="deg",
-                                   doc="soft wall starts this far inside the joint limits/stops")
-    soft_wall_stiffness: float = spec(20.0, lo=0.0, hi=500.0, unit="N m/rad",
-                                      doc="joint-space soft wall stiffness")
-    workspace_margin: float = spec(0.02, lo=0.0, hi=0.2, unit="m",
-                                   doc="workspace boundary wall thickness")
-    min_dexterity: float = spec(0.2, lo=0.0, hi=1.0,
-                                doc="below this dexterity the singularity guard acts")
-    max_stiffness: float = spec(2000.0, lo=0.0, hi=20000.0, unit="N/m",
-                                doc="largest virtual stiffness accepted (also passivity bound)")
-    device_damping: float = spec(2.0, lo=0.0, hi=100.0, unit="N s/m",
-                                 doc="identified physical damping b of the device at the handle")
+    joint_margin_deg: float = spec(
+        5.0,
+        lo=0.0,
+        hi=45.0,
+        unit="deg",
+        doc="soft wall starts this far inside the joint limits/stops",
+    )
+    soft_wall_stiffness: float = spec(
+        20.0, lo=0.0, hi=500.0, unit="N m/rad", doc="joint-space soft wall stiffness"
+    )
+    workspace_margin: float = spec(
+        0.02, lo=0.0, hi=0.2, unit="m", doc="workspace boundary wall thickness"
+    )
+    min_dexterity: float = spec(
+        0.2, lo=0.0, hi=1.0, doc="below this dexterity the singularity guard acts"
+    )
+    max_stiffness: float = spec(
+        2000.0,
+        lo=0.0,
+        hi=20000.0,
+        unit="N/m",
+        doc="largest virtual stiffness accepted (also passivity bound)",
+    )
+    device_damping: float = spec(
+        2.0,
+        lo=0.0,
+        hi=100.0,
+        unit="N s/m",
+        doc="identified physical damping b of the device at the handle",
+    )
 
 
 @dataclass(frozen=True)
@@ -128,8 +190,9 @@ class PatientConfig:
 
     patient_id: str = spec("P000", doc="pseudonymous patient id, e.g. P001")
     sessions_per_week: int = spec(3, lo=0, hi=21, doc="prescribed sessions per week")
-    minutes_per_session: float = spec(30.0, lo=1.0, hi=240.0, unit="min",
-                                      doc="prescribed active minutes per session")
+    minutes_per_session: float = spec(
+        30.0, lo=1.0, hi=240.0, unit="min", doc="prescribed active minutes per session"
+    )
     side: str = spec("right", choices=("right", "left"), doc="affected arm")
 
 
@@ -296,6 +359,13 @@ def describe(cls: type = Config, prefix: str = "") -> list[dict[str, Any]]:
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         meta = dict(f.metadata)
-        rows.append({"key": key, "default": default, "unit": meta.get("unit", ""),
-                     "range": _range_text(meta), "doc": meta.get("doc", "")})
+        rows.append(
+            {
+                "key": key,
+                "default": default,
+                "unit": meta.get("unit", ""),
+                "range": _range_text(meta),
+                "doc": meta.get("doc", ""),
+            }
+        )
     return rows

@@ -273,6 +273,7 @@ class FiveBar:
     @property
     def reach(self) -> tuple[float, float]:
         """Radial range (r_min, r_max) allowed by the angle stops (law of cosines)."""
+
         def r(g: float) -> float:
             return math.sqrt(self.l1**2 + self.l2**2 - 2 * self.l1 * self.l2 * math.cos(g))
 
@@ -311,7 +312,10 @@ class Serial2R:
         q, single = _as2(q)
         t1, t12 = q[:, 0], q[:, 0] + q[:, 1]
         p = np.stack(
-            [self.l1 * np.cos(t1) + self.l2 * np.cos(t12), self.l1 * np.sin(t1) + self.l2 * np.sin(t12)],
+            [
+                self.l1 * np.cos(t1) + self.l2 * np.cos(t12),
+                self.l1 * np.sin(t1) + self.l2 * np.sin(t12),
+            ],
             axis=-1,
         )
         return _out(p, single)
@@ -329,7 +333,9 @@ class Serial2R:
         q = np.stack([t1, t2], axis=-1)
         return np.where(ok[:, None], q, np.nan)
 
-    def inverse_kinematics(self, p: Array, *, check: bool = True, elbow: str | None = None) -> Array:
+    def inverse_kinematics(
+        self, p: Array, *, check: bool = True, elbow: str | None = None
+    ) -> Array:
         """Joint angles for the chosen elbow branch (``'up'``: theta2 >= 0, ``'down'``: <= 0).
 
         theta2 = atan2(+-sqrt(1 - c2^2), c2), c2 = (x^2 + y^2 - l1^2 - l2^2) / (2 l1 l2);
