@@ -116,7 +116,10 @@ class FiveBar:
         chord = e1 - e2
         d = np.linalg.norm(chord, axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            h = np.sqrt(self.l2**2 - (d / 2) ** 2)
+            h2 = self.l2**2 - (d / 2) ** 2
+            # distal links aligned (d = 2 l2, type II): round-off must not turn h = 0 into NaN
+            h2 = np.where((h2 < 0) & (h2 > -1e-12 * self.l2**2), 0.0, h2)
+            h = np.sqrt(h2)
             # unit normal to the chord; for theta1 > theta2 rotating E2->E1 by -90 deg points away
             # from O (towards the bisector direction)
             n = np.stack([chord[:, 1], -chord[:, 0]], axis=-1) / d[:, None]
@@ -250,14 +253,22 @@ class FiveBar:
 
     def singularity(self, q: Array, tol: float = 1e-3) -> Array:
         """Classify each configuration: type I where |det K| / l^4 < tol (a leg stretched or
-        folded), type II where |det J| / l^2 < tol (distal links aligned); both gives BOTH."""
+        folded), type II where |det J| / l^2 < tol (distal links aligned); both gives BOTH.
+
+        With the coaxial base a stretched or folded leg forces the other leg into the same pose,
+        so near the reach boundaries det J vanishes too and the answer is BOTH. Configurations
+        whose handle is undefined (theta1 == theta2: coincident elbows, the handle free to turn
+        about them; or legs too far apart to close) are classified BOTH, the safe side.
+        """
         q, single = _as2(q)
         J, K = self.jk(q)
         scale = max(self.l1, self.l2)
-        det_j = np.abs(np.linalg.det(J)) / scale**2
-        det_k = np.abs(K[:, 0, 0] * K[:, 1, 1]) / scale**4
-        kind = np.where(det_k < tol, int(Singularity.TYPE_I), 0) + np.where(
-            det_j < tol, int(Singularity.TYPE_II), 0
+        with np.errstate(invalid="ignore"):
+            det_j = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]) / scale**2
+            det_k = np.abs(K[:, 0, 0] * K[:, 1, 1]) / scale**4
+        undefined = ~(np.isfinite(det_j) & np.isfinite(det_k))
+        kind = np.where(undefined | (det_k < tol), int(Singularity.TYPE_I), 0) + np.where(
+            undefined | (det_j < tol), int(Singularity.TYPE_II), 0
         )
         return _out(kind.astype(np.int8), single)
 
