@@ -140,7 +140,10 @@ class FiveBar:
         phi = np.arctan2(y, x)
         with np.errstate(invalid="ignore", divide="ignore"):
             c = (self.l1**2 + r**2 - self.l2**2) / (2 * self.l1 * r)
-        psi = np.where(np.abs(c) <= 1.0, np.arccos(np.clip(c, -1, 1)), np.nan)
+        # working branch only: for l1 > l2 the type II circle r^2 = l1^2 - l2^2 bounds it inside
+        # (nearer O the same formula gives the other assembly mode, which FK does not return)
+        inner = r**2 < self.l1**2 - self.l2**2 - 1e-12 * self.l1**2
+        psi = np.where((np.abs(c) <= 1.0) & ~inner, np.arccos(np.clip(c, -1, 1)), np.nan)
         # joint angles continuous on [-pi/2, 3pi/2): only the +y half plane is used
         phi = np.where(phi < -np.pi / 2, phi + 2 * np.pi, phi)
         return np.stack([phi + psi, phi - psi], axis=-1)
@@ -149,6 +152,8 @@ class FiveBar:
         """Joint angles (N, 2) of the working configuration theta1 > theta2 (ROBOTS.md):
         theta1 = phi + psi, theta2 = phi - psi, phi = atan2(y, x),
         psi = acos((l1^2 + r^2 - l2^2) / (2 l1 r)).
+        Only the working branch (the one :meth:`forward_kinematics` returns) is reachable: for
+        l1 > l2 points with r^2 < l1^2 - l2^2 (inside the type II circle) are out of reach.
 
         With ``check`` (default) raises :class:`UnreachableError` when any point is out of reach
         or beyond the joint limits or stops; with ``check=False`` such rows are NaN (see
