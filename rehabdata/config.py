@@ -146,6 +146,35 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    """Kalman fusion per joint (rehabdata.estimation; tuning in docs/realtime.md)."""
+
+    jerk_psd: float = spec(
+        2.0e3,
+        lo=1e-6,
+        hi=1e9,
+        unit="rad^2/s^5",
+        doc="spectral density of the white-jerk process noise (how fast a hand can change)",
+    )
+    gate_probability: float = spec(
+        0.9999,
+        lo=0.5,
+        hi=0.999999999,
+        doc="innovation gate: reject a measurement whose NIS exceeds this chi-square quantile",
+    )
+    dt_tolerance: float = spec(
+        0.10,
+        lo=0.0,
+        hi=1.0,
+        doc="a sample interval further than this fraction from nominal takes the full filter",
+    )
+    steady_state: bool = spec(True, doc="use the fixed Riccati gain when the period is nominal")
+    imu_axis: int = spec(
+        1, lo=0, hi=2, doc="index (x, y, z) of the tangential axis in each IMU triplet"
+    )
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Hard limits the safety limiter enforces last, before torques leave."""
 
@@ -203,6 +232,7 @@ class Config:
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
 
