@@ -1,0 +1,222 @@
+"""The session app's web server: static front end + one WebSocket, on 127.0.0.1 by default.
+
+The server never touches the control loop. It reads the live state from a *backend* (the
+recorder side of a running session, see :mod:`rehabdata.app.backend`) at ``rate_hz`` (30-60 Hz)
+and pushes it to every open page; commands from the page go back to the backend, which passes
+them to the control process through the shared control block.
+
+A LAN address is opt-in (``host != 127.0.0.1``) and then every request must carry the one-time
+token printed at start-up (``?token=...``). The specialist commands need the PIN from config.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import mimetypes
+import secrets
+import threading
+from importlib import resources
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from rehabdata.errors import UserError
+
+STATIC = resources.files("rehabdata.app") / "static"
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+SPECIALIST_COMMANDS = {"select", "set_preset", "set_plan"}
+
+
+class AppError(UserError):
+    """The app cannot start (port in use, bad host)."""
+
+
+def _response(status: int, body: bytes, ctype: str) -> Response:
+    headers = Headers()
+    headers["Content-Type"] = ctype
+    headers["Content-Length"] = str(len(body))
+    headers["Cache-Control"] = "no-store"
+    reason = {200: "OK", 403: "Forbidden", 404: "Not Found"}.get(status, "OK")
+    return Response(status, reason, headers, body)
+
+
+class AppServer:
+    """Serve the app for one backend. ``start()`` runs it in a background thread."""
+
+    def __init__(self, backend: Any, *, host: str = "127.0.0.1", port: int = 8765,
+                 pin: str = "2468", rate_hz: float = 50.0, token: str | None = None) -> None:
+        if not 30.0 <= rate_hz <= 60.0:
+            raise AppError(f"app state rate {rate_hz} Hz must be in [30, 60]")
+        self.backend = backend
+        self.host = host
+        self.port = port
+        self.pin = str(pin)
+        self.rate_hz = rate_hz
+        self.local = host in LOCAL_HOSTS
+        self.token = token if token is not None else ("" if self.local else secrets.token_urlsafe(16))
+        self._clients: dict[ServerConnection, dict[str, Any]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._error: BaseException | None = None
+        self.sent_states = 0
+
+    # --- HTTP ----------------------------------------------------------------------------
+    def _authorised(self, path: str) -> bool:
+        if not self.token:
+            return True
+        given = parse_qs(urlsplit(path).query).get("token", [""])[0]
+        return hmac.compare_digest(given, self.token)
+
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        url = urlsplit(request.path)
+        name = url.path.lstrip("/") or "index.html"
+        if name == "ws":
+            if not self._authorised(request.path):
+                return _response(403, b"forbidden: token required", "text/plain")
+            return None  # continue with the WebSocket handshake
+        if name == "index.html" and not self._authorised(request.path):
+            return _response(403, b"forbidden: open the address printed with its token",
+                             "text/plain")
+        if "/" in name or name.startswith("."):
+            return _response(404, b"not found", "text/plain")
+        f = STATIC / name
+        if not f.is_file():
+            return _response(404, b"not found", "text/plain")
+        ctype = mimetypes.guess_type(name)[0] or "application/octet-stream"
+        if ctype.startswith("text/") or ctype.endswith("javascript"):
+            ctype += "; charset=utf-8"
+        return _response(200, f.read_bytes(), ctype)
+
+    # --- WebSocket -----------------------------------------------------------------------
+    async def _send(self, ws: ServerConnection, msg: dict[str, Any]) -> None:
+        try:
+            await ws.send(json.dumps(msg, allow_nan=False, default=float))
+        except (ConnectionClosed, ValueError):
+            pass
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        self._clients[ws] = {"specialist": False}
+        try:
+            await self._send(ws, {"type": "scene", **self.backend.scene()})
+            trial = self.backend.current_trial()
+            if trial:
+                await self._send(ws, {"type": "trial", **trial})
+            async for raw in ws:
+                try:
+                    msg = json.loads(raw)
+                    reply = self._command(ws, msg)
+                except (ValueError, TypeError, KeyError) as e:
+                    reply = {"type": "result", "ok": False, "message": f"bad request: {e}"}
+                if reply:
+                    await self._send(ws, reply)
+        except ConnectionClosed:
+            pass
+        finally:
+            # closing a tab never stops the session
+            self._clients.pop(ws, None)
+
+    def _command(self, ws: ServerConnection, msg: dict[str, Any]) -> dict[str, Any] | None:
+        cmd = msg.get("cmd")
+        b = self.backend
+        if cmd == "stop":
+            b.stop()
+            return None
+        if cmd in ("start", "pause", "resume"):
+            getattr(b, cmd)()
+            return None
+        if cmd == "login":
+            ok = hmac.compare_digest(str(msg.get("pin", "")), self.pin)
+            self._clients[ws]["specialist"] = ok
+            if ok:
+                return {"type": "login", "ok": True, "presets": b.presets()}
+            return {"type": "login", "ok": False, "message": "Wrong PIN."}
+        if cmd in SPECIALIST_COMMANDS:
+            if not self._clients[ws]["specialist"]:
+                return {"type": "result", "ok": False, "message": "Unlock with the PIN first."}
+            if cmd == "set_preset":
+                ok, text = b.set_preset(str(msg["exercise"]), int(msg["level"]),
+                                        float(msg["stiffness"]), float(msg["damping"]),
+                                        str(msg.get("who", "specialist"))[:40])
+                return {"type": "result", "target": "imp-msg", "ok": ok, "message": text,
+                        "presets": b.presets()}
+            if cmd == "select":
+                ok, text = b.select(str(msg["exercise"]), int(msg["level"]),
+                                    float(msg.get("seconds", 60)))
+                return {"type": "result", "target": "imp-msg", "ok": ok, "message": text}
+            if cmd == "set_plan":
+                ok, text = b.set_plan(str(msg["text"]))
+                return {"type": "result", "target": "plan-msg", "ok": ok, "message": text}
+        return {"type": "result", "ok": False, "message": f"unknown command {cmd!r}"}
+
+    async def _pump(self) -> None:
+        period = 1.0 / self.rate_hz
+        while True:
+            t0 = asyncio.get_running_loop().time()
+            messages = self.backend.drain_messages()
+            state = self.backend.snapshot()
+            if self._clients:
+                payload = []
+                for m in messages:
+                    payload.append(json.dumps(m, allow_nan=False, default=float))
+                if state is not None:
+                    payload.append(json.dumps({"type": "state", **state}, allow_nan=False,
+                                              default=float))
+                    self.sent_states += 1
+                for ws in list(self._clients):
+                    for p in payload:
+                        try:
+                            await ws.send(p)
+                        except ConnectionClosed:
+                            break
+            await asyncio.sleep(max(0.0, period - (asyncio.get_running_loop().time() - t0)))
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+        try:
+            server = await serve(self._handler, self.host, self.port,
+                                 process_request=self._process_request, max_size=2**16)
+        except OSError as e:
+            self._error = AppError(f"cannot listen on {self.host}:{self.port}: {e.strerror}")
+            self._ready.set()
+            return
+        self.port = server.sockets[0].getsockname()[1]
+        self._ready.set()
+        pump = asyncio.create_task(self._pump())
+        await self._stop.wait()
+        pump.cancel()
+        server.close()
+        await server.wait_closed()
+
+    # --- life cycle ----------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        q = f"?token={self.token}" if self.token else ""
+        return f"http://{host}:{self.port}/{q}"
+
+    def start(self) -> str:
+        """Start in a background thread; returns the URL (with the token when needed)."""
+        def run() -> None:
+            self._loop = asyncio.new_event_loop()
+            self._loop.run_until_complete(self._main())
+
+        self._thread = threading.Thread(target=run, name="rehab-app", daemon=True)
+        self._thread.start()
+        self._ready.wait(10)
+        if self._error:
+            raise self._error
+        return self.url
+
+    def stop(self) -> None:
+        if self._loop and self._stop:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread:
+            self._thread.join(5)
