@@ -225,6 +225,133 @@ class PatientConfig:
     side: str = spec("right", choices=("right", "left"), doc="affected arm")
 
 
+#: Keys a specialist may override per exercise and level in ``[impedance.overrides.<ex>.<lvl>]``.
+IMPEDANCE_OVERRIDE_KEYS = (
+    "stiffness",
+    "damping",
+    "channel_width",
+    "perturbation_amplitude",
+    "perturbation_duration",
+    "perturbation_rate",
+)
+
+
+@dataclass(frozen=True)
+class ImpedanceConfig:
+    """Impedance presets of the four assistance levels (rehabdata.control, docs/control.md).
+
+    Level 1: moving minimum-jerk attractor (``attractor_*``); level 2: virtual channel
+    (``channel_*``); level 3: transparent (``transparent_damping``); level 4: level 3 plus
+    random force pulses (``perturbation_*``). A specialist overrides any of
+    :data:`IMPEDANCE_OVERRIDE_KEYS` per exercise and level in ``overrides``, e.g.
+    ``[impedance.overrides.square.1] stiffness = 400.0``.
+    """
+
+    attractor_stiffness: float = spec(
+        800.0, lo=0.0, hi=20000.0, unit="N/m", doc="level 1 attractor stiffness"
+    )
+    attractor_damping: float = spec(
+        30.0, lo=0.0, hi=200.0, unit="N s/m", doc="level 1 attractor damping"
+    )
+    channel_stiffness: float = spec(
+        1000.0, lo=0.0, hi=20000.0, unit="N/m", doc="level 2 wall stiffness normal to the path"
+    )
+    channel_damping: float = spec(
+        20.0, lo=0.0, hi=200.0, unit="N s/m", doc="level 2 damping normal to the path"
+    )
+    channel_width: float = spec(
+        0.02, lo=0.0, hi=0.2, unit="m", doc="level 2 full channel width (walls at +-width/2)"
+    )
+    transparent_damping: float = spec(
+        0.0, lo=0.0, hi=50.0, unit="N s/m", doc="levels 3-4 residual virtual damping"
+    )
+    perturbation_amplitude: float = spec(
+        4.0, lo=0.0, hi=30.0, unit="N", doc="level 4 force pulse amplitude"
+    )
+    perturbation_duration: float = spec(
+        0.15, lo=0.004, hi=2.0, unit="s", doc="level 4 force pulse duration"
+    )
+    perturbation_rate: float = spec(
+        0.5, lo=0.0, hi=10.0, unit="1/s", doc="level 4 mean pulse rate (Poisson)"
+    )
+    perturbation_seed: int = spec(0, lo=0, hi=2**31 - 1, doc="level 4 pulse generator seed")
+    spasm_damping: bool = spec(False, doc="damp involuntary bursts at levels 1-3")
+    spasm_speed: float = spec(
+        0.35, lo=0.01, hi=5.0, unit="m/s", doc="spasm when the speed exceeds max(this, 2 v_ref)"
+    )
+    spasm_jerk: float = spec(
+        150.0, lo=1.0, hi=1e5, unit="m/s^3", doc="or when the handle jerk exceeds this"
+    )
+    spasm_extra_damping: float = spec(
+        60.0, lo=0.0, hi=200.0, unit="N s/m", doc="damping added while a spasm lasts"
+    )
+    spasm_hold: float = spec(
+        0.3, lo=0.0, hi=5.0, unit="s", doc="keep damping this long after the burst subsides"
+    )
+    gravity_compensation: bool = spec(True, doc="compensate link gravity (vertical 2R mount)")
+    friction_compensation: float = spec(
+        0.0, lo=0.0, hi=1.0, doc="fraction of the modelled joint friction to compensate"
+    )
+    inertia_compensation: float = spec(
+        0.0, lo=0.0, hi=0.8, doc="fraction of the reflected rotor inertia to compensate"
+    )
+    wall_stiffness: float = spec(
+        1500.0, lo=0.0, hi=20000.0, unit="N/m", doc="workspace boundary wall stiffness"
+    )
+    wall_damping: float = spec(
+        25.0, lo=0.0, hi=200.0, unit="N s/m", doc="workspace boundary wall damping"
+    )
+    overrides: dict[str, Any] = spec(
+        {}, doc="specialist overrides: overrides.<exercise>.<level>.<key> = value"
+    )
+
+    def validate(self, where: str = "") -> None:
+        pre = f"{where}.overrides" if where else "overrides"
+        for ex, levels in self.overrides.items():
+            if not isinstance(levels, dict):
+                raise ConfigError(f"{pre}.{ex} must be a table of levels 1-4")
+            for lvl, table in levels.items():
+                if str(lvl) not in ("1", "2", "3", "4") or not isinstance(table, dict):
+                    raise ConfigError(f"{pre}.{ex}.{lvl}: expected a table for level 1, 2, 3 or 4")
+                for key, value in table.items():
+                    if key not in IMPEDANCE_OVERRIDE_KEYS:
+                        known = ", ".join(IMPEDANCE_OVERRIDE_KEYS)
+                        raise ConfigError(f"{pre}.{ex}.{lvl}.{key}: unknown key; known: {known}")
+                    f = next(f for f in dataclasses.fields(self) if f.name.endswith(key))
+                    _coerce(value, float, f"{pre}.{ex}.{lvl}.{key}", dict(f.metadata))
+
+
+@dataclass(frozen=True)
+class AANConfig:
+    """Assist-as-needed adaptation of the level 1/2 stiffness per block (rehabdata.aan)."""
+
+    mode: str = spec("off", choices=("off", "error", "success"), doc="adaptation rule")
+    forgetting: float = spec(
+        0.9, lo=0.0, hi=1.0, doc="forgetting factor f (Emken & Reinkensmeyer 2007)"
+    )
+    gain: float = spec(
+        20000.0, lo=0.0, hi=1e7, unit="N/m per m", doc="error gain g of the error-based rule"
+    )
+    deadband: float = spec(
+        0.003, lo=0.0, hi=0.1, unit="m", doc="error deadband e_dead (healthy variability)"
+    )
+    k_min: float = spec(50.0, lo=0.0, hi=20000.0, unit="N/m", doc="lowest adapted stiffness")
+    k_max: float = spec(1500.0, lo=0.0, hi=20000.0, unit="N/m", doc="highest adapted stiffness")
+    success_target: float = spec(
+        0.7, lo=0.05, hi=0.95, doc="success-rate targeting set point (Metzger 2014)"
+    )
+    success_step: float = spec(
+        0.5, lo=0.0, hi=5.0, doc="relative stiffness change per unit success-rate error"
+    )
+
+    def validate(self, where: str = "") -> None:
+        if self.k_min > self.k_max:
+            pre = f"{where}." if where else ""
+            raise ConfigError(
+                f"{pre}k_min = {self.k_min} must not exceed {pre}k_max = {self.k_max}"
+            )
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
@@ -235,6 +362,8 @@ class Config:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
+    impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
+    aan: AANConfig = field(default_factory=AANConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
