@@ -353,6 +353,33 @@ class AANConfig:
 
 
 @dataclass(frozen=True)
+class SimConfig:
+    """Physics simulator constants that are not robot design values (drivers/physics.py)."""
+
+    stop_stiffness: float = spec(
+        1000.0,
+        lo=1.0,
+        hi=1e5,
+        unit="N m/rad",
+        doc="hard-stop contact stiffness (joint limits, angle stops)",
+    )
+    stop_damping: float = spec(
+        2.0, lo=0.0, hi=100.0, unit="N m s/rad", doc="hard-stop contact damping"
+    )
+    coulomb_velocity: float = spec(
+        0.005, lo=1e-5, hi=1.0, unit="rad/s", doc="smooth Coulomb friction: tanh(qd / this)"
+    )
+    motor_kt: float = spec(
+        0.056,
+        lo=1e-3,
+        hi=1.0,
+        unit="N m/A",
+        doc="motor torque constant (MN5008 KV170: 60/(2 pi KV))",
+    )
+    current_noise: float = spec(0.02, lo=0.0, hi=5.0, unit="A", doc="motor current sensing noise")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
 
@@ -362,6 +389,7 @@ class Config:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
     aan: AANConfig = field(default_factory=AANConfig)
 
