@@ -380,6 +380,29 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class LinkConfig:
+    """Serial link and board driver settings (docs/protocol.md, docs/hardware.md)."""
+
+    port: str = spec("/dev/ttyACM0", doc="board port: a device path, pty, socket://H:P or loop://")
+    baudrate: int = spec(1_000_000, lo=9600, hi=12_000_000, unit="baud", doc="serial baud rate")
+    handshake_timeout_s: float = spec(
+        1.0, lo=0.05, hi=30.0, unit="s", doc="wait this long for the handshake reply"
+    )
+    heartbeat_ms: float = spec(
+        100.0, lo=1.0, hi=10000.0, unit="ms", doc="heartbeat period (round-trip time)"
+    )
+    bad_frame_burst: int = spec(
+        5, lo=1, hi=1000, doc="this many bad frames in a row is a fault: zero torque"
+    )
+    reconnect_ms: float = spec(
+        50.0, lo=1.0, hi=10000.0, unit="ms", doc="retry opening a vanished port this often"
+    )
+    watchdog_ms: float = spec(
+        20.0, lo=1.0, hi=1000.0, unit="ms", doc="board watchdog: no valid command -> zero torque"
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
 
@@ -389,6 +412,7 @@ class Config:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     patient: PatientConfig = field(default_factory=PatientConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
     aan: AANConfig = field(default_factory=AANConfig)
