@@ -1,0 +1,359 @@
+"""Per-trial metrics, z-scores against a reference cohort, task scores and session summaries.
+
+Scoring follows the Kinarm Standard Tests convention (Scott & Dukelow; Simmatis et al., JNER
+2017): each metric becomes a z-score against a reference population (the shipped healthy
+virtual cohort, or the patient's own baseline), signed so that positive is worse, clipped at 0
+(one-sided), and a trial's task score is the root-mean-square of its one-sided z-scores: 0 is
+best, about 1 is typical healthy variability. Assisted trials (assist level > 0) and unassisted
+trials are summarised and scored apart. Dose comes first: active minutes and repetitions
+against the prescription (:class:`rehabdata.config.PatientConfig`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rehabdata.analysis import metrics as m
+from rehabdata.analysis.segmentation import segment_reach
+
+from rehabdata.config import PatientConfig
+
+#: Metrics that enter the quality score: name -> (unit, +1 if larger is worse else -1).
+SCORED: dict[str, tuple[str, int]] = {
+    "sparc": ("", -1),
+    "ldlj": ("", -1),
+    "n_speed_peaks": ("", +1),
+    "speed_metric": ("", -1),
+    "path_length_ratio": ("", +1),
+    "max_perpendicular_deviation": ("m", +1),
+    "initial_direction_error": ("rad", +1),
+    "endpoint_error": ("m", +1),
+    "movement_time": ("s", +1),
+    "reaction_time": ("s", +1),
+}
+
+#: Units of every per-trial metric (scored or descriptive).
+UNITS: dict[str, str] = {
+    **{k: u for k, (u, _) in SCORED.items()},
+    "mean_perpendicular_deviation": "m",
+    "rmse_perpendicular_deviation": "m",
+    "peak_speed": "m/s",
+    "mean_speed": "m/s",
+    "time_to_peak": "%",
+    "correction_time": "s",
+    "hold_time": "s",
+    "workspace_area": "m^2",
+    "interaction_force_mean": "N",
+    "interaction_force_peak": "N",
+    "robot_work_assisting": "J",
+    "robot_work_resisting": "J",
+    "assistance_fraction": "",
+    "active_movement_index": "",
+    "assist_level": "",
+    "success": "",
+}
+
+#: Handle force above which the robot counts as "taking over" for the active movement index.
+ROBOT_ACTIVE_FORCE_N = 1.0
+
+
+def trial_metrics(
+    t_s: np.ndarray,
+    pos: np.ndarray,
+    target,
+    *,
+    start=None,
+    fs: float | None = None,
+    robot_force: np.ndarray | None = None,
+    patient_force: np.ndarray | None = None,
+    target_on: int = 0,
+    fc: float = m.FILTER_FC,
+) -> dict[str, float]:
+    """Every reach metric of one trial, from its time [s] and hand positions (N, 2) [m].
+
+    Positions are low-passed (:func:`metrics.lowpass`) and differentiated; the trial is
+    segmented (:func:`segmentation.segment_reach`), and smoothness and accuracy metrics are
+    taken from onset to final offset. A trial without movement gets nan movement metrics.
+    """
+    pos = np.asarray(pos, float)
+    if fs is None:
+        dt = np.diff(np.asarray(t_s, float))
+        fs = 1.0 / float(np.median(dt)) if dt.size else float("nan")
+    nan = float("nan")
+    out: dict[str, float] = dict.fromkeys(SCORED, nan)
+    if pos.shape[0] < 8 or not np.all(np.isfinite(pos)):
+        return out
+    vel = m.velocity(pos, fs, fc if fc < fs / 2 else None)
+    v = m.speed(vel)
+    seg = segment_reach(v, fs, target_on=target_on)
+    target = np.asarray(target, float)
+    start = pos[target_on] if start is None else np.asarray(start, float)
+    out["reaction_time"] = seg.reaction_time
+    out["workspace_area"] = m.workspace_area(pos)
+    if robot_force is not None:
+        w = m.robot_work(robot_force, vel, fs)
+        out["robot_work_assisting"] = w["assisting"]
+        out["robot_work_resisting"] = w["resisting"]
+        active = np.linalg.norm(robot_force, axis=1) > ROBOT_ACTIVE_FORCE_N
+        out["active_movement_index"] = m.active_movement_index(pos, active)
+        if patient_force is not None:
+            out["assistance_fraction"] = m.assistance_fraction(robot_force, patient_force, vel, fs)
+    if patient_force is not None:
+        f = m.interaction_force(patient_force)
+        out["interaction_force_mean"], out["interaction_force_peak"] = f["mean"], f["peak"]
+    if not seg.moved or seg.final_offset - seg.onset < 3:
+        return out
+    sl = slice(seg.onset, seg.final_offset)
+    vs, ps = v[sl], pos[sl]
+    dev = m.perpendicular_deviations(ps, start, target)
+    out.update(
+        sparc=m.sparc(vs, fs),
+        ldlj=m.ldlj(vs, fs),
+        n_speed_peaks=m.n_speed_peaks(vs),
+        speed_metric=m.speed_metric(vs),
+        time_to_peak=m.time_to_peak(vs),
+        peak_speed=m.peak_speed(vs),
+        mean_speed=m.mean_speed(vs),
+        path_length_ratio=m.path_length(ps) / max(float(np.linalg.norm(target - start)), 1e-9),
+        max_perpendicular_deviation=dev["max"],
+        mean_perpendicular_deviation=dev["mean"],
+        rmse_perpendicular_deviation=dev["rmse"],
+        initial_direction_error=m.initial_direction_error(ps, vs, target),
+        endpoint_error=m.endpoint_error(pos[seg.final_offset - 1], target),
+        movement_time=seg.movement_time,
+        correction_time=seg.correction_time,
+        hold_time=seg.hold_time,
+    )
+    return out
+
+
+# ------------------------------------------------------------------------- reference cohort
+
+
+@dataclass(frozen=True)
+class ReferenceCohort:
+    """Mean and SD of each scored metric in a reference population of trials."""
+
+    stats: dict[str, dict[str, float]]  # name -> {"mean", "sd", "n"}
+    source: str = ""
+
+    @classmethod
+    def from_trials(cls, rows: list[dict[str, float]], source: str = "") -> ReferenceCohort:
+        """Build from per-trial metric dicts (e.g. a patient's own baseline sessions)."""
+        stats = {}
+        for k in SCORED:
+            x = np.array([r.get(k, np.nan) for r in rows], float)
+            x = x[np.isfinite(x)]
+            if x.size >= 2:
+                stats[k] = {"mean": float(x.mean()), "sd": float(x.std(ddof=1)), "n": int(x.size)}
+        return cls(stats, source)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> ReferenceCohort:
+        """The shipped healthy cohort (``analysis/reference_cohort.json``) or a given file."""
+        if path is None:
+            text = resources.files("rehabdata.analysis").joinpath("reference_cohort.json")
+            data = json.loads(text.read_text(encoding="utf-8"))
+        else:
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
+        return cls(data["metrics"], data.get("source", ""))
+
+    def z(self, name: str, value: float) -> float:
+        """Signed z-score, positive = worse than the cohort mean."""
+        st = self.stats.get(name)
+        if st is None or not math.isfinite(value) or st["sd"] <= 0:
+            return float("nan")
+        return SCORED[name][1] * (value - st["mean"]) / st["sd"]
+
+
+_DEFAULT: ReferenceCohort | None = None
+
+
+def default_cohort() -> ReferenceCohort:
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = ReferenceCohort.load()
+    return _DEFAULT
+
+
+def score_trial(metrics: dict[str, float], cohort: ReferenceCohort) -> tuple[dict, float]:
+    """One-sided z-scores (max(0, z), 0 best) and the trial's task score (their RMS)."""
+    z = {k: cohort.z(k, metrics.get(k, float("nan"))) for k in SCORED}
+    one = [max(0.0, v) for v in z.values() if math.isfinite(v)]
+    score = float(math.sqrt(np.mean(np.square(one)))) if one else float("nan")
+    return z, score
+
+
+# --------------------------------------------------------------------------- whole sessions
+
+
+def _nanmedian(x: list[float]) -> float:
+    a = np.asarray(x, float)
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if a.size else float("nan")
+
+
+def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
+    """Median of each metric and mean task score over a set of scored trials."""
+    if not trials:
+        return {"n_trials": 0, "score": float("nan"), "metrics": {}}
+    names = sorted({k for t in trials for k in t["metrics"]})
+    return {
+        "n_trials": len(trials),
+        "score": _nanmedian([t["score"] for t in trials]),
+        "metrics": {k: _nanmedian([t["metrics"].get(k, np.nan) for t in trials]) for k in names},
+    }
+
+
+def dose(trials: list[dict[str, Any]], prescription: PatientConfig | None = None) -> dict:
+    """Active minutes (time in trials) and repetitions, against the prescribed minutes."""
+    p = prescription or PatientConfig()
+    active_s = float(sum(t.get("duration_s", 0.0) for t in trials))
+    return {
+        "active_minutes": active_s / 60.0,
+        "repetitions": len(trials),
+        "prescribed_minutes": p.minutes_per_session,
+        "fraction_of_prescription": active_s / 60.0 / p.minutes_per_session,
+    }
+
+
+def analyze_trials(
+    frames,
+    fs: float,
+    *,
+    targets: dict[int, Any] | None = None,
+    starts: dict[int, Any] | None = None,
+    successes: set[int] | None = None,
+    cohort: ReferenceCohort | None = None,
+) -> list[dict[str, Any]]:
+    """Metrics and scores of every trial of a session's frames.
+
+    ``frames`` is a :data:`rehabdata.schema.FRAME_DTYPE` array or a DataFrame with
+    :func:`rehabdata.schema.column_names` columns. Trials are the contiguous runs of one
+    ``trial_index >= 0``. ``targets``/``starts`` (from TRIAL_START events) override the target
+    as the trial's last ``target_pos`` and the start as its first hand position.
+    """
+    cols = _columns(frames)
+    cohort = cohort or default_cohort()
+    ti = cols["trial_index"]
+    change = np.flatnonzero(np.diff(ti) != 0) + 1
+    bounds = np.concatenate(([0], change, [ti.size]))
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        k = int(ti[a])
+        if k < 0 or b - a < 2:
+            continue
+        pos = cols["hand_pos"][a:b]
+        tgt = (targets or {}).get(k)
+        tgt = cols["target_pos"][b - 1] if tgt is None else np.asarray(tgt, float)
+        start = (starts or {}).get(k)
+        level = int(np.median(cols["assist_level"][a:b]))
+        met = trial_metrics(
+            None,
+            pos,
+            tgt,
+            start=start,
+            fs=fs,
+            robot_force=cols["handle_force_cmd"][a:b],
+            patient_force=cols["interaction_force"][a:b],
+        )
+        met["assist_level"] = float(level)
+        if successes is not None:
+            met["success"] = float(k in successes)
+        z, score = score_trial(met, cohort)
+        out.append(
+            {
+                "trial_index": k,
+                "t_start_s": float((cols["t_ns"][a] - cols["t_ns"][0]) / 1e9),
+                "duration_s": float((b - a) / fs),
+                "assisted": level > 0,
+                "assist_level": level,
+                "metrics": met,
+                "z": z,
+                "score": score,
+            }
+        )
+    return out
+
+
+def _columns(frames) -> dict[str, np.ndarray]:
+    """Structured frames or a flat DataFrame -> arrays per field used here."""
+    if isinstance(frames, np.ndarray) and frames.dtype.names:
+        return {n: np.asarray(frames[n]) for n in _FIELDS}
+    from rehabdata.schema import FIELD_BY_NAME, _unit_token
+
+    out = {}
+    for n in _FIELDS:
+        f = FIELD_BY_NAME[n]
+        unit = f"_{_unit_token(f.unit)}" if f.unit else ""
+        if f.shape == (1,):
+            out[n] = frames[f"{n}{unit}"].to_numpy()
+        else:
+            out[n] = np.column_stack([frames[f"{n}_{e}{unit}"].to_numpy() for e in f.element_names])
+    return out
+
+
+_FIELDS = (
+    "t_ns",
+    "trial_index",
+    "hand_pos",
+    "target_pos",
+    "assist_level",
+    "handle_force_cmd",
+    "interaction_force",
+)
+
+
+def analyze_session(session, *, cohort=None, prescription: PatientConfig | None = None) -> dict:
+    """Per-trial metrics and the session summary of a loaded session
+    (:func:`rehabdata.datasets.loaders.load_session`): dose, then quality scored apart for
+    unassisted and assisted trials. The result is what the catalog stores."""
+    meta = dict(getattr(session, "meta", {}) or {})
+    frames = session.frames
+    events = session.events
+    fs = float(meta.get("fs") or meta.get("rate_hz") or 0) or _fs_from(frames)
+    targets, starts, succ = {}, {}, set()
+    rows = events.to_dict("records") if hasattr(events, "to_dict") else list(events or [])
+    for e in rows:
+        data = e.get("data") or {}
+        if isinstance(data, str):
+            try:
+                data = json.loads(data)
+            except ValueError:
+                data = {}
+        if e.get("kind") == "TRIAL_START":
+            if "target" in data:
+                targets[int(e["trial_index"])] = data["target"]
+            if "start" in data:
+                starts[int(e["trial_index"])] = data["start"]
+        elif e.get("kind") == "SUCCESS":
+            succ.add(int(e["trial_index"]))
+    trials = analyze_trials(
+        frames, fs, targets=targets, starts=starts, successes=succ, cohort=cohort
+    )
+    un = [t for t in trials if not t["assisted"]]
+    asd = [t for t in trials if t["assisted"]]
+    return {
+        "session_id": meta.get("session_id", ""),
+        "patient_id": meta.get("patient_id", ""),
+        "fs": fs,
+        "filter": m.FILTER_DESCRIPTION,
+        "trials": trials,
+        "summary": {
+            "dose": dose(trials, prescription),
+            "unassisted": summarise(un),
+            "assisted": summarise(asd),
+        },
+    }
+
+
+def _fs_from(frames) -> float:
+    t = _columns(frames)["t_ns"] if len(frames) else np.array([0, 4_000_000])
+    d = np.diff(t.astype(np.int64))
+    return 1e9 / float(np.median(d)) if d.size else 250.0
