@@ -1,0 +1,377 @@
+"""The exercises: reference target(t), trial boundaries and phases, success rules, task strings.
+
+Each exercise turns its parameters and the user workspace into a stream of :class:`Trial`
+objects sampled at the control period. Protocols follow shared/METRICS.md: centre-out reaching
+to 8 targets on a 0.14 m radius, out and back (InMotion); circle, square (five-bar
+demonstration) and figure-eight tracing; free exploration for workspace measurement; tracking a
+moving target; and a game where targets appear at random. Sizes default to the protocol value,
+shrunk to fit the workspace; a size given explicitly that does not fit is refused.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rehabdata.errors import UserError
+from rehabdata.exercises.trajectory import minimum_jerk, minimum_jerk_scalar, polyline_distance
+from rehabdata.exercises.workspace import Workspace
+from rehabdata.schema import Phase
+
+Array = np.ndarray
+
+#: Exercise codes stored in the frame field ``exercise_id``.
+EXERCISES: dict[str, int] = {
+    "none": 0,
+    "centre_out": 1,
+    "circle": 2,
+    "square": 3,
+    "figure_eight": 4,
+    "free": 5,
+    "tracking": 6,
+    "game": 7,
+}
+EXERCISE_NAMES = {v: k for k, v in EXERCISES.items()}
+
+#: What the patient is told for each exercise.
+TASKS: dict[str, str] = {
+    "centre_out": "Move to the target that lights up, hold it, then come back to the centre.",
+    "circle": "Trace the circle, following the moving dot.",
+    "square": "Trace the square, following the moving dot.",
+    "figure_eight": "Trace the figure eight, following the moving dot.",
+    "free": "Move the handle freely and explore as far as is comfortable in every direction.",
+    "tracking": "Keep the handle on the moving target.",
+    "game": "Hit each target as soon as it appears.",
+}
+
+#: Default parameters of each exercise (seconds, metres).
+DEFAULTS: dict[str, dict[str, float]] = {
+    "centre_out": {
+        "radius": 0.14,
+        "reaction": 0.5,
+        "move_time": 1.5,
+        "hold": 0.5,
+        "rest": 0.3,
+        "tolerance": 0.015,
+    },
+    "circle": {"radius": 0.08, "lap_time": 6.0, "reaction": 0.5, "hold": 0.3, "tolerance": 0.01},
+    "square": {"side": 0.12, "edge_time": 1.5, "reaction": 0.5, "hold": 0.3, "tolerance": 0.01},
+    "figure_eight": {
+        "width": 0.2,
+        "height": 0.1,
+        "lap_time": 8.0,
+        "reaction": 0.5,
+        "hold": 0.3,
+        "tolerance": 0.012,
+    },
+    "free": {"duration": 30.0, "area_fraction": 0.3},
+    "tracking": {"duration": 20.0, "amplitude": 0.6, "speed": 1.0, "tolerance": 0.02},
+    "game": {"reaction": 0.3, "move_time": 1.2, "time_limit": 2.5, "tolerance": 0.02},
+}
+_SIZE_KEYS = {"radius", "side", "width", "height", "amplitude"}
+
+#: Levels each exercise allows (free exploration has no path to attract to or guide along).
+LEVELS: dict[str, tuple[int, ...]] = {name: (1, 2, 3, 4) for name in TASKS} | {"free": (3, 4)}
+
+
+@dataclass
+class Trial:
+    """One trial sampled at ``dt``: the reference, the phase, what the screen shows."""
+
+    exercise: str
+    index: int
+    kind: str  # "reach" (point to point), "path" (shape), "track", "free"
+    dt: float
+    pos: Array  # (n, 2) reference position
+    vel: Array  # (n, 2)
+    acc: Array  # (n, 2)
+    phase: Array  # (n,) int8 schema.Phase
+    screen: Array  # (n, 2) what the screen shows, NaN = nothing
+    path: Array  # (m, 2) polyline the channel follows (level 2) and deviation is measured to
+    goal: Array | None = None
+    tolerance: float = 0.01
+    params: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def task(self) -> str:
+        return TASKS[self.exercise]
+
+    @property
+    def n(self) -> int:
+        return len(self.pos)
+
+    @property
+    def duration(self) -> float:
+        return self.n * self.dt
+
+    @property
+    def start(self) -> Array:
+        return self.pos[0]
+
+    @property
+    def end(self) -> Array:
+        return self.pos[-1]
+
+    def index_at(self, t: float) -> int:
+        return min(max(int(round(t / self.dt)), 0), self.n - 1)
+
+    @property
+    def peak_speed(self) -> float:
+        return float(np.max(np.linalg.norm(self.vel, axis=1))) if self.n else 0.0
+
+
+class TrialScore:
+    """Accumulates a trial's samples and applies the exercise's success rule."""
+
+    def __init__(self, trial: Trial) -> None:
+        self.trial = trial
+        self.n = 0
+        self.sq_err = 0.0
+        self.path_dev_sum = 0.0
+        self.path_dev_max = 0.0
+        self.min_goal = math.inf
+        self.hand: list[Array] = []
+
+    def update(self, i: int, hand: Array) -> None:
+        tr = self.trial
+        ph = int(tr.phase[i])
+        if tr.kind == "free":
+            if i % 5 == 0:
+                self.hand.append(np.array(hand, float))
+            return
+        if ph == Phase.MOVEMENT or tr.kind == "track":
+            e = hand - tr.pos[i]
+            self.sq_err += float(e @ e)
+            dev = float(polyline_distance(hand, tr.path)[0][0])
+            self.path_dev_sum += dev
+            self.path_dev_max = max(self.path_dev_max, dev)
+            self.n += 1
+        if tr.goal is not None and ph in (Phase.MOVEMENT, Phase.HOLD, Phase.CORRECTION):
+            self.min_goal = min(self.min_goal, float(np.linalg.norm(hand - tr.goal)))
+
+    @property
+    def rms_error(self) -> float:
+        return math.sqrt(self.sq_err / self.n) if self.n else 0.0
+
+    @property
+    def mean_deviation(self) -> float:
+        return self.path_dev_sum / self.n if self.n else 0.0
+
+    def area(self) -> float:
+        if len(self.hand) < 3:
+            return 0.0
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            return float(ConvexHull(np.asarray(self.hand)).volume)
+        except QhullError:
+            return 0.0
+
+    def result(self, workspace: Workspace) -> dict[str, Any]:
+        tr = self.trial
+        out: dict[str, Any] = {
+            "rms_error_m": self.rms_error,
+            "mean_deviation_m": self.mean_deviation,
+            "max_deviation_m": self.path_dev_max,
+        }
+        if tr.kind == "reach":
+            out["min_goal_distance_m"] = self.min_goal
+            ok = self.min_goal <= tr.tolerance
+        elif tr.kind == "free":
+            a = self.area()
+            out["area_m2"] = a
+            ok = a >= tr.params["area_fraction"] * workspace.area
+        elif tr.kind == "track":
+            ok = self.rms_error <= tr.tolerance
+        else:
+            ok = self.mean_deviation <= tr.tolerance
+        out["success"] = bool(ok)
+        return out
+
+
+def exercise_params(name: str, params: dict[str, Any] | None, ws: Workspace) -> dict[str, float]:
+    """Merge ``params`` over the defaults, fit default sizes to the workspace, and refuse
+    unknown keys, non-positive values and explicit sizes that do not fit."""
+    if name not in TASKS:
+        raise UserError(f"unknown exercise {name!r}; choose one of {', '.join(TASKS)}")
+    p = dict(DEFAULTS[name])
+    given = dict(params or {})
+    for k, v in given.items():
+        if k not in p:
+            raise UserError(f"exercise {name}: unknown parameter {k!r}; known: {', '.join(p)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise UserError(f"exercise {name}: parameter {k} = {v!r} must be a positive number")
+        p[k] = float(v)
+    a, b = ws.semi_axes
+    fit = {
+        "centre_out": ("radius", min(a, b)),
+        "circle": ("radius", 0.9 * min(a, b)),
+        "square": ("side", 0.9 * math.sqrt(2) * min(a, b)),
+        "figure_eight": ("width", 1.8 * a),
+    }
+    if name in fit:
+        key, limit = fit[name]
+        if key not in given:
+            p[key] = min(p[key], limit)
+    if name == "figure_eight" and "height" not in given:
+        p["height"] = min(p["height"], 1.8 * b)
+    return p
+
+
+def _pad(phase: Phase, seconds: float, at: Array, dt: float) -> tuple[Array, ...]:
+    n = max(int(round(seconds / dt)), 0)
+    pos = np.repeat(np.asarray(at, float)[None], n, axis=0)
+    z = np.zeros((n, 2))
+    return pos, z, z.copy(), np.full(n, int(phase), np.int8)
+
+
+def _cat(*parts: tuple[Array, ...]) -> tuple[Array, ...]:
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+
+
+def _move(x0: Array, x1: Array, seconds: float, dt: float, phase: Phase) -> tuple[Array, ...]:
+    n = max(int(round(seconds / dt)), 1)
+    t = (np.arange(n) + 1) * dt
+    pos, vel, acc = minimum_jerk(x0, x1, seconds, t)
+    return pos, vel, acc, np.full(n, int(phase), np.int8)
+
+
+def _curve(f, seconds: float, dt: float) -> tuple[Array, ...]:
+    """A closed curve p = f(s), s in [0, 2 pi], with minimum-jerk time scaling s(t)."""
+    n = max(int(round(seconds / dt)), 2)
+    tau = (np.arange(n) + 1) * dt / seconds
+    s, ds, dds = minimum_jerk_scalar(tau)
+    s, ds, dds = 2 * np.pi * s, 2 * np.pi * ds / seconds, 2 * np.pi * dds / seconds**2
+    p, dp, ddp = f(s)
+    vel = dp * ds[:, None]
+    acc = ddp * (ds**2)[:, None] + dp * dds[:, None]
+    return p, vel, acc, np.full(n, int(Phase.MOVEMENT), np.int8)
+
+
+def _trial(name, index, kind, dt, parts, screen, path, goal, p) -> Trial:
+    pos, vel, acc, phase = parts
+    return Trial(
+        name, index, kind, dt, pos, vel, acc, phase, screen, np.asarray(path, float), goal,
+        p.get("tolerance", 0.01), p,
+    )  # fmt: skip
+
+
+def generate(
+    name: str, p: dict[str, float], ws: Workspace, dt: float, rng: np.random.Generator
+) -> Iterator[Trial]:
+    """Endless stream of trials of exercise ``name`` (the plan decides how many to run)."""
+    c = ws.c
+    nan2 = np.full(2, np.nan)
+    index = 0
+    if name == "centre_out":
+        angles = np.arange(8) * np.pi / 4
+        while True:
+            for k in rng.permutation(8):
+                goal = c + p["radius"] * np.array([math.cos(angles[k]), math.sin(angles[k])])
+                parts = _cat(
+                    _pad(Phase.REACTION, p["reaction"], c, dt),
+                    _move(c, goal, p["move_time"], dt, Phase.MOVEMENT),
+                    _pad(Phase.HOLD, p["hold"], goal, dt),
+                    _move(goal, c, p["move_time"], dt, Phase.RETURN),
+                    _pad(Phase.REST, p["rest"], c, dt),
+                )
+                screen = np.where((parts[3] == Phase.RETURN)[:, None], c, goal)
+                screen[parts[3] == Phase.REST] = nan2
+                yield _trial(name, index, "reach", dt, parts, screen, [c, goal], goal, p)
+                index += 1
+    elif name in ("circle", "square", "figure_eight"):
+        if name == "circle":
+            r = p["radius"]
+
+            def f(s):
+                u = np.stack([np.cos(s), np.sin(s)], -1)
+                du = np.stack([-np.sin(s), np.cos(s)], -1)
+                return c + r * u, r * du, -r * u
+
+            move = _curve(f, p["lap_time"], dt)
+            start = c + np.array([r, 0.0])
+        elif name == "figure_eight":
+            w, h = p["width"] / 2, p["height"]  # Gerono lemniscate: (w sin s, h sin s cos s)
+
+            def f(s):
+                pp = np.stack([w * np.sin(s), h * np.sin(s) * np.cos(s)], -1)
+                dp = np.stack([w * np.cos(s), h * np.cos(2 * s)], -1)
+                ddp = np.stack([-w * np.sin(s), -2 * h * np.sin(2 * s)], -1)
+                return c + pp, dp, ddp
+
+            move = _curve(f, p["lap_time"], dt)
+            start = c.copy()
+        else:
+            half = p["side"] / 2
+            corners = c + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]])
+            move = _cat(
+                *[_move(corners[i], corners[i + 1], p["edge_time"], dt, Phase.MOVEMENT)
+                  for i in range(4)]
+            )  # fmt: skip
+            start = corners[0]
+        parts = _cat(
+            _pad(Phase.REACTION, p["reaction"], start, dt),
+            move,
+            _pad(Phase.HOLD, p["hold"], start, dt),
+        )
+        path = np.vstack([start[None], move[0]])
+        if len(path) > 400:
+            path = path[:: max(1, len(path) // 400)]
+        path = np.vstack([path, start[None]])
+        while True:
+            yield _trial(name, index, "path", dt, parts, parts[0].copy(), path, None, p)
+            index += 1
+    elif name == "tracking":
+        a, b = ws.semi_axes
+        amp = p["amplitude"]
+        while True:
+            ph = rng.uniform(0, 2 * np.pi, 4)
+            n = int(round(p["duration"] / dt))
+            t = np.arange(n) * dt
+            w = 2 * np.pi * p["speed"] * np.array([0.11, 0.23, 0.13, 0.19])
+            # sum of two sines per axis, each axis bounded by amp x semi-axis (amplitudes 0.6+0.4)
+            pos = c + amp * np.stack(
+                [a * (0.6 * np.sin(w[0] * t + ph[0]) + 0.4 * np.sin(w[1] * t + ph[1])),
+                 b * (0.6 * np.sin(w[2] * t + ph[2]) + 0.4 * np.sin(w[3] * t + ph[3]))], -1
+            )  # fmt: skip
+            vel = np.gradient(pos, dt, axis=0)
+            acc = np.gradient(vel, dt, axis=0)
+            phase = np.full(n, int(Phase.MOVEMENT), np.int8)
+            yield _trial(name, index, "track", dt, (pos, vel, acc, phase), pos, pos, None, p)
+            index += 1
+    elif name == "free":
+        while True:
+            parts = _pad(Phase.MOVEMENT, p["duration"], c, dt)
+            screen = np.full((len(parts[0]), 2), np.nan)
+            yield _trial(name, index, "free", dt, parts, screen, np.stack([c, c]), None, p)
+            index += 1
+    elif name == "game":
+        prev = c.copy()
+        a, b = ws.semi_axes
+        while True:
+            for _ in range(100):
+                rr, th = math.sqrt(rng.uniform(0, 0.8**2)), rng.uniform(0, 2 * np.pi)
+                goal = c + rr * np.array([a * math.cos(th), b * math.sin(th)])
+                if np.linalg.norm(goal - prev) > 0.05:
+                    break
+            parts = _cat(
+                _pad(Phase.REACTION, p["reaction"], prev, dt),
+                _move(prev, goal, p["move_time"], dt, Phase.MOVEMENT),
+                _pad(Phase.HOLD, max(p["time_limit"] - p["move_time"], 0.0), goal, dt),
+            )
+            screen = np.repeat(goal[None], len(parts[0]), axis=0)
+            yield _trial(name, index, "reach", dt, parts, screen, [prev, goal], goal, p)
+            prev = goal
+            index += 1
+    else:  # pragma: no cover - exercise_params refuses unknown names first
+        raise UserError(f"unknown exercise {name!r}")
+
+
+def check_trial_in_workspace(trial: Trial, ws: Workspace) -> None:
+    """Refuse (UnreachableError, a UserError) a trial whose reference leaves the workspace."""
+    ws.check(trial.pos[:: max(1, trial.n // 200)], what=f"{trial.exercise} reference point")
+    ws.check(trial.pos[-1:], what=f"{trial.exercise} reference point")
