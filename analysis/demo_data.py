@@ -1,0 +1,128 @@
+"""Demo frames for the replay and the dashboard: any length, every field the viewers draw.
+
+Centre-out reaching to 8 targets with minimum-jerk paths (Flash & Hogan 1985) and a lagging,
+trembling hand; joint angles come from the robot's inverse kinematics so the drawn linkage is
+consistent with the hand. Plausible, not physical: the simulator (``rehabdata.drivers``) is the
+physical one, and ``rehabdata.analysis.synthetic`` the one for metric validity.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from rehabdata import schema
+from rehabdata.config import Config
+from rehabdata.kinematics import robot_from_config
+
+FS_HZ = 250
+
+
+def workspace_centre(cfg: Config) -> np.ndarray:
+    """A comfortable centre for reaching [m]: in front of the base, mid-reach."""
+    reach = cfg.robot.l1 + cfg.robot.l2
+    return np.array([0.0, 0.55 * reach if cfg.robot.model == "fivebar" else 0.5 * reach])
+
+
+def minimum_jerk(tau: np.ndarray) -> np.ndarray:
+    """Normalised minimum-jerk position s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5, tau in [0, 1]."""
+    t = np.clip(tau, 0.0, 1.0)
+    return 10 * t**3 - 15 * t**4 + 6 * t**5
+
+
+def demo_frames(
+    n: int,
+    cfg: Config | None = None,
+    *,
+    seed: int = 0,
+    trial_s: float = 4.0,
+    radius_m: float = 0.08,
+    assist_level: int = 2,
+    stiffness: float = 150.0,
+    slowness: float = 1.0,
+    t0_ns: int = 1_000_000_000,
+) -> np.ndarray:
+    """``n`` frames at 250 Hz of centre-out trials (out, hold, back); ``slowness`` >= 1 stretches
+    the patient's movement time."""
+    cfg = cfg or Config()
+    robot = robot_from_config(cfg.robot)
+    rng = np.random.default_rng(seed)
+    f = schema.empty_frames(n)
+    t = np.arange(n) / FS_HZ
+    f["t_ns"] = t0_ns + np.round(t * 1e9).astype(np.int64)
+    f["tick"] = np.arange(n)
+    f["board_time_us"] = np.round(t * 1e6).astype(np.int64)
+    per = int(round(trial_s * FS_HZ))
+    k = np.arange(n) // per
+    local = (np.arange(n) % per) / FS_HZ
+    angle = (k % 8) * (math.pi / 4)
+    centre = workspace_centre(cfg)
+    goal = centre + radius_m * np.stack([np.cos(angle), np.sin(angle)], -1)
+    s = minimum_jerk((local - 0.5) / 1.0) - minimum_jerk((local - 2.5) / 1.0)
+    target = centre + (goal - centre) * s[:, None]
+    mt = 1.1 * slowness
+    s_h = minimum_jerk((local - 0.75) / mt) * 1.03 - minimum_jerk((local - 2.75) / mt) * 1.03
+    hand = centre + (goal - centre) * s_h[:, None]
+    hand += 0.002 * np.stack([np.sin(2 * math.pi * 5 * t), np.cos(2 * math.pi * 4 * t)], -1)
+    hand += rng.normal(0, 2e-4, (n, 2))
+    vel = np.gradient(hand, 1 / FS_HZ, axis=0)
+    q = np.nan_to_num(robot.inverse_kinematics(hand, check=False))
+    qd = np.gradient(q, 1 / FS_HZ, axis=0)
+    f["joint_angle"] = q
+    f["joint_velocity"] = qd
+    f["joint_acceleration"] = np.gradient(qd, 1 / FS_HZ, axis=0)
+    cpr = cfg.robot.encoder_cpr * cfg.robot.gear_ratio
+    f["encoder_counts"] = np.round(q / (2 * math.pi) * cpr).astype(np.int32)
+    f["hand_pos"] = hand
+    f["hand_vel"] = vel
+    f["hand_acc"] = np.gradient(vel, 1 / FS_HZ, axis=0)
+    f["target_pos"] = target
+    f["target_vel"] = np.gradient(target, 1 / FS_HZ, axis=0)
+    f["exercise_id"] = 1
+    f["trial_index"] = np.where(local < trial_s - 0.25, k, -1)
+    f["phase"] = np.select(
+        [local < 0.75, local < 1.85, local < 2.5, local < 3.85],
+        [schema.Phase.REACTION, schema.Phase.MOVEMENT, schema.Phase.HOLD, schema.Phase.RETURN],
+        schema.Phase.REST,
+    )
+    force = stiffness * (target - hand) * (assist_level > 0)
+    f["handle_force_cmd"] = force
+    f["interaction_force"] = -0.3 * force + rng.normal(0, 0.05, (n, 2))
+    with np.errstate(all="ignore"):
+        f["joint_torque_cmd"] = np.nan_to_num(robot.joint_torques(q, force))
+    f["motor_current"] = f["joint_torque_cmd"] / 0.2
+    f["assist_level"] = assist_level
+    f["stiffness"] = stiffness if assist_level > 0 else 0.0
+    f["damping"] = 5.0
+    f["imu_accel"] = rng.normal(0, 0.05, (n, 6))
+    f["period_us"] = 4000 + rng.normal(0, 5, n)
+    f["compute_us"] = 300 + rng.exponential(40, n)
+    f["overrun"] = (rng.random(n) < 1e-4).astype(np.uint8)
+    return f
+
+
+def demo_events(frames: np.ndarray) -> list[dict[str, Any]]:
+    """SESSION_START/END and TRIAL_START/TRIAL_END events matching ``frames``' trial index."""
+
+    def ev(i: int, kind: str, trial: int, msg: str) -> dict[str, Any]:
+        return {
+            "t_ns": int(frames["t_ns"][i]),
+            "tick": int(frames["tick"][i]),
+            "kind": kind,
+            "trial_index": trial,
+            "message": msg,
+            "data": {},
+        }
+
+    trial = frames["trial_index"]
+    out = [ev(0, "SESSION_START", -1, "session started")]
+    for i in np.flatnonzero(np.diff(trial) != 0) + 1:
+        if trial[i] >= 0:
+            out.append(ev(int(i), "TRIAL_START", int(trial[i]), f"trial {int(trial[i])} started"))
+        else:
+            k = int(trial[i - 1])
+            out.append(ev(int(i), "TRIAL_END", k, f"trial {k} ended"))
+    out.append(ev(len(frames) - 1, "SESSION_END", -1, "session ended"))
+    return out
