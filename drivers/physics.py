@@ -1,0 +1,567 @@
+"""Rigid-body physics simulator of the two rehabilitation robots (docs/simulation.md).
+
+``RobotSim(cfg, patient=None, seed=0, dt=1e-3)`` integrates the joint-space dynamics
+
+    M(q) q_dd + h(q, q_d) = tau_motor + tau_friction + tau_stops + tau_gravity + Jx(q)^T F_hand
+
+with velocity Verlet (kick-drift-kick, velocity-dependent forces evaluated at the Euler-predicted
+velocity: second order, one force evaluation per step) at ``dt`` (1 ms by default).
+
+Mass matrix, by point masses (Lagrange: M = sum m_k J_k^T J_k, h = sum m_k J_k^T a_k|q_dd=0):
+
+- each proximal link is a uniform rod rotating about the base: m l1^2 / 3;
+- each distal link (five-bar) or the second link (2R) is a uniform rod, dynamically equal to
+  point masses m/6 at each end and 2m/3 at its centre (exact for mass, centre and inertia);
+- the handle (plus the patient's arm mass) is a point mass at P;
+- the rotor inertia reflected through the gearbox, N^2 J_rotor, adds to each joint's diagonal.
+
+Five-bar point velocities come from the closed-loop Jacobian Jx = J^-1 K (ROBOTS.md); the handle's
+velocity-product acceleration comes from differentiating the loop constraints |P - E_i|^2 = l2^2
+twice: J a_P = [r_i . a_Ei - |P_d - E_di|^2]_i with r_i = P - E_i and a_Ei = -l1 theta_di^2 e_i.
+
+Friction (joint side): -b q_d - F_c tanh(q_d / v_s), always dissipative. Hard stops: unilateral
+penalty contacts max(0, k p + c p_d) on the joint limits and on the five-bar's proximal-distal
+angle stops (both dissipative: the damper can only push). Backlash: a dead band of width b
+between motor and link per joint; while the motor crosses it (after a torque reversal) it
+accelerates with tau / (N^2 J_rotor) and transmits no torque, and it re-engages inelastically.
+Torque saturation: |tau| <= motor_torque_max * gear_ratio.
+
+The hot loop uses plain Python floats: 2x2 numpy per step is several times slower.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntFlag
+
+import numpy as np
+
+from rehabdata.config import Config
+from rehabdata.kinematics import robot_from_config
+
+G = 9.80665
+
+
+class SimStatus(IntFlag):
+    """Status bits the simulated board reports."""
+
+    NONE = 0
+    ENABLED = 1 << 0
+    TORQUE_SATURATED = 1 << 1
+    AT_HARD_STOP = 1 << 2
+    IN_BACKLASH = 1 << 3
+
+
+@dataclass
+class SensorSample:
+    """What the board measures now (architecture.md: Simulator)."""
+
+    encoder_counts: np.ndarray  # int32 (2,), motor-side counts
+    imu_accel: np.ndarray  # (6,) m/s^2: imu1 x (radial), y (tangential), z; imu2 x, y, z
+    imu_gyro: np.ndarray  # (6,) rad/s
+    motor_current: np.ndarray  # (2,) A
+    force_sensor: np.ndarray  # (2,) N, zeros if the robot has none
+    emg: np.ndarray  # (2,) uV envelope, zeros if the robot has none
+    status: int
+    faults: int
+    t: float = 0.0  # simulated time of the sample, s
+
+
+class RobotSim:
+    """Physics of the configured robot with an optional virtual patient on the handle.
+
+    Additions to the agreed interface: ``q0`` (initial joint angles), :meth:`set_state`,
+    :attr:`external_force` (an extra constant handle force in N, e.g. a test load),
+    :attr:`model` (the kinematic model), :meth:`energy`.
+    """
+
+    def __init__(
+        self, cfg: Config | None = None, patient=None, seed: int = 0, dt: float = 1e-3, q0=None
+    ):
+        cfg = cfg or Config()
+        self.cfg = cfg
+        self.patient = patient
+        self.dt = float(dt)
+        self.model = robot_from_config(cfg.robot)
+        r = cfg.robot
+        s = cfg.sim
+        self.fivebar = r.model == "fivebar"
+        self.gravity = G if (r.model == "serial2r" and r.mount == "vertical") else 0.0
+        self.l1, self.l2 = r.l1, r.l2
+        n = r.gear_ratio
+        self.gear = n
+        self.j_rotor = n * n * r.rotor_inertia
+        self.m_link = r.link_mass
+        self.m_handle = r.handle_mass
+        self.b_visc = r.viscous_friction
+        self.f_coul = r.coulomb_friction
+        self.v_s = s.coulomb_velocity
+        self.k_stop = s.stop_stiffness
+        self.c_stop = s.stop_damping
+        self.tau_max = r.motor_torque_max * n
+        self.backlash = math.radians(r.backlash_deg)
+        self.qmin = [float(v) for v in np.broadcast_to(self.model.joint_min, (2,))]
+        self.qmax = [float(v) for v in np.broadcast_to(self.model.joint_max, (2,))]
+        if self.fivebar:
+            self.cmin = math.cos(self.model.stop_min)  # interior angle stops as cosines
+            self.cmax = math.cos(self.model.stop_max)
+            self.g_min, self.g_max = self.model.stop_min, self.model.stop_max
+        self._rng = np.random.default_rng(seed)
+        sc = cfg.sensors
+        self._accel_bias = self._rng.normal(0.0, sc.accel_bias, 6)
+        self._bias_t = 0.0
+        self.external_force = (0.0, 0.0)
+        if q0 is None:
+            p0 = (0.0, 0.35) if self.fivebar else (0.0, 0.25)
+            q0 = self.model.inverse_kinematics(np.array(p0))
+        self.set_state(q0)
+
+    # --- state -------------------------------------------------------------------------------
+    def set_state(self, q, qd=(0.0, 0.0), t: float | None = None) -> None:
+        """Put the robot at joint angles ``q`` with velocity ``qd`` (motor centred in the gap)."""
+        self.q1, self.q2 = float(q[0]), float(q[1])
+        self.v1, self.v2 = float(qd[0]), float(qd[1])
+        if t is not None:
+            self.t = float(t)
+        elif not hasattr(self, "t"):
+            self.t = 0.0
+        self.tau_cmd = (0.0, 0.0)
+        self.enabled = False
+        # backlash state per joint: motor - link offset, its rate, engaged side (-1, 0, +1)
+        self.bl = [0.0, 0.0]
+        self.bl_v = [0.0, 0.0]
+        self.bl_side = [0, 0]
+        self.tau_tx = (0.0, 0.0)
+        self.saturated = False
+        self._dirty = True
+        self._eval_store(self.t)
+
+    def command(self, tau_joint, enable: bool) -> None:
+        """Joint-side torque command [N m]; saturated at motor_torque_max * gear_ratio."""
+        if enable:
+            t1, t2 = float(tau_joint[0]), float(tau_joint[1])
+            if not (math.isfinite(t1) and math.isfinite(t2)):
+                t1 = t2 = 0.0
+            m = self.tau_max
+            self.saturated = abs(t1) > m or abs(t2) > m
+            t1 = m if t1 > m else (-m if t1 < -m else t1)
+            t2 = m if t2 > m else (-m if t2 < -m else t2)
+        else:
+            t1 = t2 = 0.0
+            self.saturated = False
+        self.tau_cmd = (t1, t2)
+        self.enabled = bool(enable)
+        self._dirty = True
+
+    # --- dynamics ----------------------------------------------------------------------------
+    def _kin(self, q1, q2, v1, v2):
+        """Handle position/velocity, Jx, velocity-product accel of P, and the mass matrix."""
+        l1 = self.l1
+        c1, s1, c2, s2 = math.cos(q1), math.sin(q1), math.cos(q2), math.sin(q2)
+        md = self.m_link
+        mP = self.m_handle + (self.patient.mass if self.patient is not None else 0.0) + md / 6.0
+        if self.fivebar:
+            e1x, e1y, e2x, e2y = l1 * c1, l1 * s1, l1 * c2, l1 * s2
+            dx, dy = e1x - e2x, e1y - e2y
+            d2 = dx * dx + dy * dy
+            d = math.sqrt(d2)
+            hh = self.l2 * self.l2 - 0.25 * d2
+            h = math.sqrt(hh) if hh > 0.0 else 0.0
+            px = 0.5 * (e1x + e2x) + h * dy / d
+            py = 0.5 * (e1y + e2y) - h * dx / d
+            r1x, r1y, r2x, r2y = px - e1x, py - e1y, px - e2x, py - e2y
+            det = r1x * r2y - r1y * r2x
+            k1 = l1 * (c1 * r1y - s1 * r1x)
+            k2 = l1 * (c2 * r2y - s2 * r2x)
+            idet = 1.0 / det
+            j00 = r2y * k1 * idet
+            j01 = -r1y * k2 * idet
+            j10 = -r2x * k1 * idet
+            j11 = r1x * k2 * idet
+            vx = j00 * v1 + j01 * v2
+            vy = j10 * v1 + j11 * v2
+            # velocity-product accelerations
+            ae1x, ae1y = -e1x * v1 * v1, -e1y * v1 * v1
+            ae2x, ae2y = -e2x * v2 * v2, -e2y * v2 * v2
+            w1x, w1y = vx + l1 * s1 * v1, vy - l1 * c1 * v1  # P_d - E1_d
+            w2x, w2y = vx + l1 * s2 * v2, vy - l1 * c2 * v2
+            b1 = r1x * ae1x + r1y * ae1y - (w1x * w1x + w1y * w1y)
+            b2 = r2x * ae2x + r2y * ae2y - (w2x * w2x + w2y * w2y)
+            apx = (r2y * b1 - r1y * b2) * idet
+            apy = (-r2x * b1 + r1x * b2) * idet
+            mP += md / 6.0  # two distal ends at P
+            mC = 2.0 * md / 3.0
+            # distal centres: J_C1 = (A1 + Jx)/2, A1 = [[-l1 s1, 0], [l1 c1, 0]]
+            a00, a10 = 0.5 * (j00 - l1 * s1), 0.5 * (j10 + l1 * c1)
+            a01, a11 = 0.5 * j01, 0.5 * j11
+            b00, b10 = 0.5 * j00, 0.5 * j10
+            b01, b11 = 0.5 * (j01 - l1 * s2), 0.5 * (j11 + l1 * c2)
+            ac1x, ac1y = 0.5 * (ae1x + apx), 0.5 * (ae1y + apy)
+            ac2x, ac2y = 0.5 * (ae2x + apx), 0.5 * (ae2y + apy)
+            dia = md * l1 * l1 / 3.0 + md / 6.0 * l1 * l1 + self.j_rotor
+            m00 = (
+                dia
+                + mP * (j00 * j00 + j10 * j10)
+                + mC * (a00 * a00 + a10 * a10 + b00 * b00 + b10 * b10)
+            )
+            m11 = (
+                dia
+                + mP * (j01 * j01 + j11 * j11)
+                + mC * (a01 * a01 + a11 * a11 + b01 * b01 + b11 * b11)
+            )
+            m01 = mP * (j00 * j01 + j10 * j11) + mC * (
+                a00 * a01 + a10 * a11 + b00 * b01 + b10 * b11
+            )
+            h1 = mP * (j00 * apx + j10 * apy) + mC * (
+                a00 * ac1x + a10 * ac1y + b00 * ac2x + b10 * ac2y
+            )
+            h2 = mP * (j01 * apx + j11 * apy) + mC * (
+                a01 * ac1x + a11 * ac1y + b01 * ac2x + b11 * ac2y
+            )
+            g1 = g2 = 0.0
+            pe = 0.0
+            extra = (r1x, r1y, r2x, r2y, c1, s1, c2, s2)
+        else:
+            l2 = self.l2
+            c12, s12 = math.cos(q1 + q2), math.sin(q1 + q2)
+            ex, ey = l1 * c1, l1 * s1
+            px, py = ex + l2 * c12, ey + l2 * s12
+            j00, j01 = -l1 * s1 - l2 * s12, -l2 * s12
+            j10, j11 = l1 * c1 + l2 * c12, l2 * c12
+            vx = j00 * v1 + j01 * v2
+            vy = j10 * v1 + j11 * v2
+            w = v1 + v2
+            aex, aey = -ex * v1 * v1, -ey * v1 * v1
+            apx, apy = aex - l2 * c12 * w * w, aey - l2 * s12 * w * w
+            mC = 2.0 * md / 3.0
+            # link-2 centre: J_C = (J_E + Jx)/2, J_E = [[-l1 s1, 0], [l1 c1, 0]]
+            a00, a10 = 0.5 * (j00 - l1 * s1), 0.5 * (j10 + l1 * c1)
+            a01, a11 = 0.5 * j01, 0.5 * j11
+            acx, acy = 0.5 * (aex + apx), 0.5 * (aey + apy)
+            d1 = md * l1 * l1 / 3.0 + md / 6.0 * l1 * l1 + self.j_rotor
+            m00 = d1 + mP * (j00 * j00 + j10 * j10) + mC * (a00 * a00 + a10 * a10)
+            m11 = self.j_rotor + mP * (j01 * j01 + j11 * j11) + mC * (a01 * a01 + a11 * a11)
+            m01 = mP * (j00 * j01 + j10 * j11) + mC * (a00 * a01 + a10 * a11)
+            h1 = mP * (j00 * apx + j10 * apy) + mC * (a00 * acx + a10 * acy)
+            h2 = mP * (j01 * apx + j11 * apy) + mC * (a01 * acx + a11 * acy)
+            g = self.gravity
+            if g:
+                # generalised gravity force: sum m_k J_k^T (0, -g); rod 1 centre at l1/2
+                g1 = -g * (md * 0.5 * ex + md / 6.0 * ex + mP * j10 + mC * a10)
+                g2 = -g * (mP * j11 + mC * a11)
+                pe = g * (md * 0.5 * ey + md / 6.0 * ey + mP * py + mC * 0.5 * (ey + py))
+            else:
+                g1 = g2 = pe = 0.0
+            extra = None
+        return (
+            px,
+            py,
+            vx,
+            vy,
+            j00,
+            j01,
+            j10,
+            j11,
+            apx,
+            apy,
+            m00,
+            m01,
+            m11,
+            h1,
+            h2,
+            g1,
+            g2,
+            pe,
+            extra,
+        )
+
+    def _stops(self, q1, q2, v1, v2, k, extra):
+        """Hard-stop torques and stored energy (joint limits; five-bar angle stops)."""
+        ks, cs = self.k_stop, self.c_stop
+        t1 = t2 = pe = 0.0
+        lo1, lo2, hi1, hi2 = self.qmin[0], self.qmin[1], self.qmax[0], self.qmax[1]
+        if q1 < lo1:
+            p = lo1 - q1
+            f = ks * p - cs * v1
+            t1 += f if f > 0 else 0.0
+            pe += 0.5 * ks * p * p
+        elif q1 > hi1:
+            p = q1 - hi1
+            f = ks * p + cs * v1
+            t1 -= f if f > 0 else 0.0
+            pe += 0.5 * ks * p * p
+        if q2 < lo2:
+            p = lo2 - q2
+            f = ks * p - cs * v2
+            t2 += f if f > 0 else 0.0
+            pe += 0.5 * ks * p * p
+        elif q2 > hi2:
+            p = q2 - hi2
+            f = ks * p + cs * v2
+            t2 -= f if f > 0 else 0.0
+            pe += 0.5 * ks * p * p
+        if extra is not None:
+            r1x, r1y, r2x, r2y, c1, s1, c2, s2 = extra
+            l2 = self.l2
+            j00, j01, j10, j11 = k[4], k[5], k[6], k[7]
+            l1 = self.l1
+            for i in (0, 1):
+                if i == 0:
+                    rx, ry, c, s = r1x, r1y, c1, s1
+                else:
+                    rx, ry, c, s = r2x, r2y, c2, s2
+                cg = -(c * rx + s * ry) / l2  # cos of the interior angle at elbow i
+                if self.cmax < cg < self.cmin:
+                    continue
+                cross = c * ry - s * rx  # sign of the signed angle from (-e) to r
+                sg = -1.0 if cross > 0 else 1.0
+                gam = math.acos(max(-1.0, min(1.0, cg)))
+                # d(psi_r)/dq_j = cross(r, Jx[:, j] - A_i[:, j]) / l2^2 ; d(angle -e)/dq = e_i
+                ea0 = j00 - (-l1 * s if i == 0 else 0.0)
+                ea1 = j10 - (l1 * c if i == 0 else 0.0)
+                eb0 = j01 - (-l1 * s if i == 1 else 0.0)
+                eb1 = j11 - (l1 * c if i == 1 else 0.0)
+                dpsi0 = (rx * ea1 - ry * ea0) / (l2 * l2)
+                dpsi1 = (rx * eb1 - ry * eb0) / (l2 * l2)
+                dg0 = sg * (dpsi0 - (1.0 if i == 0 else 0.0))
+                dg1 = sg * (dpsi1 - (1.0 if i == 1 else 0.0))
+                gd = dg0 * v1 + dg1 * v2
+                if gam < self.g_min:
+                    p = self.g_min - gam
+                    f = ks * p - cs * gd
+                    f = f if f > 0 else 0.0
+                else:
+                    p = gam - self.g_max
+                    f = -(ks * p + cs * gd)
+                    f = f if f < 0 else 0.0
+                t1 += f * dg0
+                t2 += f * dg1
+                pe += 0.5 * ks * p * p
+        return t1, t2, pe
+
+    def _accel(self, t, q1, q2, v1, v2):
+        k = self._kin(q1, q2, v1, v2)
+        px, py, vx, vy, j00, j01, j10, j11 = k[:8]
+        fx, fy = self.external_force
+        pat = self.patient
+        if pat is not None:
+            pfx, pfy = pat.force(t, px, py, vx, vy)
+            fx += pfx
+            fy += pfy
+        else:
+            pfx = pfy = 0.0
+        st1, st2, _ = self._stops(q1, q2, v1, v2, k, k[18])
+        fc, vs, bv = self.f_coul, self.v_s, self.b_visc
+        tt1, tt2 = self.tau_tx
+        r1 = tt1 + st1 + k[15] - k[13] + j00 * fx + j10 * fy - bv * v1 - fc * math.tanh(v1 / vs)
+        r2 = tt2 + st2 + k[16] - k[14] + j01 * fx + j11 * fy - bv * v2 - fc * math.tanh(v2 / vs)
+        m00, m01, m11 = k[10], k[11], k[12]
+        idet = 1.0 / (m00 * m11 - m01 * m01)
+        a1 = (m11 * r1 - m01 * r2) * idet
+        a2 = (m00 * r2 - m01 * r1) * idet
+        self._last = (k, pfx, pfy, st1, st2)
+        return a1, a2
+
+    def _eval_store(self, t):
+        self._update_backlash(0.0)
+        self.a1, self.a2 = self._accel(t, self.q1, self.q2, self.v1, self.v2)
+        self._dirty = False
+
+    def _update_backlash(self, h: float) -> None:
+        """Advance the motor-link dead band by h and set the transmitted torques."""
+        t1, t2 = self.tau_cmd
+        b = self.backlash
+        if b <= 0.0:
+            self.tau_tx = (t1, t2)
+            return
+        half = 0.5 * b
+        out = [t1, t2]
+        for i, tau in ((0, t1), (1, t2)):
+            side = self.bl_side[i]
+            if side != 0 and tau * side >= 0.0:
+                continue  # engaged and pushing into the flank (or zero): transmits tau
+            if side != 0:  # torque reversed: leave the flank
+                self.bl_side[i] = 0
+                self.bl_v[i] = 0.0
+            out[i] = 0.0
+            if tau == 0.0:
+                self.bl_v[i] = 0.0
+                continue
+            self.bl_v[i] += h * tau / self.j_rotor
+            self.bl[i] += h * self.bl_v[i]
+            if self.bl[i] >= half:
+                self.bl[i], self.bl_v[i], self.bl_side[i] = half, 0.0, 1
+                out[i] = tau
+            elif self.bl[i] <= -half:
+                self.bl[i], self.bl_v[i], self.bl_side[i] = -half, 0.0, -1
+                out[i] = tau
+        self.tau_tx = (out[0], out[1])
+
+    def advance(self, duration_s: float) -> None:
+        """Integrate for ``duration_s`` seconds in steps of ``dt`` (rounded to whole steps)."""
+        n = int(round(duration_s / self.dt))
+        if self._dirty:
+            self._eval_store(self.t)
+        h = self.dt
+        hh = 0.5 * h
+        q1, q2, v1, v2, a1, a2 = self.q1, self.q2, self.v1, self.v2, self.a1, self.a2
+        t0 = self.t
+        accel = self._accel
+        bl = self._update_backlash
+        for i in range(1, n + 1):
+            w1 = v1 + hh * a1
+            w2 = v2 + hh * a2
+            q1 += h * w1
+            q2 += h * w2
+            bl(h)
+            a1, a2 = accel(t0 + i * h, q1, q2, v1 + h * a1, v2 + h * a2)
+            v1 = w1 + hh * a1
+            v2 = w2 + hh * a2
+        self.q1, self.q2, self.v1, self.v2, self.a1, self.a2 = q1, q2, v1, v2, a1, a2
+        self.t = t0 + n * h
+
+    # --- measurements ------------------------------------------------------------------------
+    def energy(self) -> tuple[float, float]:
+        """(kinetic, potential) energy in J of robot plus the patient's arm mass on the handle."""
+        k = self._kin(self.q1, self.q2, self.v1, self.v2)
+        m00, m01, m11 = k[10], k[11], k[12]
+        v1, v2 = self.v1, self.v2
+        ke = 0.5 * (m00 * v1 * v1 + 2 * m01 * v1 * v2 + m11 * v2 * v2)
+        _, _, pe_stop = self._stops(self.q1, self.q2, v1, v2, k, k[18])
+        return ke, k[17] + pe_stop
+
+    def truth(self) -> dict:
+        """Ground truth of every simulated quantity (SI units)."""
+        k, pfx, pfy, st1, st2 = self._last
+        px, py, vx, vy, j00, j01, j10, j11, apx, apy = k[:10]
+        a1, a2 = self.a1, self.a2
+        ax = j00 * a1 + j01 * a2 + apx
+        ay = j10 * a1 + j11 * a2 + apy
+        ke, pe = self.energy()
+        pat = self.patient
+        out = {
+            "t": self.t,
+            "q": np.array([self.q1, self.q2]),
+            "qd": np.array([self.v1, self.v2]),
+            "qdd": np.array([a1, a2]),
+            "motor_angle": np.array([self.q1 + self.bl[0], self.q2 + self.bl[1]]),
+            "backlash_offset": np.array(self.bl),
+            "hand_pos": np.array([px, py]),
+            "hand_vel": np.array([vx, vy]),
+            "hand_acc": np.array([ax, ay]),
+            "patient_force": np.array([pfx, pfy]),
+            # force on the handle from outside (hand: muscle force minus the arm's inertia)
+            "interaction_force": self.truth_force(),
+            "external_force": np.array(self.external_force),
+            "tau_cmd": np.array(self.tau_cmd),
+            "tau_transmitted": np.array(self.tau_tx),
+            "tau_stops": np.array([st1, st2]),
+            "enabled": self.enabled,
+            "saturated": self.saturated,
+            "energy": ke + pe,
+            "kinetic_energy": ke,
+            "potential_energy": pe,
+            "imu_accel_bias": self._accel_bias.copy(),
+            "mass_matrix": np.array([[k[10], k[11]], [k[11], k[12]]]),
+        }
+        if pat is not None:
+            out["target"] = None if pat.target is None else np.array(pat.target)
+            out["intended_pos"] = np.array(pat.intention(self.t)[:2])
+            out["emg_envelope"] = np.array(pat.emg)
+            out["patient_in_spasm"] = pat.in_spasm
+        return out
+
+    def _imu_kinematics(self):
+        """Specific force (radial x, tangential y, z) and rate of each IMU body, noise-free."""
+        r = self.cfg.robot.imu_radius
+        q1, q2, v1, v2, a1, a2 = self.q1, self.q2, self.v1, self.v2, self.a1, self.a2
+        gz = G if self.gravity == 0.0 else 0.0  # table-top: gravity along -z reads +g on z
+        gp = self.gravity  # vertical plane: gravity along -y
+        if self.fivebar:
+            bodies = ((q1, v1, a1, 0.0, 0.0), (q2, v2, a2, 0.0, 0.0))
+        else:
+            # IMU 2 on link 2 at imu_radius from the elbow; elbow acceleration added
+            l1 = self.l1
+            c1, s1 = math.cos(q1), math.sin(q1)
+            aex = -l1 * s1 * a1 - l1 * c1 * v1 * v1
+            aey = l1 * c1 * a1 - l1 * s1 * v1 * v1
+            bodies = ((q1, v1, a1, 0.0, 0.0), (q1 + q2, v1 + v2, a1 + a2, aex, aey))
+        out = []
+        for phi, w, al, bx, by in bodies:
+            c, s = math.cos(phi), math.sin(phi)
+            # body-frame components of the base-point acceleration and of -g
+            rad = bx * c + by * s - r * w * w + gp * s
+            tan = -bx * s + by * c + r * al + gp * c
+            out.append((rad, tan, gz, w))
+        return out
+
+    def sensors(self) -> SensorSample:
+        """What the board measures now: quantised encoders, noisy biased IMUs, currents, ..."""
+        rc, sc = self.cfg.robot, self.cfg.sensors
+        rng = self._rng
+        scale = rc.gear_ratio * rc.encoder_cpr / (2 * math.pi)
+        counts = np.array(
+            [round((self.q1 + self.bl[0]) * scale), round((self.q2 + self.bl[1]) * scale)],
+            dtype=np.int32,
+        )
+        dt_b = self.t - self._bias_t
+        if dt_b > 0 and sc.accel_bias_walk > 0:
+            self._accel_bias += rng.normal(0.0, sc.accel_bias_walk * math.sqrt(dt_b), 6)
+        self._bias_t = self.t
+        noise = rng.standard_normal(16)
+        imu = self._imu_kinematics()
+        acc = np.empty(6)
+        gyr = np.empty(6)
+        for i, (rad, tan, z, w) in enumerate(imu):
+            acc[3 * i : 3 * i + 3] = (rad, tan, z)
+            gyr[3 * i : 3 * i + 3] = (0.0, 0.0, w)
+        acc += self._accel_bias + sc.accel_noise * noise[:6]
+        np.clip(acc, -sc.accel_range, sc.accel_range, out=acc)
+        gyr += sc.gyro_noise * noise[6:12]
+        kt = self.cfg.sim.motor_kt * rc.gear_ratio  # joint-side N m per A
+        cur = np.array(self.tau_tx) / kt + self.cfg.sim.current_noise * noise[12:14]
+        if not self.enabled:
+            cur[:] = self.cfg.sim.current_noise * noise[12:14]
+        pat = self.patient
+        if rc.has_force_sensor:
+            tr = self.truth_force()
+            force = tr + sc.force_noise * noise[14:16]
+        else:
+            force = np.zeros(2)
+        if rc.has_emg:
+            env = pat.emg if pat is not None else (0.0, 0.0)
+            emg = np.abs(np.asarray(env) + sc.emg_rest_noise * rng.standard_normal(2))
+        else:
+            emg = np.zeros(2)
+        status = SimStatus.NONE
+        if self.enabled:
+            status |= SimStatus.ENABLED
+        if self.saturated:
+            status |= SimStatus.TORQUE_SATURATED
+        k = self._last
+        if k[3] != 0.0 or k[4] != 0.0:
+            status |= SimStatus.AT_HARD_STOP
+        if self.backlash > 0 and (self.bl_side[0] == 0 or self.bl_side[1] == 0):
+            status |= SimStatus.IN_BACKLASH
+        return SensorSample(
+            encoder_counts=counts,
+            imu_accel=acc.astype(np.float32),
+            imu_gyro=gyr.astype(np.float32),
+            motor_current=cur.astype(np.float32),
+            force_sensor=np.asarray(force, dtype=np.float32),
+            emg=emg.astype(np.float32),
+            status=int(status),
+            faults=0,
+            t=self.t,
+        )
+
+    def truth_force(self) -> np.ndarray:
+        """Force the hand exerts on the handle now (N): patient force minus arm inertia."""
+        k, pfx, pfy, _, _ = self._last
+        j00, j01, j10, j11, apx, apy = k[4], k[5], k[6], k[7], k[8], k[9]
+        mp = self.patient.mass if self.patient is not None else 0.0
+        ax = j00 * self.a1 + j01 * self.a2 + apx
+        ay = j10 * self.a1 + j11 * self.a2 + apy
+        ex, ey = self.external_force
+        return np.array([pfx + ex - mp * ax, pfy + ey - mp * ay])
