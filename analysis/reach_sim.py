@@ -163,3 +163,61 @@ def _ev(fr, i, kind, trial, msg, data) -> dict[str, Any]:
         "message": msg,
         "data": data,
     }
+
+
+def write_session(
+    data_dir,
+    patient_id: str,
+    frames: np.ndarray,
+    events: list[dict[str, Any]],
+    *,
+    session_id: str,
+    started_utc: str,
+    lerobot: bool = True,
+    fs: float = 250.0,
+    fsync: bool = False,
+):
+    """Write a complete session folder DATA/<patient>/<session-id>/ (manifest, session.mcap,
+    optionally lerobot/) from frames and events, with the recorders' own writers."""
+    from pathlib import Path
+
+    from rehabdata.recorders import manifest as mf
+    from rehabdata.recorders.mcap_writer import McapSessionWriter
+
+    from rehabdata.config import Config
+
+    folder = Path(data_dir) / patient_id / session_id
+    folder.mkdir(parents=True)
+    cfg = Config()
+    man = mf.new_manifest(session_id, patient_id, cfg)
+    man["started_utc"] = started_utc
+    mf.write_manifest(folder, man)
+    info = {
+        "session_id": session_id,
+        "patient_id": patient_id,
+        "rate_hz": fs,
+        "t0_ns": int(frames["t_ns"][0]),
+    }
+    w = McapSessionWriter(folder / "session.mcap", info, json_frames=False, fsync=fsync)
+    w.write_frames(frames)
+    for e in events:
+        w.write_event(e)
+    w.close({"status": "complete"})
+    n_ep = 0
+    if lerobot:
+        from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
+
+        lw = LeRobotFastWriter(folder / "lerobot", fps=int(fs), robot_type="fivebar", fsync=fsync)
+        ti = frames["trial_index"]
+        for k in np.unique(ti[ti >= 0]):
+            lw.add_episode(frames[ti == k], "exercise 1")
+            n_ep += 1
+    counts = {
+        "frames": len(frames),
+        "events": len(events),
+        "trials": int(len(np.unique(frames["trial_index"][frames["trial_index"] >= 0]))),
+        "episodes": n_ep,
+        "duration_s": float((frames["t_ns"][-1] - frames["t_ns"][0]) / 1e9),
+    }
+    man = mf.finish_manifest(folder, man, "complete", counts)
+    return folder
