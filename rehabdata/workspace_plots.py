@@ -80,7 +80,9 @@ def plot_serial2r(summary: dict, rom: dict, out: Path) -> list[str]:
     reach, and the ROM coverage bars."""
     g, ok, det, _ = summary["_map"]
     mount = summary["mount"]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1.2, 1]})
+    fig, (ax, bx) = plt.subplots(
+        1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [1.1, 1]}, layout="constrained"
+    )
     m = ax.pcolormesh(g.xs, g.ys, np.ma.masked_invalid(det), shading="auto", cmap="magma")
     t = np.linspace(0, 2 * np.pi, 200)
     for r in summary["singular_radii_m"]:
@@ -91,13 +93,16 @@ def plot_serial2r(summary: dict, rom: dict, out: Path) -> list[str]:
     ax.plot([sx], [sy], "gs", label="patient shoulder")
     ax.plot(sx + reach * np.cos(t), sy + reach * np.sin(t), "g:", lw=1, label="arm reach")
     ax.plot([0], [0], "ko", label="robot base")
+    lim = summary["reach_m"][1] + 0.05
+    ax.set_xlim(min(-lim, sx - 0.05), max(lim, sx + 0.05))
+    ax.set_ylim(min(-lim, sy - 0.05), max(lim, sy + 0.05))
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]" + ("  (up)" if mount == "vertical" else ""))
     ax.set_title(
         f"Serial 2R ({mount}): reachable set, |det J|/(l1 l2); dashed: singular", fontsize=9
     )
-    fig.colorbar(m, ax=ax, label="|sin theta2|")
+    fig.colorbar(m, ax=ax, label="|sin theta2|  (0: singular)", shrink=0.8)
     ax.legend(loc="lower left", fontsize=7)
     rows = rom["rom"]
     labels = [f"{r['joint']} {r['movement']} ({r['range_deg']})" for r in rows]
