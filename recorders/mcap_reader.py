@@ -198,7 +198,9 @@ def read_mcap(
         frames = np.concatenate(st.blocks).astype(schema.FRAME_DTYPE, copy=False)
     else:
         frames = schema.empty_frames(0)
-    start = next((s for s in st.session if s.get("phase") == "start"), {})
+    start = next((s for s in st.session if s.get("phase") == "start"), None)
+    if start is None:
+        start = {k: _maybe_json(v) for k, v in (meta or {}).items()}
     end = next((s for s in st.session if s.get("phase") == "end"), None)
     return McapSession(
         frames=frames,
@@ -225,3 +227,10 @@ def _json_to_frames(rows: list[bytes]) -> np.ndarray:
     for f in schema.FRAME_FIELDS:
         out[f.name] = np.asarray(cols[f.name], dtype=np.float64 if "float" in f.dtype else None)
     return out
+
+
+def _maybe_json(v: str) -> Any:
+    try:
+        return json.loads(v)
+    except (TypeError, ValueError):
+        return v

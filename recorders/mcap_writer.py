@@ -155,8 +155,10 @@ class McapSessionWriter:
             self._w.add_attachment(
                 now, now, "calibration.json", "application/json", _dumps(calibration)
             )
-        t0 = int(session_info.get("t0_ns", 0))
-        self._w.add_message(self._ch_session, t0, _dumps({"phase": "start", **info}), t0, 0)
+        self._info = info
+        self._started = False
+        if "t0_ns" in session_info:
+            self._start_message(int(session_info["t0_ns"]))
         self._pending: list[np.ndarray] = []
         self._pending_n = 0
         self._seq = 0
@@ -167,17 +169,43 @@ class McapSessionWriter:
         self.flushes = 0
         self._last_flush_wall = time.monotonic_ns()
         self._last_flush_data: int | None = None
-        self._last_t = t0
+        self._last_t = int(session_info.get("t0_ns", 0))
         self.closed = False
+
+    def _start_message(self, t: int) -> None:
+        msg = _dumps({"phase": "start", **self._info})
+        self._w.add_message(self._ch_session, t, msg, t, 0)
+        self._started = True
 
     # -- frames and events -------------------------------------------------------------------
     def write_frames(self, frames: np.ndarray) -> None:
-        """Append a batch of :data:`schema.FRAME_DTYPE` frames (copied)."""
+        """Append a batch of :data:`schema.FRAME_DTYPE` frames (copied).
+
+        A batch is split where one second of data time has passed since the last flush, so
+        no chunk holds more than one second of frames whatever the batch size.
+        """
         if len(frames) == 0:
             self.maybe_flush()
             return
         if frames.dtype != schema.FRAME_DTYPE:
             raise TypeError(f"frames must have schema.FRAME_DTYPE, not {frames.dtype}")
+        if not self._started:
+            self._start_message(int(frames["t_ns"][0]))
+        while len(frames):
+            if self._last_flush_data is None:
+                self._last_flush_data = int(frames["t_ns"][0])
+            deadline = self._last_flush_data + self.flush_period_ns
+            k = int(np.searchsorted(frames["t_ns"], deadline, side="left"))
+            if k == 0:
+                self.flush()
+                continue
+            self._append(frames[:k])
+            frames = frames[k:]
+            if len(frames):
+                self.flush()
+        self.maybe_flush()
+
+    def _append(self, frames: np.ndarray) -> None:
         t = frames["t_ns"]
         if self.json_frames:
             for i, msg in enumerate(frames_to_json(frames)):
@@ -188,11 +216,8 @@ class McapSessionWriter:
         self._pending_n += len(frames)
         self.frames_written += len(frames)
         self._last_t = int(t[-1])
-        if self._last_flush_data is None:
-            self._last_flush_data = int(t[0])
         if self._pending_n >= MAX_BLOCK_FRAMES:
             self._write_block()
-        self.maybe_flush()
 
     def write_event(self, event: dict[str, Any]) -> None:
         """Append one event (keys of :data:`schema.EVENT_FIELDS`; ``kind`` may be an enum)."""
@@ -226,7 +251,7 @@ class McapSessionWriter:
         wall = time.monotonic_ns()
         due = wall - self._last_flush_wall >= self.flush_period_ns
         if self._last_flush_data is not None:
-            due = due or self._last_t - self._last_flush_data >= self.flush_period_ns
+            due = due or self._last_t - self._last_flush_data >= self.flush_period_ns - 1
         if due:
             self.flush()
         return due
@@ -247,6 +272,8 @@ class McapSessionWriter:
             return self.stats()
         self._write_block()
         t = self._last_t
+        if not self._started:
+            self._start_message(t)
         end = {"phase": "end", **(final_info or {})}
         self._w.add_message(self._ch_session, t, _dumps(end), t, 1)
         self._w.finish()

@@ -1,0 +1,191 @@
+"""The session manifest (``manifest.json``) and pseudonymous patient ids.
+
+The manifest is written atomically (temporary file, fsync, ``os.replace``) at the start of a
+session with status ``recording`` and completed at the end (``complete`` or ``interrupted``) or by
+``rehab recover`` (``recovered``). See docs/formats.md.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from rehabdata import __version__, schema
+from rehabdata.errors import UserError
+
+from .lerobot_writer import atomic_write_bytes
+
+MANIFEST_NAME = "manifest.json"
+FORMAT = "rehabdata.session"
+FORMAT_VERSION = 1
+STATUSES = ("recording", "complete", "interrupted", "recovered")
+
+
+class PatientIdError(UserError):
+    """A patient id is not pseudonymous (looks like a name or holds personal data)."""
+
+
+class ManifestError(UserError):
+    """A manifest is missing, unreadable or of an unknown format."""
+
+
+_ALLOWED = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,15}$")
+_LETTER_RUN = re.compile(r"[A-Za-z]{5,}")
+_DATE_SEP = re.compile(r"\d{1,4}[-_.]\d{1,2}[-_.]\d{2,4}")
+_DIGITS = re.compile(r"\d+")
+
+
+def _looks_like_date(digits: str) -> bool:
+    """An 8- or 6-digit run that parses as YYYYMMDD, DDMMYYYY or MMDDYYYY (1900-2099)."""
+    cands = []
+    if len(digits) == 8:
+        cands = [(digits[:4], digits[4:6], digits[6:]), (digits[4:], digits[2:4], digits[:2])]
+        cands.append((digits[4:], digits[:2], digits[2:4]))
+    for y, m, d in cands:
+        try:
+            if 1900 <= int(y) <= 2099:
+                _dt.date(int(y), int(m), int(d))
+                return True
+        except ValueError:
+            continue
+    return False
+
+
+def validate_patient_id(patient_id: str) -> str:
+    """Return ``patient_id`` if it is a pseudonymous code, else raise :class:`PatientIdError`.
+
+    Allowed: 1-16 letters, digits, ``-`` or ``_``, starting with a letter or digit, holding at
+    least one digit and no run of five or more letters (P001, PT-0042, ABC123, S2-17). Refused:
+    spaces, ``@`` (e-mail), dates (1980-05-12, 12.05.1980, 19800512), long alphabetic words
+    (names such as ``JohnSmith1``).
+    """
+    pid = str(patient_id)
+    why = None
+    if not pid:
+        why = "is empty"
+    elif any(c.isspace() for c in pid):
+        why = "contains spaces (it looks like a name)"
+    elif "@" in pid:
+        why = "looks like an e-mail address"
+    elif not _ALLOWED.match(pid):
+        why = "may only hold 1-16 letters, digits, '-' or '_'"
+    elif _DATE_SEP.search(pid) or any(_looks_like_date(d) for d in _DIGITS.findall(pid)):
+        why = "looks like it holds a date (of birth?)"
+    elif _LETTER_RUN.search(pid):
+        why = "holds a long alphabetic word (it looks like a name)"
+    elif not any(c.isdigit() for c in pid):
+        why = "has no digit (use a code such as P001)"
+    if why:
+        raise PatientIdError(
+            f"patient id {pid!r} {why}; use a pseudonymous code such as P001 or PT-0042"
+        )
+    return pid
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def new_session_id(now: _dt.datetime | None = None) -> str:
+    """``YYYYmmddTHHMMSS-<6 hex>`` in UTC."""
+    import secrets
+
+    now = now or _dt.datetime.now(_dt.UTC)
+    return f"{now.strftime('%Y%m%dT%H%M%S')}-{secrets.token_hex(3)}"
+
+
+def new_manifest(
+    session_id: str,
+    patient_id: str,
+    cfg: Any,
+    plan: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The start-of-session manifest (status ``recording``)."""
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "session_id": session_id,
+        "patient_id": validate_patient_id(patient_id),
+        "robot": cfg.to_dict()["robot"],
+        "config_digest": cfg.digest(),
+        "software_version": __version__,
+        "schema_version": schema.SCHEMA_VERSION,
+        "plan": plan or {},
+        "started_utc": utc_now(),
+        "ended_utc": None,
+        "status": "recording",
+        "counts": {},
+        "files": {},
+    }
+
+
+def write_manifest(folder: str | Path, manifest: dict[str, Any]) -> Path:
+    """Write ``manifest.json`` atomically."""
+    if manifest.get("status") not in STATUSES:
+        raise ValueError(f"manifest status must be one of {STATUSES}")
+    path = Path(folder) / MANIFEST_NAME
+    atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode())
+    return path
+
+
+def read_manifest(folder: str | Path) -> dict[str, Any]:
+    """Read and check ``manifest.json`` (one-line :class:`ManifestError` otherwise)."""
+    path = Path(folder) / MANIFEST_NAME
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ManifestError(f"{folder}: not a session folder (no {MANIFEST_NAME})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ManifestError(f"{path}: unreadable manifest: {e}") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise ManifestError(f"{path}: not a rehabdata session manifest")
+    if m.get("format_version") != FORMAT_VERSION:
+        raise ManifestError(
+            f"{path}: manifest format version {m.get('format_version')!r}; this software reads "
+            f"{FORMAT_VERSION}"
+        )
+    schema.check_schema_version(m.get("schema_version"), str(path))
+    return m
+
+
+def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(bufsize):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_checksums(folder: str | Path) -> dict[str, dict[str, Any]]:
+    """Size and SHA-256 of every file in the session folder but the manifest."""
+    folder = Path(folder)
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.name != MANIFEST_NAME and not p.name.endswith(".tmp"):
+            out[p.relative_to(folder).as_posix()] = {
+                "bytes": p.stat().st_size,
+                "sha256": sha256_file(p),
+            }
+    return out
+
+
+def finish_manifest(
+    folder: str | Path,
+    manifest: dict[str, Any],
+    status: str,
+    counts: dict[str, Any],
+    **extra: Any,
+) -> dict[str, Any]:
+    """Complete the manifest with status, counts and checksums; write it atomically."""
+    m = dict(manifest)
+    m["status"] = status
+    m["ended_utc"] = utc_now()
+    m["counts"] = {**m.get("counts", {}), **counts}
+    m["files"] = file_checksums(folder)
+    m.update(extra)
+    write_manifest(folder, m)
+    return m

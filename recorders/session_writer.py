@@ -1,0 +1,189 @@
+"""Everything one recorded session writes, fed by frame batches and events.
+
+:class:`SessionWriter` owns the session folder's writers: the MCAP stream (every frame and
+event), the LeRobot dataset (one episode per trial, committed when the trial ends) and the
+manifest (written at the start, completed by :meth:`SessionWriter.close`). The recorder process
+(:mod:`rehabdata.recorders.process`) and :func:`rehabdata.session.write_session_from_frames`
+both drive it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .lerobot_writer import LeRobotFastWriter
+from .manifest import finish_manifest, new_manifest, write_manifest
+from .mcap_writer import McapSessionWriter
+
+MCAP_NAME = "session.mcap"
+LEROBOT_DIR = "lerobot"
+
+
+def default_task(exercise_id: int, plan: dict[str, Any] | None = None) -> str:
+    """The task string of an exercise: its name from the exercise registry or the plan."""
+    name = None
+    try:  # the exercise registry (issue 5) when it exists
+        from rehabdata.exercises import EXERCISES  # type: ignore[attr-defined]
+
+        ex = EXERCISES.get(int(exercise_id)) if isinstance(EXERCISES, dict) else None
+        if ex is not None:
+            name = getattr(ex, "task", None) or getattr(ex, "name", None) or str(ex)
+    except Exception:  # noqa: BLE001 - the registry is optional
+        name = None
+    if name is None and plan:
+        names = plan.get("exercise_names") or {}
+        name = names.get(str(int(exercise_id))) or names.get(int(exercise_id))
+        if name is None and plan.get("exercise"):
+            name = str(plan["exercise"])
+    return str(name) if name else f"exercise {int(exercise_id)}"
+
+
+class TrialSplitter:
+    """Cut a frame stream into trials: maximal runs of equal ``trial_index >= 0``.
+
+    :meth:`feed` returns the trials that ended inside the batch; :meth:`flush` the one in
+    progress.
+    """
+
+    def __init__(self) -> None:
+        self._parts: list[np.ndarray] = []
+        self._current = -1
+
+    @property
+    def in_progress(self) -> int:
+        return self._current
+
+    def feed(self, frames: np.ndarray) -> list[np.ndarray]:
+        done: list[np.ndarray] = []
+        if len(frames) == 0:
+            return done
+        tr = frames["trial_index"]
+        cuts = np.flatnonzero(tr[1:] != tr[:-1]) + 1
+        starts = np.concatenate(([0], cuts))
+        ends = np.concatenate((cuts, [len(frames)]))
+        for a, b in zip(starts, ends, strict=True):
+            k = int(tr[a])
+            if k != self._current:
+                if self._parts:
+                    done.append(np.concatenate(self._parts))
+                self._parts = []
+                self._current = k
+            if k >= 0:
+                self._parts.append(frames[a:b].copy())
+        return done
+
+    def flush(self) -> np.ndarray | None:
+        out = np.concatenate(self._parts) if self._parts else None
+        self._parts = []
+        self._current = -1
+        return out
+
+
+class SessionWriter:
+    """Write one session folder (which must be new): manifest, session.mcap, lerobot/."""
+
+    def __init__(
+        self,
+        folder: str | Path,
+        *,
+        session_id: str,
+        patient_id: str,
+        cfg: Any,
+        plan: dict[str, Any] | None = None,
+        calibration: dict[str, Any] | None = None,
+        lerobot: bool = True,
+        json_frames: bool = True,
+        fsync: bool = True,
+        task_for: Callable[[int], str] | None = None,
+    ) -> None:
+        self.folder = Path(folder)
+        self.plan = plan or {}
+        self.manifest = new_manifest(session_id, patient_id, cfg, self.plan)
+        self.folder.mkdir(parents=True, exist_ok=False)
+        write_manifest(self.folder, self.manifest)
+        rate = float(cfg.control.rate_hz)
+        info = {
+            "session_id": session_id,
+            "patient_id": patient_id,
+            "robot": cfg.robot.model,
+            "config_digest": cfg.digest(),
+            "software_version": self.manifest["software_version"],
+            "rate_hz": rate,
+            "plan": self.plan,
+            "started_utc": self.manifest["started_utc"],
+        }
+        self.mcap = McapSessionWriter(
+            self.folder / MCAP_NAME,
+            info,
+            config=cfg.to_dict(),
+            calibration=calibration or {"robot": cfg.to_dict()["robot"]},
+            json_frames=json_frames,
+            fsync=fsync,
+        )
+        self.lerobot = (
+            LeRobotFastWriter(
+                self.folder / LEROBOT_DIR,
+                fps=int(round(rate)),
+                robot_type=cfg.robot.model,
+                repo_id=f"rehabdata/{session_id}",
+                fsync=fsync,
+            )
+            if lerobot
+            else None
+        )
+        self.task_for = task_for or (lambda ex: default_task(ex, self.plan))
+        self.splitter = TrialSplitter()
+        self.trials = 0
+        self.ring_overflows = 0
+        self._t_first: int | None = None
+        self._t_last: int | None = None
+        self.closed = False
+
+    def write_frames(self, frames: np.ndarray) -> None:
+        if len(frames):
+            if self._t_first is None:
+                self._t_first = int(frames["t_ns"][0])
+            self._t_last = int(frames["t_ns"][-1])
+        self.mcap.write_frames(frames)
+        for trial in self.splitter.feed(frames):
+            self._episode(trial)
+
+    def _episode(self, trial: np.ndarray) -> None:
+        self.trials += 1
+        if self.lerobot is not None:
+            self.lerobot.add_episode(trial, self.task_for(int(trial["exercise_id"][0])))
+
+    def write_event(self, event: dict[str, Any]) -> None:
+        self.mcap.write_event(event)
+
+    def counts(self) -> dict[str, Any]:
+        fr = self.mcap.frames_written
+        return {
+            "frames": fr,
+            "events": self.mcap.events_written,
+            "trials": self.trials,
+            "episodes": self.lerobot.total_episodes if self.lerobot else 0,
+            "lerobot_frames": self.lerobot.total_frames if self.lerobot else 0,
+            "ring_overflows": self.ring_overflows,
+            "mcap_flushes": self.mcap.flushes,
+            "duration_s": (
+                (self._t_last - self._t_first) / 1e9 if self._t_first is not None else 0.0
+            ),
+        }
+
+    def close(self, status: str = "complete", **extra: Any) -> dict[str, Any]:
+        """Commit the trial in progress, close the MCAP, complete the manifest."""
+        if self.closed:
+            return self.manifest
+        last = self.splitter.flush()
+        if last is not None:
+            self._episode(last)
+        counts = self.counts()
+        self.mcap.close({"status": status, "counts": counts})
+        self.closed = True
+        self.manifest = finish_manifest(self.folder, self.manifest, status, counts, **extra)
+        return self.manifest
