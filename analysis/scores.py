@@ -349,8 +349,23 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
             "dose": dose(trials, prescription),
             "unassisted": summarise(un),
             "assisted": summarise(asd),
+            "split_half": split_half(un),
         },
     }
+
+
+def split_half(trials: list[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+    """Session values (medians) from the even and the odd trials: two repeated measurements of
+    the same state, from which progress.py estimates the test-retest SEM."""
+    a, b = trials[0::2], trials[1::2]
+    out = {}
+    for k in (*SCORED, "score"):
+
+        def val(ts, k=k):
+            return _nanmedian([t["score"] if k == "score" else t["metrics"].get(k) for t in ts])
+
+        out[k] = (val(a), val(b))
+    return out
 
 
 def _fs_from(frames) -> float:

@@ -1,0 +1,575 @@
+"""The session catalog: patients, sessions, trials, metrics, events and therapist notes.
+
+SQLAlchemy 2.0 over SQLite by default (``<data dir>/catalog.sqlite``), or any SQLAlchemy URL
+(``postgresql+psycopg://...``) for a clinic server. :meth:`Catalog.index` walks
+``DATA/<patient>/<session-id>/`` folders and (re)indexes only new or changed sessions (by the
+size and mtime of ``manifest.json`` and ``session.mcap``): it is incremental and idempotent, and
+an interrupted or corrupt session is reported and recorded without stopping the run.
+The API is documented at the top of docs/metrics.md.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import (
+    Boolean,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    create_engine,
+    delete,
+    event,
+    insert,
+    select,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
+
+from rehabdata.errors import UserError
+
+CATALOG_FILE = "catalog.sqlite"
+SAFETY_KINDS = ("SAFETY", "ESTOP", "FAULT", "SPASM")
+
+
+class CatalogError(UserError):
+    """A catalog query or location is invalid."""
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Patient(Base):
+    __tablename__ = "patients"
+    patient_id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    created_at: Mapped[str] = mapped_column(String(40))
+
+
+class SessionRow(Base):
+    __tablename__ = "sessions"
+    session_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    patient_id: Mapped[str] = mapped_column(ForeignKey("patients.patient_id"), index=True)
+    path: Mapped[str] = mapped_column(Text)
+    started_at: Mapped[str | None] = mapped_column(String(40), index=True)
+    duration_s: Mapped[float | None] = mapped_column(Float)
+    robot: Mapped[str | None] = mapped_column(String(32))
+    n_trials: Mapped[int] = mapped_column(Integer, default=0)
+    n_events: Mapped[int] = mapped_column(Integer, default=0)
+    n_safety_events: Mapped[int] = mapped_column(Integer, default=0)
+    status: Mapped[str] = mapped_column(String(16))
+    error: Mapped[str | None] = mapped_column(Text)
+    fingerprint: Mapped[str] = mapped_column(String(128))
+    active_minutes: Mapped[float | None] = mapped_column(Float)
+    repetitions: Mapped[int | None] = mapped_column(Integer)
+    mean_assist_level: Mapped[float | None] = mapped_column(Float)
+    score_unassisted: Mapped[float | None] = mapped_column(Float)
+    score_assisted: Mapped[float | None] = mapped_column(Float)
+    analysed: Mapped[bool] = mapped_column(Boolean, default=False)
+    indexed_at: Mapped[str] = mapped_column(String(40))
+
+
+class TrialRow(Base):
+    __tablename__ = "trials"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.session_id"), index=True)
+    trial_index: Mapped[int] = mapped_column(Integer)
+    t_start_s: Mapped[float | None] = mapped_column(Float)
+    duration_s: Mapped[float | None] = mapped_column(Float)
+    assisted: Mapped[bool] = mapped_column(Boolean)
+    assist_level: Mapped[int] = mapped_column(Integer)
+    success: Mapped[float | None] = mapped_column(Float)
+    score: Mapped[float | None] = mapped_column(Float)
+
+
+class MetricRow(Base):
+    __tablename__ = "metrics"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.session_id"), index=True)
+    trial_index: Mapped[int] = mapped_column(Integer)  # -1: session summary
+    assisted: Mapped[bool] = mapped_column(Boolean)
+    name: Mapped[str] = mapped_column(String(64))
+    value: Mapped[float | None] = mapped_column(Float)
+    unit: Mapped[str] = mapped_column(String(16))
+
+
+class EventRow(Base):
+    __tablename__ = "events"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.session_id"), index=True)
+    t_ns: Mapped[int] = mapped_column(Integer)
+    tick: Mapped[int] = mapped_column(Integer)
+    kind: Mapped[str] = mapped_column(String(32))
+    trial_index: Mapped[int] = mapped_column(Integer)
+    message: Mapped[str] = mapped_column(Text)
+    data: Mapped[str] = mapped_column(Text)
+
+
+class NoteRow(Base):
+    __tablename__ = "notes"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    patient_id: Mapped[str] = mapped_column(ForeignKey("patients.patient_id"), index=True)
+    session_id: Mapped[str | None] = mapped_column(String(64))
+    author: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[str] = mapped_column(String(40))
+    text: Mapped[str] = mapped_column(Text)
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def _num(x: Any) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _fingerprint(folder: Path) -> str:
+    parts = []
+    for name in ("manifest.json", "session.mcap", "lerobot/meta/info.json"):
+        p = folder / name
+        if p.exists():
+            st = p.stat()
+            parts.append(f"{name}:{st.st_size}:{st.st_mtime_ns}")
+    return "|".join(parts)
+
+
+def session_folders(data_dir: str | Path) -> list[Path]:
+    """Every ``DATA/<patient>/<session>/`` folder holding a manifest or a session.mcap."""
+    root = Path(data_dir)
+    out = []
+    for pdir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        for sdir in sorted(p for p in pdir.iterdir() if p.is_dir()):
+            if (sdir / "manifest.json").exists() or (sdir / "session.mcap").exists():
+                out.append(sdir)
+    return out
+
+
+class Catalog:
+    """The session catalog (see module doc and docs/metrics.md)."""
+
+    def __init__(self, url_or_dir: str | Path) -> None:
+        s = str(url_or_dir)
+        if "://" in s:
+            url = s
+        else:
+            d = Path(s)
+            if d.suffix in (".sqlite", ".db"):
+                d.parent.mkdir(parents=True, exist_ok=True)
+                url = f"sqlite:///{d}"
+            else:
+                d.mkdir(parents=True, exist_ok=True)
+                url = f"sqlite:///{d / CATALOG_FILE}"
+        self.url = url
+        self.engine = create_engine(url, future=True)
+        if url.startswith("sqlite"):
+
+            @event.listens_for(self.engine, "connect")
+            def _pragmas(dbapi_conn, _rec):  # pragma: no cover - trivial
+                cur = dbapi_conn.cursor()
+                cur.execute("PRAGMA journal_mode=WAL")
+                cur.execute("PRAGMA synchronous=NORMAL")
+                cur.close()
+
+        Base.metadata.create_all(self.engine)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # ------------------------------------------------------------------------------ indexing
+
+    def index(self, data_dir: str | Path, *, progress: bool = False, analyse: bool = True) -> dict:
+        """Index new or changed sessions under ``data_dir`` (incremental, idempotent)."""
+        from rehabdata.analysis.scores import analyze_session
+        from rehabdata.datasets.loaders import load_session_mcap
+
+        folders = session_folders(data_dir)
+        with Session(self.engine) as db:
+            known = {r.path: r.fingerprint for r in db.execute(select(SessionRow)).scalars()}
+        report: dict[str, Any] = {"indexed": [], "unchanged": 0, "failed": [], "interrupted": []}
+        bar = _progress(progress, len(folders), "indexing sessions")
+        for folder in folders:
+            fp = _fingerprint(folder)
+            if known.get(str(folder)) == fp:
+                report["unchanged"] += 1
+                bar.advance()
+                continue
+            patient = folder.parent.name
+            sid = folder.name
+            try:
+                s = load_session_mcap(folder)
+                patient = str(s.meta.get("patient_id") or patient)
+                sid = str(s.meta.get("session_id") or sid)
+                status = str(s.meta.get("status") or "complete")
+                if status == "recording" or not s.complete:
+                    status = "interrupted"
+                    report["interrupted"].append(sid)
+                analysis = analyze_session(s) if analyse else None
+                self._store(folder, fp, patient, sid, status, s, analysis, None)
+                report["indexed"].append(sid)
+            except Exception as e:  # noqa: BLE001 - a corrupt session never stops the index
+                msg = f"{type(e).__name__}: {e}".splitlines()[0][:300]
+                report["failed"].append({"path": str(folder), "error": msg})
+                self._store(folder, fp, patient, sid, "corrupt", None, None, msg)
+            bar.advance()
+        bar.close()
+        return report
+
+    def _store(self, folder, fp, patient, sid, status, s, analysis, error) -> None:
+        with Session(self.engine) as db, db.begin():
+            if db.get(Patient, patient) is None:
+                db.add(Patient(patient_id=patient, created_at=_now()))
+            old = db.execute(select(SessionRow).where(SessionRow.path == str(folder))).scalar()
+            if old is not None and old.session_id != sid:
+                self._delete_children(db, old.session_id)
+                db.delete(old)
+            self._delete_children(db, sid)
+            row = db.get(SessionRow, sid) or SessionRow(session_id=sid)
+            row.patient_id, row.path, row.status, row.error = patient, str(folder), status, error
+            row.fingerprint, row.indexed_at = fp, _now()
+            if s is not None:
+                meta = s.meta
+                robot = meta.get("robot")
+                row.robot = robot.get("model") if isinstance(robot, dict) else robot
+                row.started_at = meta.get("started_utc") or meta.get("started_at")
+                row.duration_s = (meta.get("counts") or {}).get("duration_s")
+                if row.duration_s is None and len(s.frames):
+                    t = s.frames.iloc[:, 0].to_numpy()
+                    row.duration_s = float((t[-1] - t[0]) / 1e9)
+                row.n_trials = len(s.trials)
+                row.n_events = len(s.events)
+                kinds = s.events["kind"].tolist() if len(s.events) else []
+                row.n_safety_events = sum(k in SAFETY_KINDS for k in kinds)
+                ev = [
+                    {
+                        "session_id": sid,
+                        "t_ns": int(e["t_ns"] or 0),
+                        "tick": int(e["tick"] or 0),
+                        "kind": str(e["kind"]),
+                        "trial_index": int(
+                            e["trial_index"] if e["trial_index"] is not None else -1
+                        ),
+                        "message": str(e["message"] or ""),
+                        "data": json.dumps(e["data"] or {}, default=str),
+                    }
+                    for e in s.events.to_dict("records")
+                ]
+                db.add(row)
+                db.flush()
+                if ev:
+                    db.execute(insert(EventRow), ev)
+            else:
+                row.started_at = row.started_at or None
+                db.add(row)
+                db.flush()
+            if analysis is not None:
+                self._store_analysis(db, row, analysis)
+
+    @staticmethod
+    def _delete_children(db: Session, sid: str) -> None:
+        for tbl in (TrialRow, MetricRow, EventRow):
+            db.execute(delete(tbl).where(tbl.session_id == sid))
+
+    def store_analysis(self, session_id: str, analysis: dict) -> None:
+        """Store (replace) the trials and metrics of :func:`scores.analyze_session`."""
+        with Session(self.engine) as db, db.begin():
+            row = db.get(SessionRow, session_id)
+            if row is None:
+                raise CatalogError(f"session {session_id!r} is not in the catalog")
+            for tbl in (TrialRow, MetricRow):
+                db.execute(delete(tbl).where(tbl.session_id == session_id))
+            self._store_analysis(db, row, analysis)
+
+    @staticmethod
+    def _store_analysis(db: Session, row: SessionRow, analysis: dict) -> None:
+        from rehabdata.analysis.scores import UNITS
+
+        sid = row.session_id
+        trials, metrics = [], []
+        for t in analysis["trials"]:
+            trials.append(
+                {
+                    "session_id": sid,
+                    "trial_index": t["trial_index"],
+                    "t_start_s": _num(t.get("t_start_s")),
+                    "duration_s": _num(t.get("duration_s")),
+                    "assisted": bool(t["assisted"]),
+                    "assist_level": int(t["assist_level"]),
+                    "success": _num(t["metrics"].get("success")),
+                    "score": _num(t["score"]),
+                }
+            )
+            for k, v in t["metrics"].items():
+                metrics.append(
+                    {
+                        "session_id": sid,
+                        "trial_index": t["trial_index"],
+                        "assisted": bool(t["assisted"]),
+                        "name": k,
+                        "value": _num(v),
+                        "unit": UNITS.get(k, ""),
+                    }
+                )
+        summ = analysis["summary"]
+        for cls, assisted in (("unassisted", False), ("assisted", True)):
+            part = summ[cls]
+            for k, v in part["metrics"].items():
+                metrics.append(
+                    {
+                        "session_id": sid,
+                        "trial_index": -1,
+                        "assisted": assisted,
+                        "name": k,
+                        "value": _num(v),
+                        "unit": UNITS.get(k, ""),
+                    }
+                )
+            metrics.append(
+                {
+                    "session_id": sid,
+                    "trial_index": -1,
+                    "assisted": assisted,
+                    "name": "score",
+                    "value": _num(part["score"]),
+                    "unit": "",
+                }
+            )
+        for k, v in (summ.get("split_half") or {}).items():
+            for half, val in (("a", v[0]), ("b", v[1])):
+                metrics.append(
+                    {
+                        "session_id": sid,
+                        "trial_index": -2 if half == "a" else -3,
+                        "assisted": False,
+                        "name": k,
+                        "value": _num(val),
+                        "unit": UNITS.get(k, ""),
+                    }
+                )
+        if trials:
+            db.execute(insert(TrialRow), trials)
+        if metrics:
+            db.execute(insert(MetricRow), metrics)
+        d = summ["dose"]
+        row.active_minutes = _num(d["active_minutes"])
+        row.repetitions = int(d["repetitions"])
+        levels = [t["assist_level"] for t in analysis["trials"]]
+        row.mean_assist_level = sum(levels) / len(levels) if levels else None
+        row.score_unassisted = _num(summ["unassisted"]["score"])
+        row.score_assisted = _num(summ["assisted"]["score"])
+        row.analysed = True
+
+    # ------------------------------------------------------------------------------- queries
+
+    def patients(self) -> list[dict]:
+        with Session(self.engine) as db:
+            out = []
+            for p in db.execute(select(Patient).order_by(Patient.patient_id)).scalars():
+                starts = [
+                    s
+                    for s in db.execute(
+                        select(SessionRow.started_at).where(SessionRow.patient_id == p.patient_id)
+                    ).scalars()
+                    if s
+                ]
+                n = db.query(SessionRow).filter(SessionRow.patient_id == p.patient_id).count()
+                out.append(
+                    {
+                        "patient_id": p.patient_id,
+                        "n_sessions": n,
+                        "first_session": min(starts) if starts else None,
+                        "last_session": max(starts) if starts else None,
+                    }
+                )
+            return out
+
+    def sessions(self, patient_id: str | None = None) -> list[dict]:
+        with Session(self.engine) as db:
+            q = select(SessionRow)
+            if patient_id is not None:
+                q = q.where(SessionRow.patient_id == patient_id)
+            rows = db.execute(q).scalars().all()
+            out = [_session_dict(r) for r in rows]
+        out.sort(key=lambda r: (r["started_at"] or "", r["session_id"]))
+        return out
+
+    def session(self, session_id: str) -> dict:
+        with Session(self.engine) as db:
+            r = db.get(SessionRow, session_id)
+            if r is None:
+                raise CatalogError(f"session {session_id!r} is not in the catalog")
+            return _session_dict(r)
+
+    def trials(self, session_id: str) -> list[dict]:
+        with Session(self.engine) as db:
+            trows = db.execute(
+                select(TrialRow)
+                .where(TrialRow.session_id == session_id)
+                .order_by(TrialRow.trial_index)
+            ).scalars()
+            out = {
+                t.trial_index: {
+                    "trial_index": t.trial_index,
+                    "t_start_s": t.t_start_s,
+                    "duration_s": t.duration_s,
+                    "assisted": t.assisted,
+                    "assist_level": t.assist_level,
+                    "success": t.success,
+                    "score": _nan(t.score),
+                    "metrics": {},
+                }
+                for t in trows
+            }
+            for mrow in db.execute(
+                select(MetricRow).where(
+                    MetricRow.session_id == session_id, MetricRow.trial_index >= 0
+                )
+            ).scalars():
+                if mrow.trial_index in out:
+                    out[mrow.trial_index]["metrics"][mrow.name] = _nan(mrow.value)
+        return list(out.values())
+
+    def metrics(self, patient_id: str | None = None, session_id: str | None = None) -> pd.DataFrame:
+        q = select(
+            MetricRow.session_id,
+            SessionRow.patient_id,
+            SessionRow.started_at,
+            MetricRow.trial_index,
+            MetricRow.assisted,
+            MetricRow.name,
+            MetricRow.value,
+            MetricRow.unit,
+        ).join(SessionRow, SessionRow.session_id == MetricRow.session_id)
+        if patient_id is not None:
+            q = q.where(SessionRow.patient_id == patient_id)
+        if session_id is not None:
+            q = q.where(MetricRow.session_id == session_id)
+        with self.engine.connect() as c:
+            df = pd.DataFrame(c.execute(q).all(), columns=[
+                "session_id", "patient_id", "started_at", "trial_index", "assisted", "name",
+                "value", "unit",
+            ])  # fmt: skip
+        df["value"] = df["value"].astype(float)
+        return df
+
+    def events(self, session_id: str, kinds: list[str] | None = None) -> list[dict]:
+        q = select(EventRow).where(EventRow.session_id == session_id).order_by(EventRow.t_ns)
+        if kinds:
+            q = q.where(EventRow.kind.in_(list(kinds)))
+        with Session(self.engine) as db:
+            return [
+                {
+                    "session_id": e.session_id,
+                    "t_ns": e.t_ns,
+                    "tick": e.tick,
+                    "kind": e.kind,
+                    "trial_index": e.trial_index,
+                    "message": e.message,
+                    "data": json.loads(e.data or "{}"),
+                }
+                for e in db.execute(q).scalars()
+            ]
+
+    def notes(self, patient_id: str, session_id: str | None = None) -> list[dict]:
+        q = select(NoteRow).where(NoteRow.patient_id == patient_id).order_by(NoteRow.id)
+        if session_id is not None:
+            q = q.where(NoteRow.session_id == session_id)
+        with Session(self.engine) as db:
+            return [
+                {
+                    "id": n.id,
+                    "patient_id": n.patient_id,
+                    "session_id": n.session_id,
+                    "author": n.author,
+                    "created_at": n.created_at,
+                    "text": n.text,
+                }
+                for n in db.execute(q).scalars()
+            ]
+
+    def add_note(
+        self, patient_id: str, text: str, author: str = "", session_id: str | None = None
+    ) -> int:
+        if not text.strip():
+            raise CatalogError("a note needs some text")
+        with Session(self.engine) as db, db.begin():
+            if db.get(Patient, patient_id) is None:
+                raise CatalogError(f"patient {patient_id!r} is not in the catalog")
+            n = NoteRow(
+                patient_id=patient_id,
+                session_id=session_id,
+                author=author,
+                created_at=_now(),
+                text=text,
+            )
+            db.add(n)
+            db.flush()
+            return int(n.id)
+
+    def split_halves(self, patient_id: str) -> pd.DataFrame:
+        """Odd/even-trial split-half session values (rows trial_index -2 and -3)."""
+        df = self.metrics(patient_id=patient_id)
+        return df[df["trial_index"].isin([-2, -3])]
+
+
+def _nan(v):
+    return float("nan") if v is None else v
+
+
+def _session_dict(r: SessionRow) -> dict:
+    return {
+        "session_id": r.session_id,
+        "patient_id": r.patient_id,
+        "path": r.path,
+        "started_at": r.started_at,
+        "duration_s": r.duration_s,
+        "robot": r.robot,
+        "n_trials": r.n_trials,
+        "n_events": r.n_events,
+        "n_safety_events": r.n_safety_events,
+        "status": r.status,
+        "error": r.error,
+        "active_minutes": r.active_minutes,
+        "repetitions": r.repetitions,
+        "mean_assist_level": r.mean_assist_level,
+        "score_unassisted": _nan(r.score_unassisted),
+        "score_assisted": _nan(r.score_assisted),
+        "analysed": r.analysed,
+    }
+
+
+class _NoBar:
+    def advance(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class _RichBar:
+    def __init__(self, total: int, label: str) -> None:
+        from rich.console import Console
+        from rich.progress import Progress
+
+        self.p = Progress(console=Console(stderr=True), transient=True)
+        self.p.start()
+        self.task = self.p.add_task(label, total=total)
+
+    def advance(self) -> None:
+        self.p.advance(self.task)
+
+    def close(self) -> None:
+        self.p.stop()
+
+
+def _progress(enabled: bool, total: int, label: str):
+    return _RichBar(total, label) if enabled and total > 1 else _NoBar()
