@@ -199,7 +199,8 @@ class FiveBar:
             inv[:, 0, 1] = -J[:, 0, 1] / det
             inv[:, 1, 0] = -J[:, 1, 0] / det
             inv[:, 1, 1] = J[:, 0, 0] / det
-        return _out(inv @ K, single)
+            jx = inv @ K
+        return _out(jx, single)
 
     def joint_torques(self, q: Array, force: Array) -> Array:
         """tau = (J^-1 K)^T F for a handle force F (N, 2) in newtons."""
