@@ -289,6 +289,9 @@ class ImpedanceConfig:
         0.3, lo=0.0, hi=5.0, unit="s", doc="keep damping this long after the burst subsides"
     )
     gravity_compensation: bool = spec(True, doc="compensate link gravity (vertical 2R mount)")
+    arm_support_mass: float = spec(
+        0.0, lo=0.0, hi=5.0, unit="kg", doc="patient arm weight supported at the handle (vertical)"
+    )
     friction_compensation: float = spec(
         0.0, lo=0.0, hi=1.0, doc="fraction of the modelled joint friction to compensate"
     )
