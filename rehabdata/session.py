@@ -88,3 +88,155 @@ def write_session_from_frames(
         w.write_event(ev)
     w.close("complete")
     return folder
+
+
+# -- a recorded session with separate processes --------------------------------------------------
+
+
+def frames_for_plan(
+    cfg: Any, plan: dict[str, Any], seed: int = 0
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """Frames and events of a simulated session for ``plan`` (``exercise``, ``level``,
+    ``seconds``), produced in process.
+
+    Uses the closed-loop simulator harness ``rehabdata.sim_session`` when present, otherwise the
+    kinematic centre-out reach model of :mod:`rehabdata.analysis.reach_sim`.
+    """
+    seconds = float(plan.get("seconds", 60.0))
+    level = int(plan.get("level", 0))
+    try:
+        from rehabdata import sim_session  # type: ignore[attr-defined]
+
+        run = getattr(sim_session, "simulate_frames", None)
+        if run is not None:
+            return run(cfg, plan, seed=seed)
+    except ImportError:
+        pass
+    from rehabdata.analysis.reach_sim import session_frames
+
+    trial_s, rest_s = 3.0, 0.4
+    n = max(1, int(seconds // (trial_s + rest_s)))
+    fs = float(cfg.control.rate_hz)
+    return session_frames(n, assist_level=level, seed=seed, fs=fs, trial_s=trial_s, rest_s=rest_s)
+
+
+def _feeder_main(
+    shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, hold: Any = None
+) -> None:
+    """Stand-in producer: pushes a simulated session into the ring like the control loop.
+
+    Virtual time waits when the ring is full (it has no deadline); ``realtime`` paces frames at
+    the control rate with absolute deadlines and drops (counts) on a full ring, as the loop does.
+    """
+    import time
+
+    from rehabdata.config import config_from_dict
+    from rehabdata.ring import LoopPhase, LoopShm
+
+    cfg = config_from_dict(cfg_dict)
+    shm = LoopShm.attach(shm_name)
+    try:
+        frames, events = frames_for_plan(cfg, plan, seed)
+        evs = sorted(events, key=lambda e: e["tick"])
+        shm.status["phase"] = int(LoopPhase.RUNNING)
+        ring = shm.frames
+        period = 1.0 / float(cfg.control.rate_hz)
+        t_start = time.perf_counter()
+        j = 0
+        for i in range(len(frames)):
+            if shm.stop_requested or shm.estop_requested:
+                break
+            while j < len(evs) and evs[j]["tick"] <= int(frames["tick"][i]):
+                shm.events.push_json(evs[j])
+                j += 1
+            if realtime:
+                wait = t_start + i * period - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+            else:
+                while ring.available() >= ring.n:
+                    time.sleep(0.001)
+            ring.record[0] = frames[i]
+            ring.push()
+            shm.status["tick"] = int(frames["tick"][i])
+            if hold is not None and i == 0:
+                hold.set()
+        for ev in evs[j:]:
+            shm.events.push_json(ev)
+        shm.status["phase"] = int(LoopPhase.STOPPED)
+    except BaseException as e:
+        shm.set_error(f"{type(e).__name__}: {e}")
+        shm.status["phase"] = int(LoopPhase.FAILED)
+        raise
+    finally:
+        shm.close()
+
+
+def run_session(
+    data_dir: str | Path,
+    patient_id: str,
+    cfg: Any = None,
+    plan: dict[str, Any] | None = None,
+    *,
+    session_id: str | None = None,
+    realtime: bool = False,
+    seed: int = 0,
+    options: dict[str, Any] | None = None,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """Record one session: a producer process (the control loop, or the simulated stand-in)
+    writes frames into the shared-memory ring and the recorder process writes the folder.
+
+    Returns the final manifest. If the recorder dies, the manifest is marked ``interrupted``.
+    """
+    import multiprocessing as mp
+    import time
+
+    from rehabdata.config import Config
+    from rehabdata.recorders.manifest import finish_manifest, new_session_id, read_manifest
+    from rehabdata.recorders.process import recorder_main
+    from rehabdata.ring import LoopShm
+
+    cfg = cfg or Config()
+    plan = dict(plan or {})
+    sid = session_id or new_session_id()
+    folder = session_folder(data_dir, patient_id, sid)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    ctx = mp.get_context("spawn")
+    shm = LoopShm.create(int(cfg.control.ring_frames))
+    try:
+        rec = ctx.Process(
+            target=recorder_main,
+            args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options or {}),
+            name="rehab-recorder",
+        )
+        rec.start()
+        while not (folder / "manifest.json").exists() and rec.is_alive():
+            time.sleep(0.01)
+        feeder = ctx.Process(
+            target=_feeder_main,
+            args=(shm.name, cfg.to_dict(), plan, seed, realtime),
+            name="rehab-control",
+        )
+        feeder.start()
+        while feeder.is_alive() or rec.is_alive():
+            if progress is not None:
+                progress(int(shm.status["tick"]))
+            if not rec.is_alive() and feeder.is_alive():
+                shm.request_stop()  # no recorder: stop the robot
+            time.sleep(0.05)
+        feeder.join()
+        rec.join()
+    finally:
+        shm.close()
+        shm.unlink()
+    manifest = read_manifest(folder)
+    if rec.exitcode != 0 and manifest["status"] == "recording":
+        manifest = finish_manifest(
+            folder,
+            manifest,
+            "interrupted",
+            {},
+            interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": feeder.exitcode},
+        )
+    return manifest

@@ -1,0 +1,101 @@
+"""The recorder process: drains the shared-memory frame ring into the session writers.
+
+It runs in its own process (``multiprocessing`` spawn), attaches the control loop's
+:class:`rehabdata.ring.LoopShm` by name, and repeatedly copies out whatever frames and events
+are there (:meth:`FrameRing.read` and :meth:`MessageRing.pop_json` never block the producer) and
+hands them to a :class:`~rehabdata.recorders.session_writer.SessionWriter`: MCAP (chunk closed
+every second), LeRobot (an episode per finished trial) and an optional live view. A full ring is
+never waited on: the producer drops and counts the frame (``FrameRing.overflows``); the recorder
+copies that count and the tick gaps it sees into the manifest.
+
+The session ends when the loop's status phase is STOPPED or FAILED (or ``stop`` is set) and the
+rings are empty; the manifest is then completed as ``complete`` (STOPPED) or ``interrupted``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DRAIN_MAX = 4096
+IDLE_SLEEP_S = 0.004
+
+
+def drain_once(shm: Any, writer: Any, live: Any = None, last_tick: list[int] | None = None) -> int:
+    """Move everything now in the rings into ``writer``; returns the number of frames moved."""
+    for ev in shm.events.pop_json():
+        writer.write_event(ev)
+    frames = shm.frames.read(DRAIN_MAX)
+    if len(frames):
+        if last_tick is not None:
+            ticks = frames["tick"]
+            prev = last_tick[0]
+            gaps = int(np.count_nonzero(np.diff(ticks) > 1)) + int(
+                prev >= 0 and ticks[0] > prev + 1
+            )
+            last_tick[1] += gaps
+            last_tick[0] = int(ticks[-1])
+        writer.write_frames(frames)
+        if live is not None:
+            live.log_frames(frames)
+    else:
+        writer.mcap.maybe_flush()
+    return len(frames)
+
+
+def recorder_main(
+    shm_name: str,
+    folder: str,
+    session_id: str,
+    patient_id: str,
+    cfg_dict: dict[str, Any],
+    plan: dict[str, Any] | None = None,
+    options: dict[str, Any] | None = None,
+    stop: Any = None,
+) -> None:
+    """Entry point of the recorder process (all arguments picklable)."""
+    from rehabdata.config import config_from_dict
+    from rehabdata.ring import LoopPhase, LoopShm
+
+    from .live import make_live_view
+    from .session_writer import SessionWriter
+
+    opts = options or {}
+    cfg = config_from_dict(cfg_dict)
+    shm = LoopShm.attach(shm_name)
+    writer = SessionWriter(
+        Path(folder),
+        session_id=session_id,
+        patient_id=patient_id,
+        cfg=cfg,
+        plan=plan,
+        lerobot=opts.get("lerobot", True),
+        json_frames=opts.get("json_frames", True),
+        fsync=opts.get("fsync", True),
+    )
+    live = make_live_view(cfg) if opts.get("live") else None
+    done_phases = (int(LoopPhase.STOPPED), int(LoopPhase.FAILED))
+    ticks = [-1, 0]  # last tick, gaps
+    phase = -1
+    try:
+        while True:
+            moved = drain_once(shm, writer, live, ticks)
+            if moved:
+                continue
+            phase = int(shm.status["phase"])
+            stopping = phase in done_phases or (stop is not None and stop.is_set())
+            if stopping and shm.frames.available() == 0 and not shm.events.pending():
+                break
+            time.sleep(IDLE_SLEEP_S)
+        writer.ring_overflows = shm.frames.overflows
+        status = "complete" if phase == int(LoopPhase.STOPPED) else "interrupted"
+        writer.close(
+            status,
+            ring={"overflows": shm.frames.overflows, "tick_gaps": ticks[1]},
+            loop_error=shm.status_dict().get("error", ""),
+        )
+    finally:
+        shm.close()
