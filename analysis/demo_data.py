@@ -9,6 +9,7 @@ physical one, and ``rehabdata.analysis.synthetic`` the one for metric validity.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -126,3 +127,93 @@ def demo_events(frames: np.ndarray) -> list[dict[str, Any]]:
             out.append(ev(int(i), "TRIAL_END", k, f"trial {k} ended"))
     out.append(ev(len(frames) - 1, "SESSION_END", -1, "session ended"))
     return out
+
+
+def _trial_events(frames: np.ndarray, cfg: Config, radius_m: float, seed: int) -> list[dict]:
+    """Events with the targets (TRIAL_START data), successes and a few safety interventions."""
+    rng = np.random.default_rng(seed)
+    centre = workspace_centre(cfg)
+    out = []
+    for e in demo_events(frames):
+        k = e["trial_index"]
+        if e["kind"] == "TRIAL_START":
+            ang = (k % 8) * (math.pi / 4)
+            goal = centre + radius_m * np.array([math.cos(ang), math.sin(ang)])
+            e["data"] = {"target": [float(goal[0]), float(goal[1])],
+                         "start": [float(centre[0]), float(centre[1])]}  # fmt: skip
+        out.append(e)
+        if e["kind"] == "TRIAL_END" and rng.random() < 0.8:
+            out.append({**e, "kind": "SUCCESS", "message": "target reached", "data": {}})
+    return out
+
+
+def write_demo_dataset(
+    root: str | Path,
+    *,
+    patients: tuple[str, ...] = ("P001", "P002"),
+    sessions: int = 3,
+    seconds: float = 40.0,
+    start_utc: str = "2026-03-02T09:00:00+00:00",
+    seed: int = 0,
+    lerobot: bool = True,
+) -> list[Path]:
+    """Write a small data set of session folders ``root/<patient>/<session>/`` for tests, docs and
+    the demo: each patient improves across sessions while assistance goes down (P001) or up
+    (P002, with safety interventions and a missed week, so the dashboard has alerts to show)."""
+    import datetime as dt
+
+    from rehabdata.recorders.manifest import read_manifest, write_manifest
+    from rehabdata.recorders.session_writer import SessionWriter
+
+    root = Path(root)
+    cfg = Config()
+    t_start = dt.datetime.fromisoformat(start_utc)
+    n = int(seconds * FS_HZ)
+    folders = []
+    for pi, pid in enumerate(patients):
+        for si in range(sessions):
+            improving = pi == 0
+            level = max(0, 3 - si) if improving else min(4, 1 + si)
+            slowness = 1.6 - 0.25 * si if improving else 1.2 + 0.1 * si
+            day = si * 2 if improving else si * 2 + (7 if si == sessions - 1 else 0)
+            started = t_start + dt.timedelta(days=day, hours=pi)
+            sid = f"{started.strftime('%Y%m%dT%H%M%S')}-{pi:02d}{si:04d}"
+            fr = demo_frames(
+                n, cfg, seed=seed + 10 * pi + si, assist_level=level,
+                stiffness=60.0 + 40.0 * level, slowness=slowness,
+            )  # fmt: skip
+            events = _trial_events(fr, cfg, 0.08, seed + si)
+            if not improving and si > 0:
+                i = n // 2
+                fr["safety_flags"][i : i + 50] = int(schema.Safety.SPEED_LIMIT)
+                events.append(
+                    {
+                        "t_ns": int(fr["t_ns"][i]),
+                        "tick": int(fr["tick"][i]),
+                        "kind": "SAFETY",
+                        "trial_index": int(fr["trial_index"][i]),
+                        "message": "speed limit: the handle moved too fast",
+                        "data": {},
+                    }
+                )
+            events.sort(key=lambda e: e["t_ns"])
+            folder = root / pid / sid
+            w = SessionWriter(
+                folder, session_id=sid, patient_id=pid, cfg=cfg, lerobot=lerobot,
+                json_frames=False, fsync=False,
+                plan={"exercise": "centre_out", "assist_level": level,
+                      "prescription": {"sessions_per_week": cfg.patient.sessions_per_week,
+                                       "minutes_per_session": cfg.patient.minutes_per_session}},
+            )  # fmt: skip
+            for a in range(0, n, FS_HZ):
+                w.write_frames(fr[a : a + FS_HZ])
+                for e in events:
+                    if fr["t_ns"][a] <= e["t_ns"] <= fr["t_ns"][min(a + FS_HZ, n) - 1]:
+                        w.write_event(e)
+            w.close()
+            m = read_manifest(folder)
+            m["started_utc"] = started.isoformat()
+            m["ended_utc"] = (started + dt.timedelta(seconds=seconds)).isoformat()
+            write_manifest(folder, m)
+            folders.append(folder)
+    return folders

@@ -24,7 +24,6 @@ robot model).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Iterable, Mapping
@@ -502,21 +501,14 @@ class LiveView:
 # --- input adapter ------------------------------------------------------------------------------
 
 
-def _manifest(session: Path) -> dict[str, Any]:
-    p = session / "manifest.json"
-    if not p.exists():
-        return {}
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise ReplayError(f"{p}: not a readable manifest ({e})") from None
-
-
-def _config_of(manifest: Mapping[str, Any]) -> Config:
-    cfg = manifest.get("config")
-    if isinstance(cfg, Mapping):
+def _config_of(meta: Mapping[str, Any]) -> Config:
+    """The session's config from its manifest/meta (``config`` or at least ``robot``)."""
+    data = meta.get("config")
+    if not isinstance(data, Mapping) and isinstance(meta.get("robot"), Mapping):
+        data = {"robot": meta["robot"]}
+    if isinstance(data, Mapping):
         try:
-            return config_from_dict(dict(cfg))
+            return config_from_dict(dict(data))
         except UserError:
             pass
     return Config()
@@ -525,64 +517,59 @@ def _config_of(manifest: Mapping[str, Any]) -> Config:
 def _events_records(events: Any) -> list[dict[str, Any]]:
     if events is None:
         return []
-    if hasattr(events, "to_dict"):
-        recs = events.to_dict("records")
-    else:
-        recs = list(events)
+    recs = events.to_dict("records") if hasattr(events, "to_dict") else list(events)
     out = []
     for e in recs:
         e = dict(e)
-        t = e.get("t_ns", e.get("t_ns_ns"))
-        if t is None:
+        if e.get("t_ns") is None:
             continue
-        e["t_ns"] = int(t)
+        e["t_ns"] = int(e["t_ns"])
         out.append(e)
     return out
 
 
-def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
-    """Session folder (or its session.mcap) -> :class:`ReplayInput`, via the dataset loaders.
+def _load(folder: Path, source: str) -> tuple[Any, list[dict[str, Any]], dict]:
+    """Frames (DataFrame), events and meta through ``rehabdata.datasets.loaders``."""
+    from rehabdata.datasets import loaders
 
+    fn = loaders.load_session_mcap if source == "mcap" else loaders.load_session_lerobot
+    s = fn(folder)
+    return s.frames, _events_records(s.events), dict(getattr(s, "meta", {}) or {})
+
+
+def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
+    """Session folder (or its session.mcap) -> :class:`ReplayInput`.
+
+    ``source="lerobot"`` replays the LeRobot dataset: trials only (the frames between trials live
+    only in the MCAP) and the TRIAL_START/TRIAL_END events the loader derives from episodes.
     Raises :class:`ReplayError` (exit 2 in the CLI) when the session is missing or unreadable.
     """
     session = Path(session)
+    if source not in ("mcap", "lerobot"):
+        raise ReplayError(f"source must be mcap or lerobot, not {source!r}")
     if not session.exists():
         raise ReplayError(f"{session}: no such session folder or file")
     folder = session.parent if session.is_file() else session
-    if source not in ("mcap", "lerobot"):
-        raise ReplayError(f"--source must be mcap or lerobot, not {source!r}")
+    if not (folder / "session.mcap").exists() and not (folder / "lerobot").exists():
+        raise ReplayError(f"{folder}: not a session folder (no session.mcap or lerobot/)")
     try:
-        from rehabdata.datasets import loaders
-    except ImportError as e:  # pragma: no cover - the loaders are part of the package
-        raise ReplayError(f"the dataset loaders are not available ({e})") from None
-    try:
-        if source == "mcap":
-            loaded = loaders.load_session_mcap(folder)
-        else:
-            loaded = loaders.load_session_lerobot(folder)
+        frames, events, meta = _load(folder, source)
     except UserError as e:
         raise ReplayError(str(e)) from None
     except Exception as e:
-        raise ReplayError(f"{session}: cannot read the {source} recording ({e})") from None
-    frames = getattr(loaded, "frames", None)
-    if frames is None and isinstance(loaded, Mapping):
-        frames = loaded.get("frames")
-    if frames is None:
-        raise ReplayError(f"{session}: the {source} recording holds no frames")
-    events = getattr(loaded, "events", None)
-    if events is None and isinstance(loaded, Mapping):
-        events = loaded.get("events")
-    manifest = getattr(loaded, "manifest", None) or _manifest(folder)
-    missing = [c for c in COLUMNS_OF["t_ns"] + COLUMNS_OF["tick"] if c not in frames]
+        raise ReplayError(f"{folder}: cannot read the {source} recording ({e})") from None
+    missing = [c for c in (_col("t_ns"), _col("tick")) if c not in frames]
     if missing:
-        raise ReplayError(f"{session}: frames lack the columns {missing}")
-    columns = {c: frames[c].to_numpy() for c in schema.column_names() if c in frames}
-    for c in schema.column_names():  # fields absent from this source (LeRobot drops none today)
-        columns.setdefault(c, np.zeros(len(frames)))
-    cfg = _config_of(manifest)
+        raise ReplayError(f"{folder}: the frames lack the columns {missing}")
+    n = len(frames[_col("t_ns")])
+    columns = {
+        c: np.ascontiguousarray(np.asarray(frames[c])) if c in frames else np.zeros(n)
+        for c in schema.column_names()
+    }
+    cfg = _config_of(meta)
     return ReplayInput(
         columns=columns,
-        events=_events_records(events),
+        events=events,
         robot=robot_from_config(cfg.robot),
         name=f"{folder.parent.name}/{folder.name}",
     )

@@ -1,0 +1,43 @@
+"""``rehab replay SESSION [--save FILE.rrd] [--source mcap|lerobot]``: a session in Rerun."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rehabdata.cli import add_json
+
+
+def _replay(args: argparse.Namespace) -> dict:
+    from rehabdata.analysis.replay import ReplayError, load_replay_input, replay
+
+    data = load_replay_input(args.session, source=args.source)
+    print(f"replaying {data.name}: {data.n_frames} frames from {args.source}", file=sys.stderr)
+    if args.save is None:
+        try:
+            return replay(data, spawn=True)
+        except Exception as e:  # the viewer binary missing or failing to start
+            raise ReplayError(f"cannot start the Rerun viewer ({e}); use --save FILE.rrd") from None
+    return replay(data, save=args.save)
+
+
+def _render(result: dict, args: argparse.Namespace) -> None:
+    where = result["rrd"] or "the Rerun viewer"
+    print(
+        f"{result['session']}: {result['frames']} frames, {result['trials']} trials, "
+        f"{result['events']} events -> {where} in {result['seconds']:.2f} s"
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="replay a recorded session in the Rerun viewer or an .rrd")
+    p.add_argument("session", metavar="SESSION", help="session folder (DATA/<patient>/<session>)")
+    p.add_argument("--save", metavar="FILE.rrd", help="write an .rrd instead of opening a viewer")
+    p.add_argument(
+        "--source",
+        choices=("mcap", "lerobot"),
+        default="mcap",
+        help="read the MCAP archive (default) or the LeRobot dataset",
+    )
+    add_json(p)
+    p.set_defaults(func=_replay, render=_render)

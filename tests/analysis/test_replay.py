@@ -1,0 +1,164 @@
+"""Rerun replay: every entity path holds one row per frame; links agree with the hand."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow.compute as pc
+import pytest
+import rerun as rr
+from rehabdata.analysis import replay as R
+from rehabdata.analysis.demo_data import demo_events, demo_frames, write_demo_dataset
+from rehabdata.recorders.mcap_reader import read_mcap
+
+from rehabdata import cli, schema
+from rehabdata.config import Config, serial2r_config
+from rehabdata.kinematics import robot_from_config
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    (folder,) = write_demo_dataset(root, patients=("P007",), sessions=1, seconds=10.0)
+    return folder
+
+
+def row_counts(rrd) -> dict[str, int]:
+    """Non-null rows per entity path (first non-static component column) on the time axis."""
+    rec = rr.dataframe.load_recording(rrd)
+    out = {}
+    for c in rec.schema().component_columns():
+        path = c.entity_path.lstrip("/")
+        if c.is_static or path in out:
+            continue
+        tbl = (
+            rec.view(index=R.TIMELINE, contents={c.entity_path: [c.component]}).select().read_all()
+        )
+        col = tbl.column(f"{c.entity_path}:{c.component}")
+        out[path] = len(col) - col.null_count
+    return out
+
+
+def read_column(rrd, path: str, component: str) -> tuple[np.ndarray, list]:
+    rec = rr.dataframe.load_recording(rrd)
+    tbl = rec.view(index=R.TIMELINE, contents={path: [component]}).select().read_all()
+    t = pc.cast(tbl.column(R.TIMELINE), "int64").to_numpy() * 1e-9
+    return t, tbl.column(f"/{path}:{component}").to_pylist()
+
+
+def test_replay_rrd_holds_every_entity_with_one_row_per_frame(session, tmp_path, capsys):
+    rrd = tmp_path / "s.rrd"
+    assert cli.main(["replay", str(session), "--save", str(rrd), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    mc = read_mcap(session / "session.mcap")  # the archive, read independently
+    n = len(mc.frames)
+    assert out["frames"] == n
+    counts = row_counts(rrd)
+    for path in R.frame_entity_paths():
+        assert counts.get(path) == n, path
+    # every schema field but the time index has its series
+    for f in schema.FRAME_FIELDS:
+        if f.name != "t_ns":
+            assert schema.rerun_path(f) in counts
+    # the dataframe view keeps one row per time value: events sharing a tick collapse there
+    assert counts["events"] == len({e["t_ns"] for e in mc.events})
+    n_trials = len(set(mc.frames["trial_index"][mc.frames["trial_index"] >= 0].tolist()))
+    assert counts["world/channel"] == n_trials
+
+
+def test_replay_times_and_values_round_trip(session, tmp_path):
+    rrd = tmp_path / "s.rrd"
+    data = R.load_replay_input(session)
+    R.replay(data, save=rrd)
+    fr = read_mcap(session / "session.mcap").frames
+    t, vals = read_column(rrd, "series/estimate/hand_pos", "Scalars:scalars")
+    np.testing.assert_allclose(t, (fr["t_ns"] - fr["t_ns"][0]) * 1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.array(vals), fr["hand_pos"], rtol=0, atol=1e-12)
+
+
+def test_links_end_at_the_hand(session, tmp_path):
+    """The drawn linkage closes at the handle: FK of the recorded joint angles = hand position."""
+    rrd = tmp_path / "s.rrd"
+    R.replay(R.load_replay_input(session), save=rrd)
+    _, strips = read_column(rrd, "world/robot/links", "LineStrips2D:strips")
+    fr = read_mcap(session / "session.mcap").frames
+    pts = np.array([s[0] for s in strips])  # five-bar polyline: P, E1, O, E2, P
+    np.testing.assert_allclose(pts[:, 0], fr["hand_pos"], atol=1e-6)
+    np.testing.assert_allclose(pts[:, 4], fr["hand_pos"], atol=1e-6)
+    np.testing.assert_allclose(pts[:, 2], 0.0, atol=1e-12)  # base pivot O
+    for elbow in (1, 3):  # proximal l1 = 0.3 m from O, distal l2 = 0.3 m to P
+        np.testing.assert_allclose(np.linalg.norm(pts[:, elbow], axis=1), 0.3, atol=1e-6)
+        np.testing.assert_allclose(
+            np.linalg.norm(pts[:, elbow] - pts[:, 0], axis=1), 0.3, atol=1e-6
+        )
+
+
+def test_replay_from_lerobot_counts_its_frames(session, tmp_path):
+    rrd = tmp_path / "l.rrd"
+    assert cli.main(["replay", str(session), "--save", str(rrd), "--source", "lerobot"]) == 0
+    info = json.loads((session / "lerobot" / "meta" / "info.json").read_text())
+    counts = row_counts(rrd)
+    for path in R.frame_entity_paths():
+        assert counts[path] == info["total_frames"], path
+
+
+def test_live_view_batches(tmp_path):
+    fr = demo_frames(1000)
+    rrd = tmp_path / "live.rrd"
+    with R.LiveView(Config(), spawn=False, save=rrd) as live:
+        for a in range(0, 1000, 300):
+            live.log_frames(fr[a : a + 300])
+        live.log_events(demo_events(fr))
+    counts = row_counts(rrd)
+    assert all(counts[p] == 1000 for p in R.frame_entity_paths())
+    t, _ = read_column(rrd, "series/timing/period_us", "Scalars:scalars")
+    np.testing.assert_allclose(t, np.arange(1000) / 250, atol=1e-9)
+
+
+@pytest.mark.parametrize("cfg", [Config(), serial2r_config()], ids=["fivebar", "serial2r"])
+def test_workspace_boundary_encloses_the_reachable_area(cfg):
+    """Shoelace area of the sweep polygon vs a Monte Carlo estimate from robot.reachable."""
+    robot = robot_from_config(cfg.robot)
+    poly = R.workspace_boundary(robot)
+    x, y = poly[:, 0], poly[:, 1]
+    area = 0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
+    rng = np.random.default_rng(1)
+    r = robot.l1 + robot.l2
+    pts = rng.uniform(-r, r, (200_000, 2))
+    mc = np.mean(robot.reachable(pts)) * (2 * r) ** 2
+    assert area == pytest.approx(mc, rel=0.03)
+    assert np.all(np.hypot(x, y) <= r + 1e-9)
+
+
+def test_channel_walls_are_parallel_at_half_width():
+    path = np.stack([np.linspace(0, 0.1, 20), np.full(20, 0.3)], -1)
+    left, right = R.channel_walls(path, 0.02)
+    np.testing.assert_allclose(left[:, 1], 0.32)
+    np.testing.assert_allclose(right[:, 1], 0.28)
+    ang = np.linspace(0, math.pi, 50)
+    arc = 0.1 * np.stack([np.cos(ang), np.sin(ang)], -1)
+    left, right = R.channel_walls(arc, 0.01)  # counter-clockwise: the left wall is inside
+    np.testing.assert_allclose(np.linalg.norm(left, axis=1), 0.09, atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(right, axis=1), 0.11, atol=1e-3)
+
+
+def test_missing_and_corrupt_sessions_are_clear_errors(tmp_path, capsys):
+    assert cli.main(["replay", str(tmp_path / "nope"), "--save", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert "no such session" in err and err.count("\n") == 1
+    bad = tmp_path / "P001" / "bad"
+    bad.mkdir(parents=True)
+    (bad / "session.mcap").write_bytes(b"\x89MCAP0\r\n garbage")
+    assert cli.main(["replay", str(bad), "--save", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rehab: error:") and err.count("\n") == 1
+    empty = tmp_path / "P001" / "empty"
+    empty.mkdir()
+    assert cli.main(["replay", str(empty), "--save", str(tmp_path / "x.rrd")]) == 2
+    assert "not a session folder" in capsys.readouterr().err
+
+
+def test_blueprint_builds():
+    assert R.build_blueprint() is not None
