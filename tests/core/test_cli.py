@@ -1,0 +1,98 @@
+"""The `rehab` command line: help everywhere, one JSON object with --json, exit 2 with one line
+for a user's mistake."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rehabdata.cli import build_parser, main
+
+_SCRIPT = Path(sys.executable).parent / "rehab"
+REHAB = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rehabdata"]
+
+
+def _commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()):
+    """Every (sub)command path of the parser, depth first."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield (*prefix, name)
+                yield from _commands(sub, (*prefix, name))
+
+
+COMMANDS = list(_commands(build_parser()))
+
+
+def test_top_level_help_subprocess():
+    res = subprocess.run([*REHAB, "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    for name in ("config", "workspace", "demo"):
+        assert name in res.stdout
+
+
+def test_expected_commands_exist():
+    for path in [("config", "show"), ("config", "check"), ("workspace", "fivebar"), ("demo",)]:
+        assert path in COMMANDS
+
+
+@pytest.mark.parametrize("path", COMMANDS, ids=" ".join)
+def test_every_subcommand_help_exits_0(path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*path, "--help"])
+    assert e.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+def test_missing_subcommand_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["config"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1
+
+
+def _json_once(args: list[str]) -> dict:
+    res = subprocess.run([*REHAB, *args], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stdout[:500]
+    obj = json.loads(lines[0])  # strict JSON: no NaN
+    assert isinstance(obj, dict)
+    return obj
+
+
+def test_config_show_json_is_one_object():
+    obj = _json_once(["config", "show", "--json"])
+    assert obj["robot"]["l1"] == 0.3
+
+
+def test_workspace_json_is_one_object():
+    obj = _json_once(["workspace", "serial2r", "--mount", "vertical", "--json"])
+    assert obj["mount"] == "vertical"
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["workspace", "serial2r", "--l1", "-1"], "--l1"),
+        (["workspace", "serial2r", "--mount", "ceiling"], "--mount"),
+        (["workspace", "fivebar", "--config", "/nonexistent/x.toml"], "no such config file"),
+        (["config", "check", "/nonexistent/x.toml"], "no such config file"),
+    ],
+)
+def test_user_mistakes_exit_2_with_one_line(args, needle, capsys):
+    try:
+        code = main(args)
+    except SystemExit as e:  # argparse errors
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert needle in err
+    assert "Traceback" not in err
