@@ -1,0 +1,54 @@
+"""``rehab catalog index DATA`` and ``rehab catalog list [--patient P]``."""
+
+from __future__ import annotations
+
+import argparse
+
+from rehabdata.cli import add_json
+
+
+def _index(args: argparse.Namespace) -> dict:
+    from rehabdata.datasets.catalog import Catalog
+
+    cat = Catalog(args.catalog or args.data)
+    return cat.index(args.data, progress=not args.json)
+
+
+def _render_index(r: dict, args: argparse.Namespace) -> None:
+    print(f"indexed {len(r['indexed'])}, unchanged {r['unchanged']}, failed {len(r['failed'])}")
+    for f in r["failed"]:
+        print(f"  corrupt: {f['path']}: {f['error']}")
+    for s in r["interrupted"]:
+        print(f"  interrupted: {s}")
+
+
+def _list(args: argparse.Namespace) -> dict:
+    from rehabdata.datasets.catalog import Catalog
+
+    cat = Catalog(args.catalog or args.data)
+    return {"patients": cat.patients(), "sessions": cat.sessions(args.patient)}
+
+
+def _render_list(r: dict, args: argparse.Namespace) -> None:
+    for s in r["sessions"]:
+        print(
+            f"{s['patient_id']:8s} {s['session_id']:26s} {s['started_at'] or '-':22s} "
+            f"{s['status']:11s} trials {s['n_trials']:3d} score {s['score_unassisted']}"
+        )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("catalog", help="index and list recorded sessions")
+    cs = p.add_subparsers(dest="catalog_command", metavar="ACTION", parser_class=type(p))
+    cs.required = True
+    ix = cs.add_parser("index", help="index new or changed sessions of a data folder")
+    ix.add_argument("data", metavar="DATA")
+    ix.add_argument("--catalog", metavar="URL_OR_DIR", help="catalog location (default: DATA)")
+    add_json(ix)
+    ix.set_defaults(func=_index, render=_render_index)
+    ls = cs.add_parser("list", help="list patients and sessions")
+    ls.add_argument("--patient", metavar="P")
+    ls.add_argument("--data", default="DATA", metavar="DIR", help="data folder (default: DATA)")
+    ls.add_argument("--catalog", metavar="URL_OR_DIR")
+    add_json(ls)
+    ls.set_defaults(func=_list, render=_render_list)
