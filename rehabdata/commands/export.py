@@ -1,0 +1,42 @@
+"""``rehab export lerobot SESSION... --out DIR``: one LeRobot dataset from several sessions."""
+
+from __future__ import annotations
+
+import argparse
+
+from rehabdata.cli import add_json
+
+
+def _export(args: argparse.Namespace) -> dict:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from rehabdata.datasets.export import export_lerobot
+
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("exporting", total=len(args.sessions))
+        return export_lerobot(
+            args.sessions,
+            args.out,
+            repo_id=args.repo_id,
+            progress=lambda i, n: bar.update(task, completed=i),
+        )
+
+
+def _render(r: dict, args: argparse.Namespace) -> None:
+    print(
+        f"{r['out']}: {r['episodes']} episodes, {r['frames']} frames from "
+        f"{len(r['sessions'])} sessions"
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export sessions to other formats")
+    es = p.add_subparsers(dest="export_format", metavar="FORMAT", parser_class=type(p))
+    es.required = True
+    lr = es.add_parser("lerobot", help="one LeRobot v3.0 dataset from sessions' MCAP files")
+    lr.add_argument("sessions", nargs="+", metavar="SESSION")
+    lr.add_argument("--out", required=True, metavar="DIR", help="new dataset folder")
+    lr.add_argument("--repo-id", default="rehabdata/export")
+    add_json(lr)
+    lr.set_defaults(func=_export, render=_render)

@@ -1,0 +1,70 @@
+"""``rehab info SESSION``: frames, trials, duration, status and file sizes of a session."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rehabdata.cli import add_json
+
+
+def session_info(folder: Path) -> dict:
+    from rehabdata.recorders.manifest import read_manifest
+    from rehabdata.recorders.mcap_reader import read_mcap
+
+    m = read_manifest(folder)
+    s = read_mcap(folder / "session.mcap")
+    fr = s.frames
+    trials = sorted({int(t) for t in fr["trial_index"] if t >= 0}) if len(fr) else []
+    status = m["status"]
+    if status == "recording":
+        status = "interrupted"  # nobody closed it (a live recording would still be writing)
+    sizes = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            sizes[p.relative_to(folder).as_posix()] = p.stat().st_size
+    lr = folder / "lerobot" / "meta" / "info.json"
+    episodes = None
+    if lr.exists():
+        import json
+
+        episodes = json.loads(lr.read_text())["total_episodes"]
+    return {
+        "session": str(folder),
+        "session_id": m["session_id"],
+        "patient_id": m["patient_id"],
+        "robot": m["robot"]["model"],
+        "status": status,
+        "manifest_status": m["status"],
+        "mcap_complete": s.complete,
+        "frames": len(fr),
+        "trials": len(trials),
+        "episodes": episodes,
+        "events": len(s.events),
+        "duration_s": s.duration_s,
+        "plan": m.get("plan", {}),
+        "bytes": {
+            "mcap": sizes.get("session.mcap", 0),
+            "lerobot": sum(v for k, v in sizes.items() if k.startswith("lerobot/")),
+            "total": sum(sizes.values()),
+        },
+        "files": sizes,
+    }
+
+
+def _info(args: argparse.Namespace) -> dict:
+    return session_info(Path(args.session))
+
+
+def _render(r: dict, args: argparse.Namespace) -> None:
+    print(
+        f"{r['session']}: {r['status']}, {r['frames']} frames, {r['trials']} trials, "
+        f"{r['duration_s']:.1f} s, {r['bytes']['total'] / 1e6:.2f} MB"
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("info", help="describe a recorded session folder")
+    p.add_argument("session", metavar="SESSION", help="session folder DATA/<patient>/<id>")
+    add_json(p)
+    p.set_defaults(func=_info, render=_render)

@@ -1,0 +1,103 @@
+"""``rehab record``: record one session into ``DATA/<patient>/<session-id>/``.
+
+``--sim`` runs the simulated robot and patient (virtual time by default: as fast as the machine
+allows; ``--realtime`` paces it at the control rate). The plan is a TOML file (``--plan``, keys
+``exercise``, ``level``, ``seconds``) or given inline with ``--exercise/--level/--seconds``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+from rehabdata.cli import add_json
+from rehabdata.errors import UserError
+
+
+def _plan(args: argparse.Namespace) -> dict:
+    if args.plan:
+        path = Path(args.plan)
+        try:
+            plan = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise UserError(f"{path}: no such plan file") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise UserError(f"{path}: not a valid TOML plan: {e}") from None
+        plan.setdefault("file", str(path))
+        return plan
+    if args.exercise is None or args.seconds is None:
+        raise UserError("give --plan FILE, or --exercise E --level N --seconds S")
+    if args.seconds <= 0:
+        raise UserError(f"--seconds {args.seconds} must be positive")
+    return {"exercise": args.exercise, "level": args.level, "seconds": args.seconds}
+
+
+def _record(args: argparse.Namespace) -> dict:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from rehabdata.config import load_config
+    from rehabdata.recorders.manifest import validate_patient_id
+    from rehabdata.session import run_session, session_folder
+
+    if not args.sim:
+        raise UserError("only --sim is available here: hardware recording needs a board URL")
+    validate_patient_id(args.patient)
+    cfg = load_config(args.config)
+    plan = _plan(args)
+    if args.session_id:
+        session_folder(args.data, args.patient, args.session_id)  # refuse early
+    total = int(float(plan.get("seconds", 60)) * cfg.control.rate_hz)
+    with Progress(
+        TextColumn("recording"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} ticks"),
+        TimeElapsedColumn(),
+        transient=True,
+        console=_stderr_console(),
+    ) as bar:
+        task = bar.add_task("rec", total=total)
+        m = run_session(
+            args.data,
+            args.patient,
+            cfg,
+            plan,
+            session_id=args.session_id,
+            realtime=args.realtime,
+            seed=args.seed,
+            options={"live": args.live, "lerobot": not args.no_lerobot},
+            progress=lambda tick: bar.update(task, completed=min(tick + 1, total)),
+        )
+    folder = Path(args.data) / args.patient / m["session_id"]
+    return {
+        "ok": m["status"] == "complete",
+        "session": str(folder),
+        "status": m["status"],
+        "session_id": m["session_id"],
+        **m.get("counts", {}),
+    }
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record one session (simulated with --sim)")
+    p.add_argument("--sim", action="store_true", help="simulated robot and virtual patient")
+    p.add_argument("--patient", required=True, help="pseudonymous patient id, e.g. P001")
+    p.add_argument("--plan", metavar="FILE", help="TOML plan: exercise, level, seconds")
+    p.add_argument("--exercise", help="exercise name, e.g. reach")
+    p.add_argument("--level", type=int, default=2, help="assistance level 0..4 (default 2)")
+    p.add_argument("--seconds", type=float, help="session length in seconds")
+    p.add_argument("--data", required=True, metavar="DIR", help="data folder (DATA)")
+    p.add_argument("--session-id", help="session id (default: UTC time + random suffix)")
+    p.add_argument("--realtime", action="store_true", help="wall-clock pacing (default virtual)")
+    p.add_argument("--live", action="store_true", help="open a live Rerun view")
+    p.add_argument("--no-lerobot", action="store_true", help="write only the MCAP")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
+    add_json(p)
+    p.set_defaults(func=_record)
