@@ -1,0 +1,92 @@
+"""The catalog: incremental idempotent index, corrupt and interrupted sessions, queries, notes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from rehabdata.analysis import reach_sim
+from rehabdata.cli import main
+from rehabdata.datasets.catalog import Catalog, CatalogError
+
+
+def _write(d, patient, i, impairment=0.3, **kw):
+    fr, ev = reach_sim.session_frames(8, impairment=impairment, seed=i)
+    return reach_sim.write_session(
+        d,
+        patient,
+        fr,
+        ev,
+        session_id=f"202601{i + 1:02d}T100000-abcdef",
+        started_utc=f"2026-01-{i + 1:02d}T10:00:00Z",
+        lerobot=False,
+        **kw,
+    )
+
+
+def test_index_is_incremental_idempotent_and_survives_corrupt(tmp_path):
+    for i in range(3):
+        _write(tmp_path, "P001", i)
+    bad = tmp_path / "P002" / "20260101T000000-badbad"
+    bad.mkdir(parents=True)
+    (bad / "session.mcap").write_bytes(b"not an mcap")
+    cat = Catalog(tmp_path)
+    r = cat.index(tmp_path)
+    assert len(r["indexed"]) == 3 and len(r["failed"]) == 1
+    assert cat.index(tmp_path) == {"indexed": [], "unchanged": 4, "failed": [], "interrupted": []}
+    # a changed session is re-indexed, and only that one
+    man = tmp_path / "P001" / "20260102T100000-abcdef" / "manifest.json"
+    m = json.loads(man.read_text())
+    m["status"] = "recording"  # never closed: interrupted
+    man.write_text(json.dumps(m))
+    r = cat.index(tmp_path)
+    assert r["indexed"] == ["20260102T100000-abcdef"]
+    assert r["interrupted"] == ["20260102T100000-abcdef"]
+    assert r["unchanged"] == 3
+    st = {s["session_id"]: s["status"] for s in cat.sessions()}
+    assert st["20260102T100000-abcdef"] == "interrupted"
+    assert st["20260101T000000-badbad"] == "corrupt"
+    # no duplicated rows after re-indexing
+    trials = cat.trials("20260102T100000-abcdef")
+    assert [t["trial_index"] for t in trials] == list(range(8))
+
+
+def test_queries_and_notes(tmp_path):
+    _write(tmp_path, "P001", 0)
+    _write(tmp_path, "P003", 1)
+    cat = Catalog(tmp_path / "cat.sqlite")
+    cat.index(tmp_path)
+    assert [p["patient_id"] for p in cat.patients()] == ["P001", "P003"]
+    s = cat.sessions("P001")
+    assert len(s) == 1 and s[0]["n_trials"] == 8 and s[0]["analysed"]
+    assert s[0]["repetitions"] == 8 and s[0]["active_minutes"] == pytest.approx(8 * 3 / 60)
+    sid = s[0]["session_id"]
+    tr = cat.trials(sid)
+    assert math.isfinite(tr[0]["metrics"]["sparc"])
+    df = cat.metrics(patient_id="P001")
+    assert set(df["session_id"]) == {sid}
+    assert {"sparc", "score"} <= set(df["name"])
+    assert [e["kind"] for e in cat.events(sid, kinds=["SESSION_START"])] == ["SESSION_START"]
+    nid = cat.add_note("P001", "tolerated well", author="PT", session_id=sid)
+    assert cat.notes("P001")[0]["id"] == nid and cat.notes("P001")[0]["text"] == "tolerated well"
+    with pytest.raises(CatalogError):
+        cat.add_note("P999", "x")
+    with pytest.raises(CatalogError):
+        cat.session("nope")
+
+
+def test_cli_index_and_list(tmp_path, capsys):
+    _write(tmp_path, "P001", 0)
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["indexed"] == ["20260101T100000-abcdef"]
+    assert main(["catalog", "list", "--data", str(tmp_path), "--patient", "P001", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sessions"][0]["patient_id"] == "P001"
+    folder = tmp_path / "P001" / "20260101T100000-abcdef"
+    assert main(["analyze", str(folder), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["trials"]) == 8 and "stored_in" in out
+    assert main(["analyze", str(tmp_path / "missing"), "--json"]) == 2

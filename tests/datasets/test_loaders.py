@@ -1,0 +1,52 @@
+"""MCAP and LeRobot loaders give the same DataFrames for the same session."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rehabdata import schema
+from rehabdata.analysis import reach_sim
+from rehabdata.datasets import loaders
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    fr, ev = reach_sim.session_frames(6, impairment=0.4, assist_level=2, seed=3)
+    folder = reach_sim.write_session(
+        d, "P001", fr, ev, session_id="20260101T100000-aaaaaa", started_utc="2026-01-01T10:00:00Z"
+    )
+    return folder, fr, ev
+
+
+def test_mcap_and_lerobot_give_equal_frames_and_trials(session):
+    folder, fr, _ = session
+    a = loaders.load_session_mcap(folder, trials_only=True)
+    b = loaders.load_session_lerobot(folder)
+    pd.testing.assert_frame_equal(a.frames.reset_index(drop=True), b.frames)
+    pd.testing.assert_frame_equal(a.trials, b.trials)
+    assert a.meta["fs"] == b.meta["fs"] == 250.0
+    assert list(a.frames.columns) == schema.column_names()
+
+
+def test_mcap_round_trip_against_the_written_frames(session):
+    folder, fr, ev = session
+    s = loaders.load_session(folder)
+    assert s.meta["source"] == "mcap" and s.complete
+    np.testing.assert_array_equal(s.frames["hand_pos_x_m"].to_numpy(), fr["hand_pos"][:, 0])
+    assert len(s.events) == len(ev)
+    assert list(s.events["kind"]) == [e["kind"] for e in ev]
+    assert len(s.trials) == 6
+    assert (s.trials["n_frames"] == 750).all()
+    assert (s.trials["assist_level"] == 2).all()
+
+
+def test_lerobot_fallback_and_errors(session, tmp_path):
+    folder, _, _ = session
+    assert loaders.load_session(folder, source="lerobot").meta["source"] == "lerobot"
+    with pytest.raises(loaders.SessionLoadError):
+        loaders.load_session(tmp_path / "missing")
+    with pytest.raises(loaders.SessionLoadError):
+        loaders.load_session_lerobot(tmp_path)
