@@ -281,7 +281,9 @@ class ImpedanceController:
         tau = np.asarray(self.robot.joint_torques(q, force), float)
         imp, r = self.cfg.impedance, self.cfg.robot
         if imp.gravity_compensation:
-            tau = tau + gravity_torque(self.robot, q, r.link_mass, r.handle_mass)
+            tau = tau + gravity_torque(
+                self.robot, q, r.link_mass, r.handle_mass + imp.arm_support_mass
+            )
         if imp.friction_compensation > 0:
             tau = tau + imp.friction_compensation * friction_torque(
                 state.qd, r.viscous_friction, r.coulomb_friction

@@ -1,0 +1,577 @@
+"""Session plans from TOML and the plan runner: the controller the control loop calls.
+
+A plan is a list of exercise blocks (exercise, level, repetitions or seconds), some of which may
+be short unassisted assessment blocks (level 3, no adaptation)::
+
+    name = "Home week 1"
+    spasm_damping = true          # plan-wide defaults (else from the config)
+    aan = "error"                 # off | error | success
+    [[block]]
+    exercise = "centre_out"
+    level = 3
+    repetitions = 8
+    assessment = true
+    [[block]]
+    exercise = "square"
+    level = 1
+    repetitions = 3
+    params = { side = 0.10 }
+
+:class:`PlanRunner` is the controller: ``out = runner.step(state, dt)`` sequences blocks and
+trials, picks the target, sets phase and trial index, emits events (dicts of
+``schema.EVENT_FIELDS``), tells the screen (``on_screen`` callback, e.g. the virtual patient's
+``show_target``) what to show, and returns the joint torques of the impedance law, to be passed
+through :class:`rehabdata.safety.SafetyLimiter` last. Everything a plan asks for is checked when
+the runner is built (out-of-workspace targets, unsafe gains, unknown keys): a
+:class:`PlanError` before any torque is sent.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rehabdata.aan import AssistAsNeeded
+from rehabdata.config import Config
+from rehabdata.control import (
+    ControlOutput,
+    ControlState,
+    ImpedanceController,
+    LevelParams,
+    PerturbationGenerator,
+    SpasmDamper,
+    clamp_gain,
+    level_params,
+)
+from rehabdata.errors import UserError
+from rehabdata.exercises import (
+    EXERCISES,
+    LEVELS,
+    TASKS,
+    Trial,
+    TrialScore,
+    check_trial_in_workspace,
+    exercise_params,
+    generate,
+    minimum_jerk,
+    user_workspace,
+)
+from rehabdata.kinematics import robot_from_config
+from rehabdata.safety import check_gains, stiffness_limit
+from rehabdata.schema import EventKind, Phase, Safety
+
+Array = np.ndarray
+
+
+class PlanError(UserError):
+    """A session plan is invalid (file, key, value)."""
+
+
+@dataclass(frozen=True)
+class Block:
+    """One block of a plan."""
+
+    exercise: str
+    level: int
+    repetitions: int | None = None
+    seconds: float | None = None
+    assessment: bool = False
+    spasm_damping: bool | None = None
+    aan: str | None = None
+    params: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Plan:
+    name: str
+    blocks: tuple[Block, ...]
+    source: str = ""
+
+
+_BLOCK_KEYS = {
+    "exercise", "level", "repetitions", "seconds", "assessment", "spasm_damping", "aan", "params"
+}  # fmt: skip
+_PLAN_KEYS = {"name", "description", "spasm_damping", "aan", "block"}
+
+
+def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
+    if not isinstance(d, dict):
+        raise PlanError(f"{where} must be a table")
+    for k in d:
+        if k not in _BLOCK_KEYS:
+            raise PlanError(f"{where}.{k}: unknown key; known: {', '.join(sorted(_BLOCK_KEYS))}")
+    ex = d.get("exercise")
+    if ex not in TASKS:
+        raise PlanError(f"{where}.exercise = {ex!r}: choose one of {', '.join(TASKS)}")
+    assessment = d.get("assessment", False)
+    if not isinstance(assessment, bool):
+        raise PlanError(f"{where}.assessment = {assessment!r} must be true or false")
+    level = d.get("level", 3 if assessment else None)
+    if isinstance(level, bool) or level not in (1, 2, 3, 4):
+        raise PlanError(f"{where}.level = {level!r} must be 1, 2, 3 or 4")
+    if level not in LEVELS[ex]:
+        raise PlanError(f"{where}: exercise {ex} allows levels {LEVELS[ex]}, not {level}")
+    if assessment and level != 3:
+        raise PlanError(f"{where}: an assessment block is unassisted (level 3), not level {level}")
+    reps, secs = d.get("repetitions"), d.get("seconds")
+    if (reps is None) == (secs is None):
+        raise PlanError(f"{where}: give exactly one of repetitions or seconds")
+    if reps is not None and (isinstance(reps, bool) or not isinstance(reps, int) or reps < 1):
+        raise PlanError(f"{where}.repetitions = {reps!r} must be a whole number >= 1")
+    if secs is not None and (
+        isinstance(secs, bool) or not isinstance(secs, (int, float)) or not 0 < secs <= 7200
+    ):
+        raise PlanError(f"{where}.seconds = {secs!r} must be in (0, 7200]")
+    sd = d.get("spasm_damping", defaults.get("spasm_damping"))
+    if sd is not None and not isinstance(sd, bool):
+        raise PlanError(f"{where}.spasm_damping = {sd!r} must be true or false")
+    aan = d.get("aan", defaults.get("aan"))
+    if aan is not None and aan not in ("off", "error", "success"):
+        raise PlanError(f"{where}.aan = {aan!r} must be 'off', 'error' or 'success'")
+    params = d.get("params", {})
+    if not isinstance(params, dict):
+        raise PlanError(f"{where}.params must be a table")
+    return Block(
+        ex, int(level), reps, None if secs is None else float(secs), assessment, sd,
+        "off" if assessment else aan, dict(params),
+    )  # fmt: skip
+
+
+def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
+    for k in data:
+        if k not in _PLAN_KEYS:
+            raise PlanError(f"{source}: {k}: unknown key; known: {', '.join(sorted(_PLAN_KEYS))}")
+    blocks = data.get("block")
+    if not isinstance(blocks, list) or not blocks:
+        raise PlanError(f"{source}: a plan needs at least one [[block]]")
+    defaults = {k: data[k] for k in ("spasm_damping", "aan") if k in data}
+    out = tuple(_block(b, f"{source}: block[{i}]", defaults) for i, b in enumerate(blocks))
+    return Plan(str(data.get("name", Path(source).stem)), out, source)
+
+
+def load_plan(path: str | Path) -> Plan:
+    """Read and validate a plan TOML file (PlanError names the file and key)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PlanError(f"{path}: no such plan file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise PlanError(f"{path}: not valid TOML: {e}") from None
+    return plan_from_dict(data, str(path))
+
+
+# --- the runner --------------------------------------------------------------------------------
+
+
+@dataclass
+class _Segment:
+    kind: str  # "transition" or "trial"
+    trial: Trial
+    score: TrialScore | None = None
+
+
+def _event(state: ControlState, kind: EventKind, trial: int, message: str, **data) -> dict:
+    return {
+        "t_ns": state.time_ns,
+        "tick": int(state.tick),
+        "kind": kind.name,
+        "trial_index": int(trial),
+        "message": message,
+        "data": data,
+    }
+
+
+class PlanRunner:
+    """Runs a :class:`Plan`: the controller the loop calls each tick (see module docstring)."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        plan: Plan,
+        robot=None,
+        seed: int = 0,
+        on_screen: Callable[[Array | None], None] | None = None,
+    ) -> None:
+        self.cfg, self.plan, self.seed = cfg, plan, seed
+        self.robot = robot or robot_from_config(cfg.robot)
+        self.ws = user_workspace(self.robot, cfg.safety.min_dexterity)
+        self.dt_ref = 1.0 / cfg.control.rate_hz
+        self.controller = ImpedanceController(cfg, self.robot)
+        self.aan = AssistAsNeeded.from_config(cfg.aan)
+        self.on_screen = on_screen
+        self.screen: Array | None = None
+        check_gains(cfg)
+        self.params = [self._validate(i, b) for i, b in enumerate(plan.blocks)]
+        self.block_i = -1
+        self.t = 0.0
+        self.block_t = 0.0
+        self.seg: _Segment | None = None
+        self.seg_t = 0.0
+        self.trial_count = 0  # session trial index of the next trial
+        self.trial_index = -1
+        self.done = False
+        self.started = False
+        self.pending: list[dict] = []
+        self.results: list[dict] = []
+
+    # --- validation (before any torque) --------------------------------------------------------
+    def _validate(self, i: int, b: Block) -> dict[str, float]:
+        where = f"{self.plan.source or 'plan'}: block[{i}] ({b.exercise})"
+        try:
+            p = exercise_params(b.exercise, b.params, self.ws)
+            gen = generate(b.exercise, p, self.ws, self.dt_ref, self._rng(i))
+            n = min(b.repetitions or 16, 16)
+            for _ in range(n):
+                check_trial_in_workspace(next(gen), self.ws)
+        except UserError as e:
+            raise PlanError(f"{where}: {e}") from None
+        lp = self._level(b)
+        lim = stiffness_limit(self.cfg, lp.damping)
+        if lp.stiffness > lim + 1e-9:
+            raise PlanError(f"{where}: stiffness {lp.stiffness:g} N/m exceeds the limit {lim:g}")
+        return p
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, i])
+
+    def _level(self, b: Block) -> LevelParams:
+        return level_params(self.cfg, b.exercise, b.level)
+
+    # --- block and trial sequencing ----------------------------------------------------------
+    @property
+    def block(self) -> Block:
+        return self.plan.blocks[self.block_i]
+
+    def _aan_mode(self, b: Block) -> str:
+        if b.assessment or b.level not in (1, 2):
+            return "off"
+        return b.aan if b.aan is not None else self.cfg.aan.mode
+
+    def _start_block(self, state: ControlState, from_pos: Array) -> None:
+        prev_level = self.block.level if self.block_i >= 0 else None
+        self.block_i += 1
+        b = self.block
+        lp = self._level(b)
+        self.aan.mode = self._aan_mode(b)
+        k = self.aan.current((b.exercise, b.level), lp.stiffness) if b.level in (1, 2) else 0.0
+        self.aan.mode = self.cfg.aan.mode
+        self.lp = LevelParams(**{**lp.__dict__, "stiffness": k})
+        self.gen: Iterator[Trial] = generate(
+            b.exercise, self.params[self.block_i], self.ws, self.dt_ref, self._rng(self.block_i)
+        )
+        imp = self.cfg.impedance
+        seed = imp.perturbation_seed + 1000 * self.seed + self.block_i
+        self.pert = PerturbationGenerator(
+            self.lp.perturbation_amplitude, self.lp.perturbation_duration,
+            self.lp.perturbation_rate, seed,
+        )  # fmt: skip
+        sd = b.spasm_damping if b.spasm_damping is not None else imp.spasm_damping
+        self.spasm = (
+            SpasmDamper(imp.spasm_speed, imp.spasm_jerk, imp.spasm_extra_damping, imp.spasm_hold)
+            if sd and b.level in (1, 2, 3)
+            else None
+        )
+        self.block_t = 0.0
+        self.block_trials = 0
+        self.block_scores: list[dict] = []
+        self.pending.append(
+            _event(
+                state, EventKind.BLOCK_START, -1,
+                f"block {self.block_i + 1}/{len(self.plan.blocks)}: {b.exercise}, level "
+                f"{b.level}" + (" (assessment)" if b.assessment else ""),
+                block=self.block_i, exercise=b.exercise, level=b.level,
+                assessment=b.assessment, stiffness=k, damping=self.lp.damping,
+                task=TASKS[b.exercise], params=self.params[self.block_i],
+            )
+        )  # fmt: skip
+        if prev_level != b.level:
+            self.pending.append(
+                _event(state, EventKind.LEVEL_CHANGE, -1, f"assistance level {b.level}",
+                       level=b.level, previous=prev_level)
+            )  # fmt: skip
+        self._next_trial(state, from_pos)
+
+    def _next_trial(self, state: ControlState, from_pos: Array) -> None:
+        trial = next(self.gen)
+        self.next_trial = trial
+        dist = float(np.linalg.norm(trial.start - from_pos))
+        if dist > 1e-3:
+            T = max(1.0, dist / 0.1)
+            n = max(int(round(T / self.dt_ref)), 1)
+            t = (np.arange(n) + 1) * self.dt_ref
+            pos, vel, acc = minimum_jerk(from_pos, trial.start, T, t)
+            tr = Trial(
+                trial.exercise, -1, "transition", self.dt_ref, pos, vel, acc,
+                np.full(n, int(Phase.IDLE), np.int8), np.repeat(trial.start[None], n, 0),
+                np.stack([from_pos, trial.start]),
+            )  # fmt: skip
+            self.seg = _Segment("transition", tr)
+            self.trial_index = -1
+        else:
+            self._begin_trial(state, trial)
+        self.seg_t = 0.0
+
+    def _begin_trial(self, state: ControlState, trial: Trial) -> None:
+        self.seg = _Segment("trial", trial, TrialScore(trial))
+        self.trial_index = self.trial_count
+        self.trial_count += 1
+        self.seg_t = 0.0
+        b = self.block
+        self.pending.append(
+            _event(
+                state, EventKind.TRIAL_START, self.trial_index,
+                f"trial {self.trial_index}: {b.exercise}", exercise=b.exercise,
+                exercise_id=EXERCISES[b.exercise], level=b.level, block=self.block_i,
+                stiffness=self.lp.stiffness, damping=self.lp.damping,
+                channel_width=self.lp.channel_width, assessment=b.assessment,
+                goal=None if trial.goal is None else trial.goal.tolist(), task=trial.task,
+            )
+        )  # fmt: skip
+
+    def _end_trial(self, state: ControlState) -> None:
+        seg = self.seg
+        assert seg is not None and seg.score is not None
+        res = seg.score.result(self.ws)
+        b = self.block
+        res.update(
+            trial_index=self.trial_index, block=self.block_i, exercise=b.exercise,
+            level=b.level, stiffness=self.lp.stiffness, damping=self.lp.damping,
+            assessment=b.assessment,
+        )  # fmt: skip
+        self.results.append(res)
+        self.block_scores.append(res)
+        self.block_trials += 1
+        self.pending.append(
+            _event(state, EventKind.TRIAL_END, self.trial_index,
+                   f"trial {self.trial_index} ended", **res)
+        )  # fmt: skip
+        if res["success"]:
+            self.pending.append(
+                _event(state, EventKind.SUCCESS, self.trial_index, "target reached", **res)
+            )
+        last = seg.trial.end
+        b_done = (b.repetitions is not None and self.block_trials >= b.repetitions) or (
+            b.seconds is not None and self.block_t >= b.seconds - 1e-9
+        )
+        self.trial_index = -1
+        if b_done:
+            self._end_block(state)
+            if self.block_i + 1 < len(self.plan.blocks):
+                self._start_block(state, last)
+            else:
+                self.done = True
+                self.pending.append(
+                    _event(state, EventKind.SESSION_END, -1, "plan complete",
+                           trials=self.trial_count)
+                )  # fmt: skip
+                self.seg = None
+        else:
+            self._next_trial(state, last)
+
+    def _end_block(self, state: ControlState) -> None:
+        b = self.block
+        sc = self.block_scores
+        key = "rms_error_m" if b.level == 1 else "mean_deviation_m"
+        err = float(np.mean([s[key] for s in sc])) if sc else 0.0
+        rate = float(np.mean([s["success"] for s in sc])) if sc else 0.0
+        data = {"block": self.block_i, "mean_error_m": err, "success_rate": rate,
+                "trials": len(sc), "stiffness": self.lp.stiffness}  # fmt: skip
+        mode = self._aan_mode(b)
+        if mode != "off":
+            self.aan.mode = mode
+            k_next = self.aan.end_block((b.exercise, b.level), self.lp.stiffness, err, rate)
+            self.aan.mode = self.cfg.aan.mode
+            k_next = min(k_next, stiffness_limit(self.cfg, self.lp.damping))
+            self.aan.stiffness[(b.exercise, b.level)] = k_next
+            data["stiffness_next"] = k_next
+            self.pending.append(
+                _event(state, EventKind.PARAMETER_CHANGE, -1,
+                       f"assist-as-needed ({mode}): stiffness {self.lp.stiffness:.0f} -> "
+                       f"{k_next:.0f} N/m", rule=mode, **data)
+            )  # fmt: skip
+        self.pending.append(_event(state, EventKind.BLOCK_END, -1, "block ended", **data))
+
+    # --- the controller interface --------------------------------------------------------------
+    def step(self, state: ControlState, dt: float) -> ControlOutput:
+        """One control tick: the joint torques of the impedance law and the task fields."""
+        x = np.asarray(state.hand_pos, float)
+        if not self.started:
+            self.started = True
+            self.pending.append(
+                _event(state, EventKind.SESSION_START, -1, f"plan {self.plan.name}",
+                       plan=self.plan.name, blocks=len(self.plan.blocks))
+            )  # fmt: skip
+            self._start_block(state, x if np.all(np.isfinite(x)) else self.ws.c)
+        else:
+            self.t += dt
+            self.block_t += dt
+            self.seg_t += dt
+        if self.seg is not None and self.seg_t >= self.seg.trial.duration - 1e-9:
+            if self.seg.kind == "transition":
+                self._begin_trial(state, self.next_trial)
+            else:
+                self._end_trial(state)
+        events, self.pending = self.pending, []
+        if self.done or self.seg is None:
+            self._show(None)
+            return ControlOutput(
+                np.zeros(2), np.zeros(2), x.copy(), np.zeros(2), events=events, done=True
+            )
+        seg, b, lp = self.seg, self.block, self.lp
+        tr = seg.trial
+        i = tr.index_at(self.seg_t)
+        x_d, v_d = tr.pos[i], tr.vel[i]
+        if seg.score is not None:
+            seg.score.update(i, x)
+        force, k, bd = self.controller.handle_force(lp, state, x_d, v_d, tr.path)
+        flags = 0
+        k_lim = stiffness_limit(self.cfg, bd)
+        if k > k_lim:  # adaptation or overrides never exceed the passivity bound
+            k, flags = clamp_gain(k, bd, k_lim)
+            force = force * (k / max(lp.stiffness, 1e-9))
+        v = np.asarray(state.hand_vel, float)
+        if self.spasm is not None:
+            what = self.spasm.update(self.t, v, state.hand_acc, dt, tr.peak_speed)
+            if self.spasm.active:
+                force = force - self.spasm.extra * (v - (v_d if b.level in (1, 2) else 0.0))
+                bd = bd + self.spasm.extra
+                flags |= int(Safety.SPASM_DAMPING)
+            if what == "start":
+                events.append(
+                    _event(
+                        state,
+                        EventKind.SPASM,
+                        self.trial_index,
+                        "spasm detected: damping on",
+                        speed=float(np.hypot(*v)),
+                    )
+                )
+            elif what == "end":
+                events.append(_event(state, EventKind.SPASM, self.trial_index,
+                                     "spasm subsided: damping off",
+                                     peak_speed=self.spasm.peak_speed,
+                                     duration_s=self.t - self.spasm.started_at))  # fmt: skip
+        if b.level == 4 and seg.kind == "trial":
+            fp, _ = self.pert.force(self.block_t)
+            force = force + fp
+        tau = self.controller.joint_torques(state, force)
+        scr = tr.screen[i]
+        self._show(None if not np.all(np.isfinite(scr)) else scr)
+        return ControlOutput(
+            tau=tau, force=force, target_pos=np.array(x_d), target_vel=np.array(v_d),
+            assist_level=b.level, stiffness=float(k), damping=float(bd),
+            exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
+            phase=int(tr.phase[i]), flags=flags, events=events, screen=self.screen,
+        )  # fmt: skip
+
+    def _show(self, xy: Array | None) -> None:
+        same = (xy is None and self.screen is None) or (
+            xy is not None and self.screen is not None and np.array_equal(xy, self.screen)
+        )
+        if same:
+            return
+        self.screen = None if xy is None else np.array(xy, float)
+        if self.on_screen is not None:
+            self.on_screen(self.screen)
+
+    @property
+    def expected_duration(self) -> float:
+        """Rough plan duration in seconds (for progress bars and run time limits)."""
+        total = 0.0
+        for i, b in enumerate(self.plan.blocks):
+            g = generate(b.exercise, self.params[i], self.ws, self.dt_ref, self._rng(i))
+            d = next(g).duration + 1.0
+            total += b.seconds + d if b.seconds is not None else (b.repetitions or 1) * d
+        return total
+
+
+def frame_fields(out: ControlOutput) -> dict[str, Any]:
+    """Frame field values (rehabdata.schema.FRAME_FIELDS names) the controller provides."""
+    return {
+        "target_pos": out.target_pos,
+        "target_vel": out.target_vel,
+        "exercise_id": out.exercise_id,
+        "trial_index": out.trial_index,
+        "phase": out.phase,
+        "handle_force_cmd": out.force,
+        "assist_level": out.assist_level,
+        "stiffness": out.stiffness,
+        "damping": out.damping,
+    }
+
+
+def build_plan(
+    cfg: Config,
+    plan_file: str | Path | None = None,
+    exercise: str | None = None,
+    level: int | None = None,
+    seconds: float | None = None,
+    *,
+    repetitions: int | None = None,
+    seed: int = 0,
+    robot=None,
+    on_screen: Callable[[Array | None], None] | None = None,
+) -> PlanRunner:
+    """The plan runner for ``rehab run/record``: a plan file, or one exercise block
+    (``exercise``, ``level`` (default 3), ``seconds`` or ``repetitions``; default one pass of
+    8 trials / 30 s). Raises :class:`PlanError`/ConfigError before any torque is sent."""
+    if plan_file is not None:
+        if exercise is not None:
+            raise PlanError("give either a plan file or an exercise, not both")
+        plan = load_plan(plan_file)
+    else:
+        ex = exercise or "centre_out"
+        d: dict[str, Any] = {"exercise": ex, "level": 3 if level is None else level}
+        if seconds is not None:
+            d["seconds"] = seconds
+        elif repetitions is not None:
+            d["repetitions"] = repetitions
+        elif ex in ("free", "tracking"):
+            d["seconds"] = 30.0
+        else:
+            d["repetitions"] = 8 if ex in ("centre_out", "game") else 3
+        plan = plan_from_dict({"name": f"{ex}-level{d['level']}", "block": [d]}, "command line")
+    return PlanRunner(cfg, plan, robot=robot, seed=seed, on_screen=on_screen)
+
+
+def summary(frames: np.ndarray, events: list[dict]) -> dict[str, Any]:
+    """Session figures for ``rehab run --json``.
+
+    ``tracking_rms_mm``: RMS of |target - hand| over frames inside trials in the MOVEMENT phase
+    (free exploration excluded); ``max_torque_nm``: largest |joint_torque_cmd|; ``max_force_n``:
+    largest |handle_force_cmd|; ``safety_interventions``: number of interventions (rising edges
+    of any safety bit other than RAMP); ``trials``/``successes``: TRIAL_END/SUCCESS events.
+    """
+    n = len(frames)
+    out: dict[str, Any] = {
+        "tracking_rms_mm": None,
+        "max_torque_nm": 0.0,
+        "max_force_n": 0.0,
+        "safety_interventions": 0,
+        "trials": sum(1 for e in events if e["kind"] == "TRIAL_END"),
+        "successes": sum(1 for e in events if e["kind"] == "SUCCESS"),
+    }
+    if n == 0:
+        return out
+    sel = (
+        (frames["trial_index"] >= 0)
+        & (frames["phase"] == int(Phase.MOVEMENT))
+        & (frames["exercise_id"] != EXERCISES["free"])
+    )
+    if sel.any():
+        e = frames["target_pos"][sel] - frames["hand_pos"][sel]
+        out["tracking_rms_mm"] = 1000.0 * math.sqrt(float(np.mean(np.sum(e * e, axis=1))))
+    out["max_torque_nm"] = float(np.max(np.abs(frames["joint_torque_cmd"])))
+    out["max_force_n"] = float(np.max(np.linalg.norm(frames["handle_force_cmd"], axis=1)))
+    f = frames["safety_flags"].astype(np.uint32) & np.uint32(~int(Safety.RAMP) & 0xFFFFFFFF)
+    prev = np.concatenate([[0], f[:-1]]).astype(np.uint32)
+    rising = f & ~prev
+    out["safety_interventions"] = int(sum(bin(int(r)).count("1") for r in rising[rising != 0]))
+    return out
