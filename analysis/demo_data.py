@@ -38,15 +38,17 @@ def demo_frames(
     cfg: Config | None = None,
     *,
     seed: int = 0,
-    trial_s: float = 4.0,
+    trial_s: float = 3.0,
     radius_m: float = 0.08,
     assist_level: int = 2,
     stiffness: float = 150.0,
     slowness: float = 1.0,
+    unassisted_trials: int = 0,
     t0_ns: int = 1_000_000_000,
 ) -> np.ndarray:
-    """``n`` frames at 250 Hz of centre-out trials (out, hold, back); ``slowness`` >= 1 stretches
-    the patient's movement time."""
+    """``n`` frames at 250 Hz of centre-out reaching: even trials out to one of 8 targets, odd
+    trials back to the centre; ``slowness`` >= 1 stretches the patient's movement time; the first
+    ``unassisted_trials`` trials are an unassisted assessment block (assistance level 0)."""
     cfg = cfg or Config()
     robot = robot_from_config(cfg.robot)
     rng = np.random.default_rng(seed)
@@ -58,16 +60,20 @@ def demo_frames(
     per = int(round(trial_s * FS_HZ))
     k = np.arange(n) // per
     local = (np.arange(n) % per) / FS_HZ
-    angle = (k % 8) * (math.pi / 4)
     centre = workspace_centre(cfg)
+    angle = ((k // 2) % 8) * (math.pi / 4)
     goal = centre + radius_m * np.stack([np.cos(angle), np.sin(angle)], -1)
-    s = minimum_jerk((local - 0.5) / 1.0) - minimum_jerk((local - 2.5) / 1.0)
-    target = centre + (goal - centre) * s[:, None]
+    out = (k % 2 == 0)[:, None]
+    start = np.where(out, centre, goal)
+    end = np.where(out, goal, centre)
     mt = 1.1 * slowness
-    s_h = minimum_jerk((local - 0.75) / mt) * 1.03 - minimum_jerk((local - 2.75) / mt) * 1.03
-    hand = centre + (goal - centre) * s_h[:, None]
-    hand += 0.002 * np.stack([np.sin(2 * math.pi * 5 * t), np.cos(2 * math.pi * 4 * t)], -1)
-    hand += rng.normal(0, 2e-4, (n, 2))
+    s_h = minimum_jerk((local - 0.3) / mt) * 1.03 - 0.03 * minimum_jerk((local - 0.3 - mt) / 0.4)
+    target = end
+    hand = start + (end - start) * s_h[:, None]
+    hand += (
+        3e-4 * slowness * np.stack([np.sin(2 * math.pi * 5 * t), np.cos(2 * math.pi * 4 * t)], -1)
+    )
+    hand += rng.normal(0, 2e-5, (n, 2))
     vel = np.gradient(hand, 1 / FS_HZ, axis=0)
     q = np.nan_to_num(robot.inverse_kinematics(hand, check=False))
     qd = np.gradient(q, 1 / FS_HZ, axis=0)
@@ -84,18 +90,19 @@ def demo_frames(
     f["exercise_id"] = 1
     f["trial_index"] = np.where(local < trial_s - 0.25, k, -1)
     f["phase"] = np.select(
-        [local < 0.75, local < 1.85, local < 2.5, local < 3.85],
-        [schema.Phase.REACTION, schema.Phase.MOVEMENT, schema.Phase.HOLD, schema.Phase.RETURN],
+        [local < 0.3, local < 0.3 + mt, local < trial_s - 0.25],
+        [schema.Phase.REACTION, schema.Phase.MOVEMENT, schema.Phase.HOLD],
         schema.Phase.REST,
     )
-    force = stiffness * (target - hand) * (assist_level > 0)
+    level = np.where(k < unassisted_trials, 0, assist_level)
+    force = stiffness * (target - hand) * (level > 0)[:, None]
     f["handle_force_cmd"] = force
     f["interaction_force"] = -0.3 * force + rng.normal(0, 0.05, (n, 2))
     with np.errstate(all="ignore"):
         f["joint_torque_cmd"] = np.nan_to_num(robot.joint_torques(q, force))
     f["motor_current"] = f["joint_torque_cmd"] / 0.2
-    f["assist_level"] = assist_level
-    f["stiffness"] = stiffness if assist_level > 0 else 0.0
+    f["assist_level"] = level
+    f["stiffness"] = np.where(level > 0, stiffness, 0.0)
     f["damping"] = 5.0
     f["imu_accel"] = rng.normal(0, 0.05, (n, 6))
     f["period_us"] = 4000 + rng.normal(0, 5, n)
@@ -137,10 +144,10 @@ def _trial_events(frames: np.ndarray, cfg: Config, radius_m: float, seed: int) -
     for e in demo_events(frames):
         k = e["trial_index"]
         if e["kind"] == "TRIAL_START":
-            ang = (k % 8) * (math.pi / 4)
+            ang = ((k // 2) % 8) * (math.pi / 4)
             goal = centre + radius_m * np.array([math.cos(ang), math.sin(ang)])
-            e["data"] = {"target": [float(goal[0]), float(goal[1])],
-                         "start": [float(centre[0]), float(centre[1])]}  # fmt: skip
+            a, b = (centre, goal) if k % 2 == 0 else (goal, centre)
+            e["data"] = {"target": [float(b[0]), float(b[1])], "start": [float(a[0]), float(a[1])]}
         out.append(e)
         if e["kind"] == "TRIAL_END" and rng.random() < 0.8:
             out.append({**e, "kind": "SUCCESS", "message": "target reached", "data": {}})
@@ -180,7 +187,7 @@ def write_demo_dataset(
             sid = f"{started.strftime('%Y%m%dT%H%M%S')}-{pi:02d}{si:04d}"
             fr = demo_frames(
                 n, cfg, seed=seed + 10 * pi + si, assist_level=level,
-                stiffness=60.0 + 40.0 * level, slowness=slowness,
+                stiffness=60.0 + 40.0 * level, slowness=slowness, unassisted_trials=4,
             )  # fmt: skip
             events = _trial_events(fr, cfg, 0.08, seed + si)
             if not improving and si > 0:

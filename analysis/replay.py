@@ -169,9 +169,11 @@ def channel_walls(path: np.ndarray, half_width: float) -> tuple[np.ndarray, np.n
 
 
 def _trial_paths(columns: Mapping[str, np.ndarray]) -> list[tuple[int, int, np.ndarray]]:
-    """(trial, first frame, target path) per trial; paths decimated to at most 200 points."""
+    """(trial, first frame, path) per trial: the hand at the trial's start, then the target's
+    positions (decimated to about 200 points); a straight line for a point-to-point reach."""
     trial = np.asarray(columns[_col("trial_index")])
     target = field_values(columns, "target_pos")
+    hand = field_values(columns, "hand_pos")
     out = []
     if len(trial) == 0:
         return out
@@ -183,7 +185,9 @@ def _trial_paths(columns: Mapping[str, np.ndarray]) -> list[tuple[int, int, np.n
             continue
         seg = target[s:e]
         step = max(1, len(seg) // 200)
-        seg = np.concatenate([seg[::step], seg[-1:]])
+        seg = np.concatenate([hand[s : s + 1], seg[::step], seg[-1:]])
+        keep = np.r_[True, np.any(np.abs(np.diff(seg, axis=0)) > 1e-9, axis=1)]
+        seg = seg[keep]
         out.append((int(trial[s]), int(s), seg))
     return out
 
