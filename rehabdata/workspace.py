@@ -342,7 +342,18 @@ def rom_coverage(
     mount = robot.mount
     shoulder = np.asarray(DEFAULT_SHOULDER_M[mount] if shoulder is None else shoulder, float)
     g, ok, _, _ = serial2r_map(robot, step)
-    p = g.points[ok.ravel()]
+    # grid handle positions, plus circles about the shoulder at the radius of every whole degree
+    # of elbow angle: the -5..0 deg band is a sub-millimetre ring at full reach, which a grid
+    # would miss
+    e = np.radians(np.arange(-5.0, 150.5, 1.0))
+    rad = np.sqrt(upper_arm**2 + forearm**2 + 2 * upper_arm * forearm * np.cos(e))
+    ang = np.radians(np.arange(0.0, 360.0, 0.5))
+    ring = shoulder + (rad[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)).reshape(-1, 2)
+    either = robot.reachable(ring) | Serial2R(
+        l1=robot.l1, l2=robot.l2, mount=mount, elbow="down" if robot.elbow == "up" else "up",
+        joint_min=robot.joint_min, joint_max=robot.joint_max,
+    ).reachable(ring)  # fmt: skip
+    p = np.concatenate([g.points[ok.ravel()], ring[either]])
     ref = 0.0 if mount == "tabletop" else -np.pi / 2  # reference direction angle
     alphas, epss = [], []
     for sign in (1.0, -1.0):
