@@ -1,0 +1,848 @@
+"""Firmware emulator: the master board's firmware, in Python, wrapped around the simulator.
+
+It speaks the wire protocol (:mod:`rehabdata.drivers.protocol`) over
+
+- ``"pty"``: a pseudo-terminal (``os.openpty``, raw mode on the master). The driver opens a
+  stable symlink to the slave (like ``/dev/serial/by-id/...``), so after an injected
+  disconnect the device comes back at the same path;
+- ``"socket"``: a loopback TCP socket (``socket://127.0.0.1:PORT``);
+- ``"direct"``: an in-process port (``emu://N``) that runs the firmware synchronously inside
+  the driver's write, with no thread at all (lock-step only; deterministic and fastest).
+
+Time modes:
+
+- ``"lockstep"`` (virtual time): each host tick (a torque command, or a frame that arrived
+  damaged or was dropped, since the board cannot tell those apart) advances physics by one
+  control period, then one state report goes out. :meth:`FirmwareEmulator.run_for` free-runs
+  the board with no commands (to test the watchdog in simulated time).
+- ``"wall"``: an own thread runs physics at 1 kHz against the wall clock and sends state
+  reports at the control rate.
+
+The board watchdog zeroes torque when no valid command came for ``link.watchdog_ms``: torque is
+never applied beyond that many milliseconds after the last valid command (checked per physics
+substep in board time). Every loss of commands is logged (:attr:`FirmwareEmulator.episodes`), so
+``max_torque_after_link_loss_ms`` is measured as the board saw it.
+
+Faults are injected from a SPEC such as ``bitflip=1e-3,drop=1e-3,delay=1e-3,disconnect@3``
+(see :func:`parse_faults`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import select
+import socket
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import serial
+from rehabdata.drivers import protocol as P
+from rehabdata.drivers.link import register_url
+
+from rehabdata.config import Config
+from rehabdata.errors import UserError
+from rehabdata.schema import Fault
+
+FIRMWARE_VERSION = (1, 0, 0)
+_EVENT_DEFAULT_S = {"disconnect": 0.3, "reset": 0.0, "stuck_encoder": 1.0, "imu_saturation": 0.5}
+_RATES = ("bitflip", "drop", "delay", "delay_ms")
+
+
+class FaultSpecError(UserError):
+    """An --inject SPEC cannot be parsed."""
+
+
+@dataclass
+class FaultEvent:
+    kind: str
+    at_s: float
+    duration_s: float
+    done: bool = False
+
+
+@dataclass
+class FaultSpec:
+    """Rates (per byte for bitflip, per frame for drop/delay) and one-shot events (board s)."""
+
+    bitflip: float = 0.0
+    drop: float = 0.0
+    delay: float = 0.0
+    delay_ms: float = 10.0
+    events: list[FaultEvent] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "bitflip": self.bitflip,
+            "drop": self.drop,
+            "delay": self.delay,
+            "delay_ms": self.delay_ms,
+            "events": [f"{e.kind}@{e.at_s:g}:{e.duration_s:g}" for e in self.events],
+        }
+
+
+def parse_faults(spec: str | None) -> FaultSpec:
+    """Parse ``"bitflip=1e-3,drop=1e-3,delay=1e-2,delay_ms=8,disconnect@3,reset@5:0,..."``.
+
+    ``NAME=RATE`` sets a rate (bitflip per byte, drop and delay per frame, both directions;
+    delay_ms how long a delayed frame waits). ``EVENT@SECONDS[:DURATION]`` schedules a one-shot
+    event in board time: disconnect (default 0.3 s away), reset, stuck_encoder (1 s),
+    imu_saturation (0.5 s).
+    """
+    fs = FaultSpec()
+    if not spec:
+        return fs
+    for item in spec.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        try:
+            if "@" in item:
+                kind, _, when = item.partition("@")
+                at, _, dur = when.partition(":")
+                if kind not in _EVENT_DEFAULT_S:
+                    raise ValueError(f"unknown event {kind!r}")
+                d = float(dur) if dur else _EVENT_DEFAULT_S[kind]
+                t = float(at)
+                if not (t >= 0 and d >= 0):
+                    raise ValueError("times must be >= 0")
+                fs.events.append(FaultEvent(kind, t, d))
+            else:
+                name, _, val = item.partition("=")
+                if name not in _RATES:
+                    raise ValueError(f"unknown rate {name!r}")
+                v = float(val)
+                if not (0.0 <= v <= (1e4 if name == "delay_ms" else 1.0)):
+                    raise ValueError(f"{name} out of range")
+                setattr(fs, name, v)
+        except ValueError as e:
+            raise FaultSpecError(
+                f"--inject {spec!r}: bad item {item!r} ({e}); expected e.g. "
+                "bitflip=1e-3,drop=1e-3,delay=1e-3,disconnect@3,reset@5,stuck_encoder@2,"
+                "imu_saturation@4 (rates in [0, 1], times in seconds)"
+            ) from None
+    fs.events.sort(key=lambda e: e.at_s)
+    return fs
+
+
+# -- transports ------------------------------------------------------------------------------
+class _PtyTransport:
+    """Pseudo-terminal with a stable symlink the driver opens."""
+
+    def __init__(self, link_path: str | None) -> None:
+        if link_path is None:
+            self._dir = tempfile.mkdtemp(prefix="rehab-emu-")
+            link_path = os.path.join(self._dir, "ttyEMU0")
+        self.url = link_path
+        self.master = -1
+        self.slave = -1
+
+    def up(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.master)
+        os.set_blocking(self.master, False)
+        tmp = f"{self.url}.tmp{os.getpid()}"
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        os.symlink(os.ttyname(self.slave), tmp)
+        os.replace(tmp, self.url)
+
+    def down(self) -> None:
+        try:
+            os.unlink(self.url)
+        except FileNotFoundError:
+            pass
+        for fd in (self.master, self.slave):
+            if fd >= 0:
+                os.close(fd)
+        self.master = self.slave = -1
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes:
+        if self.master < 0:
+            return b""
+        try:
+            return os.read(self.master, 65536)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def write(self, data: bytes) -> bool:
+        if self.master < 0:
+            return False
+        try:
+            return os.write(self.master, data) == len(data)
+        except (BlockingIOError, OSError):
+            return False
+
+
+class _SocketTransport:
+    """Loopback TCP: one client at a time, same port after a disconnect."""
+
+    def __init__(self, port: int = 0) -> None:
+        self.port = port
+        self.server: socket.socket | None = None
+        self.client: socket.socket | None = None
+        self.url = ""
+
+    def up(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", self.port))
+        s.listen(1)
+        s.setblocking(False)
+        self.port = s.getsockname()[1]
+        self.url = f"socket://127.0.0.1:{self.port}"
+        self.server = s
+
+    def down(self) -> None:
+        for s in (self.client, self.server):
+            if s is not None:
+                s.close()
+        self.client = self.server = None
+
+    def _accept(self) -> None:
+        if self.server is None:
+            return
+        try:
+            c, _ = self.server.accept()
+        except (BlockingIOError, OSError):
+            return
+        c.setblocking(False)
+        c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.client is not None:
+            self.client.close()
+        self.client = c
+
+    def fileno(self) -> int:
+        if self.client is not None:
+            return self.client.fileno()
+        return self.server.fileno() if self.server is not None else -1
+
+    def read(self) -> bytes:
+        if self.client is None:
+            self._accept()
+            return b""
+        try:
+            data = self.client.recv(65536)
+        except BlockingIOError:
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self.client.close()
+            self.client = None
+            self._accept()
+        return data
+
+    def write(self, data: bytes) -> bool:
+        if self.client is None:
+            return False
+        try:
+            self.client.sendall(data)
+            return True
+        except OSError:
+            return False
+
+
+class DirectPort:
+    """An in-process serial-like port: writes run the firmware synchronously."""
+
+    def __init__(self, emu: FirmwareEmulator) -> None:
+        self._emu = emu
+        self._rx = bytearray()
+        self.is_open = True
+
+    def _check(self) -> None:
+        if not self.is_open or self._emu._direct_port is not self:
+            raise serial.SerialException("device disconnected")
+
+    @property
+    def in_waiting(self) -> int:
+        self._check()
+        return len(self._rx)
+
+    def read(self, n: int = 1) -> bytes:
+        self._check()
+        data = bytes(self._rx[:n])
+        del self._rx[:n]
+        return data
+
+    def write(self, data: bytes) -> int:
+        self._check()
+        self._emu._on_bytes(bytes(data))
+        return len(data)
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        return bool(self._rx)
+
+    def close(self) -> None:
+        self.is_open = False
+
+
+class _DirectTransport:
+    _ids = itertools.count(1)
+
+    def __init__(self, emu: FirmwareEmulator) -> None:
+        self.emu = emu
+        self.url = f"emu://{next(self._ids)}"
+        self.alive = False
+
+    def _open(self) -> DirectPort:
+        if not self.alive:
+            raise OSError("emulated device unplugged")
+        port = DirectPort(self.emu)
+        self.emu._direct_port = port
+        return port
+
+    def up(self) -> None:
+        self.alive = True
+        register_url(self.url, self._open)
+
+    def down(self) -> None:
+        self.alive = False
+        self.emu._direct_port = None
+
+    def close(self) -> None:
+        self.down()
+        register_url(self.url, None)
+
+    def fileno(self) -> int:
+        return -1
+
+    def read(self) -> bytes:
+        return b""
+
+    def write(self, data: bytes) -> bool:
+        port = self.emu._direct_port
+        if port is None:
+            return False
+        port._rx += data
+        return True
+
+
+# -- the firmware ----------------------------------------------------------------------------
+@dataclass
+class LossEpisode:
+    """Commands stopped (board time, s) and when torque was last applied after that."""
+
+    last_cmd_s: float
+    trip_s: float
+    torque_until_s: float
+
+    @property
+    def torque_after_loss_ms(self) -> float:
+        return max(0.0, self.torque_until_s - self.last_cmd_s) * 1e3
+
+
+class FirmwareEmulator:
+    """The board's firmware around a ``RobotSim`` (see the module docstring).
+
+    ``start()`` returns the URL the driver should open; ``stop()`` ends it. ``show_target(xy)``
+    tells the virtual patient what the screen shows. :meth:`report` sums up what the board saw.
+    """
+
+    def __init__(
+        self,
+        sim: Any,
+        cfg: Config | None = None,
+        *,
+        transport: str = "pty",
+        time_mode: str = "lockstep",
+        faults: FaultSpec | str | None = None,
+        seed: int = 0,
+        link_path: str | None = None,
+        socket_port: int = 0,
+        firmware: tuple[int, int, int] = FIRMWARE_VERSION,
+        protocol: int = P.PROTOCOL_VERSION,
+        board_uid: int = 0xE1A7,
+    ) -> None:
+        cfg = cfg or Config()
+        if transport not in ("pty", "socket", "direct"):
+            raise UserError(f"unknown emulator transport {transport!r}: pty, socket or direct")
+        if time_mode not in ("lockstep", "wall"):
+            raise UserError(f"unknown time mode {time_mode!r}: lockstep or wall")
+        if transport == "direct" and time_mode == "wall":
+            raise UserError("the direct transport runs in lock-step only")
+        self.sim = sim
+        self.cfg = cfg
+        self.time_mode = time_mode
+        self.faults = faults if isinstance(faults, FaultSpec) else parse_faults(faults)
+        self.rng = np.random.default_rng(seed)
+        self.period_s = 1.0 / cfg.control.rate_hz
+        self.watchdog_s = cfg.link.watchdog_ms * 1e-3
+        self.dt = float(getattr(sim, "dt", 1e-3))
+        self.firmware = firmware
+        self.protocol = protocol
+        self.board_uid = board_uid
+        r = cfg.robot
+        self.robot_type = P.RobotType.SERIAL2R if r.model == "serial2r" else P.RobotType.FIVEBAR
+        caps = P.Capability.IMU
+        if r.has_force_sensor:
+            caps |= P.Capability.FORCE_SENSOR
+        if r.has_emg:
+            caps |= P.Capability.EMG
+        self.capabilities = int(caps)
+        self._scale = 2 * np.pi / (r.encoder_cpr * r.gear_ratio)
+        self._direct_port: DirectPort | None = None
+        if transport == "pty":
+            self.transport: Any = _PtyTransport(link_path)
+        elif transport == "socket":
+            self.transport = _SocketTransport(socket_port)
+        else:
+            self.transport = _DirectTransport(self)
+        self.decoder = P.FrameDecoder()
+        self.lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._boot()
+        self._t0 = float(sim.t)
+        # counters
+        self.states_sent = 0
+        self.frames_out = 0
+        self.frames_dropped_out = 0
+        self.frames_dropped_in = 0
+        self.frames_delayed = 0
+        self.bits_flipped = 0
+        self.commands = 0
+        self.watchdog_trips = 0
+        self.resets = 0
+        self.disconnects = 0
+        self.write_failures = 0
+        self.episodes: list[LossEpisode] = []
+        self.log: list[dict[str, Any]] = []
+        self._delayed: list[tuple[float, bytes]] = []
+        self._disconnected_until = -1.0
+
+    # -- board state -------------------------------------------------------------------------
+    def _boot(self) -> None:
+        self.seq = 0
+        self.boot_s = float(self.sim.t)
+        self.streaming = False
+        self.zeroed = False
+        self.enable = False
+        self.tau = np.zeros(2)
+        self.cmd_seq = 0
+        self.last_cmd_s = float(self.sim.t)
+        self.tripped = True  # no torque until the first valid command
+        self._torque_until = self.last_cmd_s
+        self.applied_on = False
+        self.count_offset = np.asarray(self.sim.sensors().encoder_counts, dtype=np.int64).copy()
+        self.offsets = (0.0, 0.0)
+        self.stuck_counts: tuple[int, int] | None = None
+        self.sim.command(np.zeros(2), False)
+
+    @property
+    def board_s(self) -> float:
+        return float(self.sim.t) - self.boot_s
+
+    def now_ns(self) -> int:
+        """Simulated time in ns (a clock for the driver in lock-step virtual time)."""
+        return round(float(self.sim.t) * 1e9)
+
+    def _note(self, kind: str, **kw: Any) -> None:
+        self.log.append({"t": round(float(self.sim.t), 6), "kind": kind, **kw})
+
+    # -- input -------------------------------------------------------------------------------
+    def _flip(self, data: bytes) -> bytes:
+        p = self.faults.bitflip
+        if p <= 0 or not data:
+            return data
+        k = self.rng.binomial(len(data) * 8, p / 8)  # p per byte ≈ one flipped bit per byte
+        if not k:
+            return data
+        b = bytearray(data)
+        for pos in self.rng.integers(0, len(b) * 8, size=k):
+            b[pos >> 3] ^= 1 << (pos & 7)
+        self.bits_flipped += int(k)
+        return bytes(b)
+
+    def _on_bytes(self, data: bytes) -> None:
+        with self.lock:
+            data = self._flip(data)
+            bad0 = self.decoder.stats.bad
+            msgs = self.decoder.feed(data)
+            ticks = self.decoder.stats.bad - bad0
+            for m in msgs:
+                if self.faults.drop and self.rng.random() < self.faults.drop:
+                    self.frames_dropped_in += 1
+                    ticks += m.TYPE == P.MsgType.TORQUE
+                    continue
+                ticks += self._handle(m)
+            if self.time_mode == "lockstep":
+                for _ in range(ticks):
+                    self._advance(self.period_s)
+                    self._send_state()
+
+    def _handle(self, m: Any) -> int:
+        t = m.TYPE
+        if t == P.MsgType.TORQUE:
+            self.commands += 1
+            now = float(self.sim.t)
+            if self.tripped:
+                self.tripped = False
+                self._note("commands_resumed", gap_ms=round((now - self.last_cmd_s) * 1e3, 3))
+            self.last_cmd_s = now
+            self.cmd_seq = m.seq
+            self.enable = bool(m.enable)
+            self.tau[0] = m.tau1
+            self.tau[1] = m.tau2
+            self._apply()
+            return 1
+        if t == P.MsgType.HELLO:
+            self.streaming = True
+            self._out(P.encode(self._hello(P.HelloReason.REPLY)))
+            if self.time_mode == "lockstep":
+                self._send_state()  # the host has a state before its first command
+        elif t == P.MsgType.HEARTBEAT:
+            self._out(P.encode(P.HeartbeatEcho(m.seq, m.host_time_us, self._board_us())))
+        elif t == P.MsgType.ZERO:
+            self._zero(m)
+        return 0
+
+    def _hello(self, reason: int) -> P.HelloReply:
+        fw = self.firmware
+        return P.HelloReply(
+            self.protocol,
+            fw[0],
+            fw[1],
+            fw[2],
+            int(self.robot_type),
+            self.capabilities,
+            int(reason),
+            self.cfg.robot.encoder_cpr,
+            self.board_uid,
+        )
+
+    def _zero(self, m: P.ZeroRequest) -> None:
+        counts = self._counts()
+        if m.method == P.ZeroMethod.SET:
+            q = (m.q1, m.q2)
+        else:  # IMU homing: the firmware finds the true pose (ground truth here)
+            q = tuple(float(v) for v in np.asarray(self.sim.truth()["q"])[:2])
+        self.offsets = (q[0] - self._scale * counts[0], q[1] - self._scale * counts[1])
+        self.zeroed = True
+        self._note("zeroed", offsets=list(self.offsets))
+        self._out(P.encode(P.ZeroReply(m.seq, P.ZeroResult.OK, *self.offsets)))
+        if self.time_mode == "lockstep":
+            self._send_state()
+
+    # -- physics and watchdog ------------------------------------------------------------------
+    def _apply(self) -> None:
+        on = not self.tripped and self.enable
+        self.sim.command(self.tau if on else np.zeros(2), on)
+        self.applied_on = on and bool(self.tau[0] or self.tau[1])
+
+    def _advance(self, duration: float) -> None:
+        """Integrate ``duration`` in whole substeps of dt, enforcing the watchdog per substep."""
+        sim = self.sim
+        dt = self.dt
+        for _ in range(max(1, round(duration / dt))):
+            t = float(sim.t)
+            if not self.tripped and t + dt - self.last_cmd_s > self.watchdog_s + 1e-9:
+                self._trip(t)
+            sim.advance(dt)
+            if self.applied_on:
+                self._torque_until = float(sim.t)
+            if self.faults.events:
+                self._events()
+
+    def _trip(self, t: float) -> None:
+        self.tripped = True
+        self.watchdog_trips += 1
+        until = max(self._torque_until, self.last_cmd_s)
+        self.episodes.append(LossEpisode(self.last_cmd_s, t, until))
+        self._note(
+            "watchdog_trip",
+            last_cmd=round(self.last_cmd_s, 6),
+            torque_after_loss_ms=round((until - self.last_cmd_s) * 1e3, 3),
+        )
+        self._apply()
+        self._out(
+            P.encode(P.FaultReport(self.seq, self._board_us(), int(Fault.WATCHDOG), 1)),
+        )
+
+    def _events(self) -> None:
+        for e in self.faults.events:
+            if e.done or self.board_s_total() < e.at_s:
+                continue
+            e.done = True
+            self._note(e.kind, duration_s=e.duration_s)
+            if e.kind == "disconnect":
+                self._disconnect(e.duration_s)
+            elif e.kind == "reset":
+                self.resets += 1
+                self._boot()
+                self.streaming = True
+                self._out(P.encode(self._hello(P.HelloReason.BOOT)))
+            elif e.kind == "stuck_encoder":
+                self._stuck_until = float(self.sim.t) + e.duration_s
+                self.stuck_counts = self._counts(raw=True)
+            elif e.kind == "imu_saturation":
+                self._sat_until = float(self.sim.t) + e.duration_s
+
+    def board_s_total(self) -> float:
+        """Seconds of board time since the emulator started (fault events use this)."""
+        return float(self.sim.t) - self._t0
+
+    def _disconnect(self, duration: float) -> None:
+        self.disconnects += 1
+        self.streaming = False
+        self.transport.down()
+        if self.time_mode == "lockstep":
+            # the board keeps running while unplugged: free-run it (the watchdog trips)
+            self._advance(duration)
+            time.sleep(min(duration, 0.02))
+            self._reconnect()
+        else:
+            self._disconnected_until = float(self.sim.t) + duration
+
+    def _reconnect(self) -> None:
+        self.transport.up()
+        self._disconnected_until = -1.0
+        self.decoder.reset()
+        self._note("reconnected")
+
+    # -- output ------------------------------------------------------------------------------
+    def _board_us(self) -> int:
+        return max(0, round(self.board_s * 1e6))
+
+    def _counts(self, raw: bool = False) -> tuple[int, int]:
+        c = np.asarray(self.sim.sensors().encoder_counts, dtype=np.int64)
+        if not raw:
+            c = c - self.count_offset
+        return int(c[0]), int(c[1])
+
+    def _send_state(self) -> None:
+        if not self.streaming:
+            return
+        s = self.sim.sensors()
+        raw = np.asarray(s.encoder_counts, dtype=np.int64)
+        t = float(self.sim.t)
+        faults = int(getattr(s, "faults", 0))
+        if self.stuck_counts is not None and t < getattr(self, "_stuck_until", 0.0):
+            raw = np.asarray(self.stuck_counts, dtype=np.int64)
+        else:
+            self.stuck_counts = None
+        counts = raw - self.count_offset
+        accel = np.asarray(s.imu_accel, dtype=float)
+        if t < getattr(self, "_sat_until", -1.0):
+            rng = self.cfg.sensors.accel_range
+            accel = np.where(accel >= 0, rng, -rng)
+            faults |= int(Fault.IMU_SATURATED)
+        status = int(getattr(s, "status", 0))
+        if self.enable and not self.tripped:
+            status |= P.Status.ENABLED
+        if self.zeroed:
+            status |= P.Status.ZEROED
+        if self.tripped:
+            status |= P.Status.WATCHDOG
+        if self.board_s < 0.1:
+            status |= P.Status.BOOTED
+        force = (
+            tuple(np.asarray(s.force_sensor, float)[:2].tolist())
+            if self.cfg.robot.has_force_sensor
+            else ()
+        )
+        emg = tuple(np.asarray(s.emg, float)[:2].tolist()) if self.cfg.robot.has_emg else ()
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        st = P.State(
+            self.seq,
+            self._board_us(),
+            (int(counts[0]), int(counts[1])),
+            tuple(accel.tolist()),
+            tuple(np.asarray(s.imu_gyro, float).tolist()),
+            tuple(np.asarray(s.motor_current, float).tolist()),
+            status & 0xFFFF,
+            faults & 0xFFFFFFFF,
+            self.cmd_seq,
+            force,
+            emg,
+        )
+        self.states_sent += 1
+        self._out(P.encode(st))
+
+    def _out(self, frame: bytes) -> None:
+        f = self.faults
+        if f.drop and self.rng.random() < f.drop:
+            self.frames_dropped_out += 1
+            return
+        if f.delay and self.rng.random() < f.delay:
+            self.frames_delayed += 1
+            self._delayed.append((float(self.sim.t) + f.delay_ms * 1e-3, frame))
+            return
+        self._write(self._flip(frame))
+
+    def _write(self, data: bytes) -> None:
+        if self.transport.write(data):
+            self.frames_out += 1
+        else:
+            self.write_failures += 1
+
+    def _release_delayed(self) -> None:
+        if not self._delayed:
+            return
+        t = float(self.sim.t)
+        keep = []
+        for due, fr in self._delayed:
+            if due <= t:
+                self._write(self._flip(fr))
+            else:
+                keep.append((due, fr))
+        self._delayed = keep
+
+    # -- running -----------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        return self.transport.url
+
+    def start(self) -> str:
+        """Bring the transport up (and the thread, unless direct); returns the URL to open."""
+        self.transport.up()
+        if isinstance(self.transport, _DirectTransport):
+            return self.url
+        self._running = True
+        target = self._run_wall if self.time_mode == "wall" else self._run_lockstep
+        self._thread = threading.Thread(target=target, name="firmware-emulator", daemon=True)
+        self._thread.start()
+        return self.url
+
+    def stop(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        with self.lock:
+            self.streaming = False
+            if isinstance(self.transport, _DirectTransport):
+                self.transport.close()
+            else:
+                self.transport.down()
+
+    def __enter__(self) -> FirmwareEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _wait_input(self, timeout: float) -> bytes:
+        fd = self.transport.fileno()
+        if fd < 0:
+            time.sleep(timeout)
+            return b""
+        try:
+            r, _, _ = select.select([fd], [], [], max(0.0, timeout))
+        except (OSError, ValueError):
+            return b""
+        return self.transport.read() if r else b""
+
+    def _run_lockstep(self) -> None:
+        while self._running:
+            data = self._wait_input(0.05)
+            if data:
+                self._on_bytes(data)
+            with self.lock:
+                self._release_delayed()
+
+    def _run_wall(self) -> None:
+        step = self.dt
+        t_wall0 = time.monotonic()
+        t_sim0 = float(self.sim.t)
+        next_state = t_sim0 + self.period_s
+        while self._running:
+            target = t_sim0 + (time.monotonic() - t_wall0)
+            with self.lock:
+                if self._disconnected_until >= 0 and float(self.sim.t) >= self._disconnected_until:
+                    self._reconnect()
+                n = int((target - float(self.sim.t)) / step)
+                if n > 100:  # fell far behind (stalled): resynchronise instead of catching up
+                    self._note("resync", behind_ms=round((target - float(self.sim.t)) * 1e3, 1))
+                    t_sim0 = float(self.sim.t)
+                    t_wall0 = time.monotonic()
+                    next_state = t_sim0 + self.period_s
+                    n = 1
+                for _ in range(max(0, n)):
+                    self._advance(step)
+                    if float(self.sim.t) >= next_state - 1e-9:
+                        next_state += self.period_s
+                        self._send_state()
+                self._release_delayed()
+            nxt = t_wall0 + (float(self.sim.t) - t_sim0) + step
+            data = self._wait_input(nxt - time.monotonic())
+            while data:
+                self._on_bytes(data)
+                data = self.transport.read()
+
+    def run_for(self, seconds: float) -> None:
+        """Lock-step only: let the board run ``seconds`` with no host commands."""
+        with self.lock:
+            n = round(seconds / self.period_s)
+            for _ in range(n):
+                self._advance(self.period_s)
+                self._send_state()
+
+    def show_target(self, xy: Any) -> None:
+        """Tell the virtual patient what the screen shows (None: nothing)."""
+        patient = getattr(self.sim, "patient", None)
+        if patient is not None:
+            with self.lock:
+                patient.show_target(None if xy is None else np.asarray(xy, float))
+
+    # -- results -----------------------------------------------------------------------------
+    def max_torque_after_link_loss_ms(self) -> float:
+        return max((e.torque_after_loss_ms for e in self.episodes), default=0.0)
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "states_sent": self.states_sent,
+            "frames_out": self.frames_out,
+            "frames_dropped_out": self.frames_dropped_out,
+            "frames_dropped_in": self.frames_dropped_in,
+            "frames_delayed": self.frames_delayed,
+            "bits_flipped": self.bits_flipped,
+            "commands": self.commands,
+            "bad_frames_in": self.decoder.stats.bad,
+            "watchdog_trips": self.watchdog_trips,
+            "link_loss_episodes": len(self.episodes),
+            "max_torque_after_link_loss_ms": self.max_torque_after_link_loss_ms(),
+            "disconnects": self.disconnects,
+            "resets": self.resets,
+            "write_failures": self.write_failures,
+            "board_time_s": self.board_s_total(),
+        }
+
+
+def emulator_for(cfg: Config | None = None, *, seed: int = 0, **kw: Any) -> FirmwareEmulator:
+    """A firmware emulator around the project's simulator (``RobotSim``) with its patient."""
+    from rehabdata.drivers.physics import RobotSim  # the other half of issue 3
+
+    cfg = cfg or Config()
+    patient = None
+    try:
+        from rehabdata.drivers.patient import VirtualPatient
+
+        patient = VirtualPatient(seed=seed)
+    except Exception:  # noqa: BLE001 - no patient: the handle is free
+        patient = None
+    sim = RobotSim(cfg, patient=patient, seed=seed)
+    return FirmwareEmulator(sim, cfg, seed=seed, **kw)
+
+
+__all__ = [
+    "DirectPort",
+    "FaultSpec",
+    "FaultSpecError",
+    "FirmwareEmulator",
+    "LossEpisode",
+    "emulator_for",
+    "parse_faults",
+]
