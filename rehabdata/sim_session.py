@@ -45,6 +45,7 @@ def run_plan(
     start=None,
     limiter: SafetyLimiter | None = None,
     physics_dt: float = 1e-3,
+    screen_step: float = 0.02,
     **plan_kwargs,
 ) -> SimRun:
     """Run ``runner`` (or ``build_plan(cfg, **plan_kwargs)``) in closed loop until it is done
@@ -61,8 +62,19 @@ def run_plan(
     p0 = runner.ws.c if start is None else np.asarray(start, float)
     q0 = robot.inverse_kinematics(p0)
     sim = RobotSim(cfg, patient=patient, seed=seed, dt=physics_dt, q0=q0)
-    if patient is not None:
-        runner.on_screen = lambda xy: patient.show_target(xy, t=sim.t)
+    if patient is not None and hasattr(patient, "show_target"):
+        shown: list = [None]
+
+        def show(xy):
+            # the virtual patient re-plans a whole reach (with a reaction time) at every new
+            # target, so a dot moving every tick would freeze its intention: it sees the moving
+            # dot in steps of screen_step metres (pursuit by submovements)
+            last = shown[0]
+            if xy is None or last is None or np.linalg.norm(xy - last) >= screen_step:
+                shown[0] = None if xy is None else np.array(xy)
+                patient.show_target(xy, t=sim.t)
+
+        runner.on_screen = show
     limiter = limiter or SafetyLimiter(cfg, robot, runner.ws)
     period = 1.0 / cfg.control.rate_hz
     horizon = seconds if seconds is not None else runner.expected_duration * 1.5 + 10.0
