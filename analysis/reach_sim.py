@@ -71,9 +71,9 @@ def reach(
         if t_next > trial_s - 0.5:
             break
         err = target - end
-        gain = rng.uniform(0.6, 1.0)
+        gain = rng.uniform(0.6, 1.0) * (1.0 - 0.3 * imp)
         dc = rng.uniform(0.25, 0.45) * (1 + imp)
-        step = err * gain + rng.normal(0, 0.002, 2)
+        step = err * gain + rng.normal(0, 0.002 + 0.004 * imp, 2)
         pos = pos + _mj(t, t_next, dc)[:, None] * step
         end = end + step
         t_next += dc * rng.uniform(0.8, 1.3)
