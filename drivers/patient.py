@@ -252,7 +252,8 @@ class VirtualPatient:
             tx += rng.gauss(0.0, p.endpoint_noise)
             ty += rng.gauss(0.0, p.endpoint_noise)
         rt = max(0.08, rng.gauss(p.reaction_time, p.reaction_jitter))
-        onset = self.t + rt
+        shown = self.t if self.target_shown_at is None else self.target_shown_at
+        onset = shown + rt
         slow = 1.0 + 0.5 * self._fatigue_level()
         n = 1
         if p.submovements > 1.0:

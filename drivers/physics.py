@@ -41,6 +41,8 @@ from rehabdata.config import Config
 from rehabdata.kinematics import robot_from_config
 
 G = 9.80665
+_ZERO2 = np.zeros(2, dtype=np.float32)
+_ZERO2.setflags(write=False)
 
 
 class SimStatus(IntFlag):
@@ -111,11 +113,23 @@ class RobotSim:
         sc = cfg.sensors
         self._accel_bias = self._rng.normal(0.0, sc.accel_bias, 6)
         self._bias_t = 0.0
-        self.external_force = (0.0, 0.0)
+        self._external_force = (0.0, 0.0)
+        self._count_scale = n * r.encoder_cpr / (2 * math.pi)
+        self._kt_joint = s.motor_kt * n  # joint-side N m per A
         if q0 is None:
             p0 = (0.0, 0.35) if self.fivebar else (0.0, 0.25)
             q0 = self.model.inverse_kinematics(np.array(p0))
         self.set_state(q0)
+
+    @property
+    def external_force(self) -> tuple[float, float]:
+        """An extra handle force in N (test loads, perturbations), added to the patient's."""
+        return self._external_force
+
+    @external_force.setter
+    def external_force(self, f) -> None:
+        self._external_force = (float(f[0]), float(f[1]))
+        self._dirty = True
 
     # --- state -------------------------------------------------------------------------------
     def set_state(self, q, qd=(0.0, 0.0), t: float | None = None) -> None:
@@ -152,7 +166,16 @@ class RobotSim:
             self.saturated = False
         self.tau_cmd = (t1, t2)
         self.enabled = bool(enable)
-        self._dirty = True
+        if self._dirty:
+            return
+        # the acceleration is linear in the transmitted torque: update it without a new
+        # force evaluation (M^-1 from the last one)
+        o1, o2 = self.tau_tx
+        self._update_backlash(0.0)
+        d1, d2 = self.tau_tx[0] - o1, self.tau_tx[1] - o2
+        i00, i01, i11 = self._minv
+        self.a1 += i00 * d1 + i01 * d2
+        self.a2 += i01 * d1 + i11 * d2
 
     # --- dynamics ----------------------------------------------------------------------------
     def _kin(self, q1, q2, v1, v2):
@@ -343,7 +366,7 @@ class RobotSim:
     def _accel(self, t, q1, q2, v1, v2):
         k = self._kin(q1, q2, v1, v2)
         px, py, vx, vy, j00, j01, j10, j11 = k[:8]
-        fx, fy = self.external_force
+        fx, fy = self._external_force
         pat = self.patient
         if pat is not None:
             pfx, pfy = pat.force(t, px, py, vx, vy)
@@ -361,6 +384,7 @@ class RobotSim:
         a1 = (m11 * r1 - m01 * r2) * idet
         a2 = (m00 * r2 - m01 * r1) * idet
         self._last = (k, pfx, pfy, st1, st2)
+        self._minv = (m11 * idet, -m01 * idet, m00 * idet)
         return a1, a2
 
     def _eval_store(self, t):
@@ -390,10 +414,10 @@ class RobotSim:
                 continue
             self.bl_v[i] += h * tau / self.j_rotor
             self.bl[i] += h * self.bl_v[i]
-            if self.bl[i] >= half:
+            if tau > 0.0 and self.bl[i] >= half:
                 self.bl[i], self.bl_v[i], self.bl_side[i] = half, 0.0, 1
                 out[i] = tau
-            elif self.bl[i] <= -half:
+            elif tau < 0.0 and self.bl[i] <= -half:
                 self.bl[i], self.bl_v[i], self.bl_side[i] = -half, 0.0, -1
                 out[i] = tau
         self.tau_tx = (out[0], out[1])
@@ -497,46 +521,49 @@ class RobotSim:
         return out
 
     def sensors(self) -> SensorSample:
-        """What the board measures now: quantised encoders, noisy biased IMUs, currents, ..."""
+        """What the board measures now: quantised encoders, noisy biased IMUs, currents, ...
+
+        Encoders count the motor shaft (link angle plus backlash offset), rounded to the
+        nearest count: joint angle = counts 2 pi / (cpr N). IMU axes per body: x radial
+        (outward along the link), y tangential (increasing angle), z out of the plane;
+        accelerometers read specific force (a - g) plus power-on bias, bias random walk and
+        white noise, clipped at accel_range; gyro z = body rate + noise.
+        """
         rc, sc = self.cfg.robot, self.cfg.sensors
-        rng = self._rng
-        scale = rc.gear_ratio * rc.encoder_cpr / (2 * math.pi)
-        counts = np.array(
-            [round((self.q1 + self.bl[0]) * scale), round((self.q2 + self.bl[1]) * scale)],
-            dtype=np.int32,
-        )
+        scale = self._count_scale
+        c1 = round((self.q1 + self.bl[0]) * scale)
+        c2 = round((self.q2 + self.bl[1]) * scale)
+        nz = self._rng.standard_normal(22)
         dt_b = self.t - self._bias_t
+        bias = self._accel_bias
         if dt_b > 0 and sc.accel_bias_walk > 0:
-            self._accel_bias += rng.normal(0.0, sc.accel_bias_walk * math.sqrt(dt_b), 6)
+            bias += (sc.accel_bias_walk * math.sqrt(dt_b)) * nz[16:22]
         self._bias_t = self.t
-        noise = rng.standard_normal(16)
-        imu = self._imu_kinematics()
-        acc = np.empty(6)
-        gyr = np.empty(6)
-        for i, (rad, tan, z, w) in enumerate(imu):
-            acc[3 * i : 3 * i + 3] = (rad, tan, z)
-            gyr[3 * i : 3 * i + 3] = (0.0, 0.0, w)
-        acc += self._accel_bias + sc.accel_noise * noise[:6]
-        np.clip(acc, -sc.accel_range, sc.accel_range, out=acc)
-        gyr += sc.gyro_noise * noise[6:12]
-        kt = self.cfg.sim.motor_kt * rc.gear_ratio  # joint-side N m per A
-        cur = np.array(self.tau_tx) / kt + self.cfg.sim.current_noise * noise[12:14]
-        if not self.enabled:
-            cur[:] = self.cfg.sim.current_noise * noise[12:14]
+        (r1, t1, z1, w1), (r2, t2, z2, w2) = self._imu_kinematics()
+        acc = np.array((r1, t1, z1, r2, t2, z2)) + bias + sc.accel_noise * nz[:6]
+        lim = sc.accel_range
+        if acc.max() > lim or acc.min() < -lim:
+            np.clip(acc, -lim, lim, out=acc)
+        gyr = sc.gyro_noise * nz[6:12]
+        gyr[2] += w1
+        gyr[5] += w2
+        cn = self.cfg.sim.current_noise
+        if self.enabled:
+            kt = self._kt_joint
+            cur = np.array(self.tau_cmd) / kt + cn * nz[12:14]
+        else:
+            cur = cn * nz[12:14]
         pat = self.patient
         if rc.has_force_sensor:
-            tr = self.truth_force()
-            force = tr + sc.force_noise * noise[14:16]
+            force = self.truth_force() + sc.force_noise * nz[14:16]
         else:
-            force = np.zeros(2)
+            force = _ZERO2
         if rc.has_emg:
             env = pat.emg if pat is not None else (0.0, 0.0)
-            emg = np.abs(np.asarray(env) + sc.emg_rest_noise * rng.standard_normal(2))
+            emg = np.abs(np.array(env) + sc.emg_rest_noise * self._rng.standard_normal(2))
         else:
-            emg = np.zeros(2)
-        status = SimStatus.NONE
-        if self.enabled:
-            status |= SimStatus.ENABLED
+            emg = _ZERO2
+        status = SimStatus.ENABLED if self.enabled else 0
         if self.saturated:
             status |= SimStatus.TORQUE_SATURATED
         k = self._last
@@ -545,12 +572,12 @@ class RobotSim:
         if self.backlash > 0 and (self.bl_side[0] == 0 or self.bl_side[1] == 0):
             status |= SimStatus.IN_BACKLASH
         return SensorSample(
-            encoder_counts=counts,
+            encoder_counts=np.array((c1, c2), dtype=np.int32),
             imu_accel=acc.astype(np.float32),
             imu_gyro=gyr.astype(np.float32),
             motor_current=cur.astype(np.float32),
             force_sensor=np.asarray(force, dtype=np.float32),
-            emg=emg.astype(np.float32),
+            emg=np.asarray(emg, dtype=np.float32),
             status=int(status),
             faults=0,
             t=self.t,
