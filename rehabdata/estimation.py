@@ -31,6 +31,7 @@ that fail. :class:`InnovationStats` keeps the counts and the NIS mean (2 when we
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -47,6 +48,7 @@ from rehabdata.config import Config
 GAIN_RTOL = 1e-3
 #: after this many consecutive rejections of one measurement the filter trusts it again
 MAX_REJECTED_RUN = 5
+SQRT2 = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -163,9 +165,9 @@ class InnovationStats:
             "gated": self.gated,
             "rejected_angle": self.rejected_angle,
             "rejected_accel": self.rejected_accel,
-            "nis_mean": self.nis_sum / n,
+            "nis_mean": float(self.nis_sum / n),
             "nis_expected": 2.0,
-            "nis_max": self.nis_max,
+            "nis_max": float(self.nis_max),
             "recoveries": self.recoveries,
         }
 
@@ -381,31 +383,97 @@ def rest_bias(tangential_accel: np.ndarray) -> float:
 
 
 class JointEstimator:
-    """Two :class:`JointKalman` filters (one per joint) built from the configuration."""
+    """The two joints' filters for the configured robot, fed with raw encoder angles and the
+    tangential accelerometer readings (``imu_accel[3 * i + imu_axis]``).
+
+    Five-bar: each IMU rides a proximal link about the base pivot, so its tangential reading is
+    ``r theta_i_dd + b_i`` and each joint has its own filter.
+
+    Serial 2R: IMU 1 reads ``r theta1_dd + b1``; IMU 2 rides link 2, whose absolute angle is
+    ``phi2 = theta1 + theta2``, and reads ``r phi2_dd + l1 (theta1_dd cos theta2 + theta1_d^2
+    sin theta2) + b2`` (the elbow's acceleration in the link-2 frame). The second filter therefore
+    estimates ``phi2`` from the encoder sum (quantisation variance doubled) and the IMU reading
+    minus the elbow term (from the first filter); the joint estimates are the differences. On the
+    vertical mount both readings also contain ``g cos(phi)``, which is subtracted.
+
+    After :meth:`step`: ``q1, q2, qd1, qd2, qdd1, qdd2, bias1, bias2, nis1, nis2``.
+    """
 
     def __init__(self, cfg: Config, rate_hz: float | None = None) -> None:
         rate = float(rate_hz or cfg.control.rate_hz)
+        self.nominal_dt = 1.0 / rate
         self.noise = JointNoise.from_config(cfg)
+        self.serial = cfg.robot.model == "serial2r"
+        self.l1 = cfg.robot.l1
+        self.g = 9.80665 if self.serial and cfg.robot.mount == "vertical" else 0.0
         e = cfg.estimator
+        noise2 = self.noise
+        if self.serial:
+            noise2 = dataclasses.replace(self.noise, encoder_step=self.noise.encoder_step * SQRT2)
         self.joints = [
             JointKalman(
-                self.noise,
-                1.0 / rate,
+                n,
+                self.nominal_dt,
                 gate_probability=e.gate_probability,
                 dt_tolerance=e.dt_tolerance,
                 use_steady_state=e.steady_state,
             )
-            for _ in range(2)
+            for n in (self.noise, noise2)
         ]
+        self.q1 = self.q2 = self.qd1 = self.qd2 = self.qdd1 = self.qdd2 = 0.0
+        self.bias1 = self.bias2 = self.nis1 = self.nis2 = 0.0
 
-    def reset(self, theta: tuple[float, float], bias: tuple[float, float] = (0.0, 0.0)) -> None:
-        for j, t, b in zip(self.joints, theta, bias, strict=True):
-            j.reset(t, b)
+    def compensate(
+        self, angle1: float, angle2: float, tan1: float, tan2: float
+    ) -> tuple[float, float, float, float]:
+        """Measurements of the two filters: (angle, tangential acceleration) per body."""
+        if not self.serial:
+            return angle1, angle2, tan1, tan2
+        phi2 = angle1 + angle2
+        if self.g:
+            tan1 = tan1 - self.g * math.cos(angle1)
+            tan2 = tan2 - self.g * math.cos(phi2)
+        return angle1, phi2, tan1, tan2
 
-    def step(self, dt: float, angle1: float, angle2: float, accel1: float, accel2: float) -> None:
+    def reset(self, angles: tuple[float, float], bias: tuple[float, float] = (0.0, 0.0)) -> None:
+        a1, b1, _, _ = self.compensate(angles[0], angles[1], 0.0, 0.0)
+        self.joints[0].reset(a1, bias[0])
+        self.joints[1].reset(b1, bias[1])
+        self._publish()
+
+    def step(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:
+        """One sample: joint angles from the encoders [rad], tangential IMU readings [m/s^2]."""
+        z1, z2, t1, t2 = self.compensate(angle1, angle2, tan1, tan2)
         j1, j2 = self.joints
-        j1.step(dt, angle1, accel1)
-        j2.step(dt, angle2, accel2)
+        j1.step(dt, z1, t1)
+        if self.serial:
+            s, c = math.sin(angle2), math.cos(angle2)
+            t2 = t2 - self.l1 * (j1.alpha * c + j1.omega * j1.omega * s)
+        j2.step(dt, z2, t2)
+        self._publish()
+
+    def _publish(self) -> None:
+        j1, j2 = self.joints
+        self.q1, self.qd1, self.qdd1 = j1.theta, j1.omega, j1.alpha
+        if self.serial:
+            self.q2 = j2.theta - j1.theta
+            self.qd2 = j2.omega - j1.omega
+            self.qdd2 = j2.alpha - j1.alpha
+        else:
+            self.q2, self.qd2, self.qdd2 = j2.theta, j2.omega, j2.alpha
+        self.bias1, self.bias2 = j1.bias, j2.bias
+        self.nis1, self.nis2 = j1.nis, j2.nis
+
+    def predicted(self, ahead: float) -> tuple[float, float, float, float, float, float]:
+        """(q1, q2, qd1, qd2, qdd1, qdd2) extrapolated ``ahead`` seconds past the last sample."""
+        a, b = self.joints[0].predicted(ahead), self.joints[1].predicted(ahead)
+        if self.serial:
+            b = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+        return a[0], b[0], a[1], b[1], a[2], b[2]
+
+    @property
+    def fast(self) -> bool:
+        return self.joints[0].fast and self.joints[1].fast
 
     def stats(self) -> dict:
         return {f"joint{i + 1}": j.stats.to_dict() for i, j in enumerate(self.joints)}

@@ -96,6 +96,8 @@ STATUS_DTYPE = np.dtype(
         ("sequence_gaps", np.int64),
         ("reconnects", np.int64),
         ("rtt_us", np.float64),
+        ("screen_on", np.uint8),
+        ("screen", np.float64, (2,)),
         ("error", "S240"),
     ]
 )
@@ -391,6 +393,8 @@ class LoopShm:
             v = s[name]
             if isinstance(v, bytes):
                 out[name] = v.rstrip(b"\0").decode("utf-8", "replace")
+            elif isinstance(v, np.ndarray):
+                out[name] = v.tolist()
             else:
                 out[name] = v.item()
         out["phase"] = LoopPhase(out["phase"]).name.lower()

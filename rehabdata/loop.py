@@ -1,0 +1,876 @@
+"""The real-time control loop, in its own process or in-process (docs/realtime.md).
+
+Each tick: read the newest board state -> Kalman per joint (:mod:`rehabdata.estimation`) ->
+handle kinematics -> ``controller.step(state, dt)`` -> ``limiter.apply(tau, state)`` -> ramp ->
+``board.send_torque`` -> one frame into the shared-memory ring (:mod:`rehabdata.ring`).
+
+Timing (wall clock): absolute deadlines on ``time.monotonic_ns`` (``t_next += period``); sleep
+until ``spin_us`` before the deadline (at most a quarter of the period), then spin. A tick that
+ends after the next deadline is an overrun: the skipped deadlines are counted and the loop
+resynchronises to the grid ``t0 + k period`` instead of catching up with a burst. Each frame
+holds the measured period, the compute time and an overrun flag (the tick began more than
+:data:`LATE_FRACTION` of a period after its deadline, or deadlines were skipped before it).
+
+Virtual time (a lock-step emulator: each torque command advances physics one period): no
+sleeping; the loop waits only for the board's next state, and the period it records is the
+nominal one, so a virtual-time run is a perfect-timing recording made as fast as the machine
+allows.
+
+Start-up: handshake (``board.open``), zeroing (``board.zero``), a rest window with zero torque
+in which the accelerometer bias is measured (:func:`rehabdata.estimation.rest_bias`), then a
+linear torque ramp over ``control.ramp_s`` (again after any fault clears). Shutdown on the stop
+or e-stop flag, SIGTERM/SIGINT (process mode), ``seconds`` elapsed, ``output.done`` (end of
+plan), a board fault that does not clear, or an exception: torque is zeroed on every path.
+
+Plug-ins: the controller and the limiter are built inside the loop's process from a
+:data:`PluginSpec` (``"module:callable"`` plus keyword arguments, or a module-level callable),
+called as ``factory(cfg, **kwargs)``. A controller is any object with ``step(state, dt)``
+returning an object with (some of) the attributes of :class:`ControllerOutput`; optional
+``set_params(dict)`` receives parameter messages from the command ring and ``command(dict)``
+any other message. A limiter has ``apply(tau, state) -> (tau, flags)`` and optionally
+``estop()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rehabdata import rt
+from rehabdata.config import Config
+from rehabdata.errors import RehabError
+from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias
+from rehabdata.ring import ESTOP, PAUSE, STOP, LoopPhase, LoopShm, RtGranted
+from rehabdata.schema import EventKind, Fault, Safety
+
+#: a tick that begins later than this fraction of the period after its deadline missed it
+LATE_FRACTION = 0.10
+#: rest window before torque ramps in (accelerometer bias measured here)
+REST_S = 0.2
+
+PluginSpec = tuple[str | Callable[..., Any], dict[str, Any]] | str | Callable[..., Any] | None
+
+
+class LoopError(RehabError):
+    """The control loop could not start or ended on a fault."""
+
+
+# --- what the controller sees and returns --------------------------------------------------------
+class LoopState:
+    """The estimate handed to the controller and the limiter each tick (updated in place).
+
+    Same attribute names as :class:`rehabdata.control.ControlState`: ``t`` (s since the loop
+    started), ``q, qd, qdd, hand_pos, hand_vel, hand_acc, interaction_force`` ((2,) arrays),
+    ``tick``, ``t_ns``; plus ``dt`` (the measured period), ``jacobian`` ((2, 2), ``p_dot = J
+    q_dot``), ``faults`` (schema.Fault bits), ``paused``, ``fresh`` (a new board sample arrived).
+    """
+
+    __slots__ = (
+        "t",
+        "t_ns",
+        "tick",
+        "dt",
+        "q",
+        "qd",
+        "qdd",
+        "hand_pos",
+        "hand_vel",
+        "hand_acc",
+        "interaction_force",
+        "jacobian",
+        "faults",
+        "paused",
+        "fresh",
+    )
+
+    def __init__(self) -> None:
+        self.t, self.t_ns, self.tick, self.dt = 0.0, 0, 0, 0.0
+        self.q, self.qd, self.qdd = np.zeros(2), np.zeros(2), np.zeros(2)
+        self.hand_pos, self.hand_vel, self.hand_acc = np.zeros(2), np.zeros(2), np.zeros(2)
+        self.interaction_force = np.zeros(2)
+        self.jacobian = np.zeros((2, 2))
+        self.faults, self.paused, self.fresh = 0, False, False
+
+    @property
+    def time_ns(self) -> int:
+        return self.t_ns
+
+
+@dataclass
+class ControllerOutput:
+    """What a controller returns each tick (the loop reads these attributes, all optional)."""
+
+    tau: Any = (0.0, 0.0)
+    force: Any = (0.0, 0.0)
+    target_pos: Any = (math.nan, math.nan)
+    target_vel: Any = (0.0, 0.0)
+    assist_level: int = 0
+    stiffness: float = 0.0
+    damping: float = 0.0
+    exercise_id: int = 0
+    trial_index: int = -1
+    phase: int = 0
+    flags: int = 0
+    events: list[dict[str, Any]] = field(default_factory=list)
+    screen: Any = None
+    done: bool = False
+
+
+class HoldController:
+    """The default controller: zero torque (``mode="zero"``), or a soft joint-space hold of the
+    pose at the first tick (``mode="hold"``, ``tau = -k (q - q0) - b qd``)."""
+
+    def __init__(
+        self, cfg: Config | None = None, mode: str = "zero", k: float = 2.0, b: float = 0.1
+    ) -> None:
+        if mode not in ("zero", "hold"):
+            raise ValueError(f"HoldController mode must be 'zero' or 'hold', not {mode!r}")
+        self.mode, self.k, self.b = mode, float(k), float(b)
+        self.q0: tuple[float, float] | None = None
+        self.out = ControllerOutput(tau=np.zeros(2))
+
+    def step(self, state: Any, dt: float) -> ControllerOutput:
+        tau = self.out.tau
+        if self.mode == "zero":
+            tau[0] = tau[1] = 0.0
+            return self.out
+        q, qd = state.q, state.qd
+        if self.q0 is None:
+            self.q0 = (float(q[0]), float(q[1]))
+        tau[0] = -self.k * (q[0] - self.q0[0]) - self.b * qd[0]
+        tau[1] = -self.k * (q[1] - self.q0[1]) - self.b * qd[1]
+        return self.out
+
+
+class FailingController:
+    """Raises inside ``step`` after ``after`` ticks (for tests of the exit paths)."""
+
+    def __init__(self, cfg: Config | None = None, after: int = 10, torque: float = 0.5) -> None:
+        self.after, self.n = int(after), 0
+        self.out = ControllerOutput(tau=np.array([torque, -torque]))
+
+    def step(self, state: Any, dt: float) -> ControllerOutput:
+        self.n += 1
+        if self.n > self.after:
+            raise RuntimeError(f"controller failed on purpose at step {self.n}")
+        return self.out
+
+
+class PassThroughLimiter:
+    """A limiter that changes nothing (used when :mod:`rehabdata.safety` is unavailable)."""
+
+    def __init__(self, cfg: Config | None = None) -> None:
+        pass
+
+    def apply(self, tau: Any, state: Any) -> tuple[Any, int]:
+        return tau, 0
+
+
+def resolve(spec: PluginSpec, default: PluginSpec) -> tuple[Callable[..., Any], dict[str, Any]]:
+    """``"pkg.mod:name"`` / callable / ``(either, kwargs)`` -> (factory, kwargs)."""
+    if spec is None:
+        spec = default
+    kwargs: dict[str, Any] = {}
+    if isinstance(spec, tuple):
+        spec, kwargs = spec
+    if isinstance(spec, str):
+        mod, _, name = spec.partition(":")
+        if not name:
+            raise LoopError(f"plug-in {spec!r} must look like 'package.module:callable'")
+        try:
+            obj = getattr(importlib.import_module(mod), name)
+        except (ImportError, AttributeError) as e:
+            raise LoopError(f"cannot load plug-in {spec!r}: {e}") from None
+        return obj, dict(kwargs)
+    if callable(spec):
+        return spec, dict(kwargs)
+    raise LoopError(f"not a plug-in spec: {spec!r}")
+
+
+def default_limiter_spec() -> str:
+    """The project's safety limiter when it is installed, else pass-through."""
+    try:
+        importlib.import_module("rehabdata.safety").SafetyLimiter  # noqa: B018
+        return "rehabdata.safety:SafetyLimiter"
+    except (ImportError, AttributeError):
+        return "rehabdata.loop:PassThroughLimiter"
+
+
+DEFAULT_CONTROLLER = "rehabdata.loop:HoldController"
+
+
+# --- results ----------------------------------------------------------------------------------
+@dataclass
+class LoopResult:
+    """How a run ended and its counters (timing figures come from the frames)."""
+
+    ticks: int = 0
+    reason: str = ""
+    error: str = ""
+    overruns: int = 0
+    skipped_deadlines: int = 0
+    missed_samples: int = 0
+    ring_overflows: int = 0
+    faults_seen: int = 0
+    rt: dict[str, Any] = field(default_factory=dict)
+    estimator: dict[str, Any] = field(default_factory=dict)
+    link: dict[str, Any] = field(default_factory=dict)
+    final_torque: tuple[float, float] = (0.0, 0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def timing_summary(frames: np.ndarray, rate_hz: float, skipped: int = 0) -> dict[str, float]:
+    """Timing figures of a run from its frames (``t_ns``, ``period_us``, ``compute_us``,
+    ``overrun``): achieved rate over the whole run, period error percentiles, missed deadlines
+    (late ticks plus skipped deadlines, as a percentage of deadlines) and compute time."""
+    n = len(frames)
+    if n < 3:
+        return {"ticks": n}
+    t = frames["t_ns"].astype(np.int64)
+    span = (t[-1] - t[0]) * 1e-9
+    achieved = (n - 1) / span if span > 0 else math.nan
+    period = frames["period_us"][1:].astype(float)
+    err_ms = np.abs(period - 1e6 / rate_hz) * 1e-3
+    comp = frames["compute_us"].astype(float)
+    late = int(np.count_nonzero(frames["overrun"]))
+    return {
+        "ticks": n,
+        "rate_hz": float(rate_hz),
+        "rate_hz_achieved": float(achieved),
+        "rate_error_pct": float(abs(achieved - rate_hz) / rate_hz * 100.0),
+        "period_error_median_ms": float(np.median(err_ms)),
+        "period_error_p99_ms": float(np.percentile(err_ms, 99)),
+        "period_error_max_ms": float(err_ms.max()),
+        "missed_deadline_pct": float((late + skipped) / (n + skipped) * 100.0),
+        "tick_compute_median_us": float(np.median(comp)),
+        "tick_compute_p99_us": float(np.percentile(comp, 99)),
+        "tick_compute_max_us": float(comp.max()),
+    }
+
+
+# --- the loop -------------------------------------------------------------------------------
+class ControlLoop:
+    """The control loop over one board (see the module docstring).
+
+    ``board`` follows the BoardDriver contract (open, zero, latest, wait_state, send_torque,
+    joint_angles, stats, close). ``shm`` is the shared segment (created here when None).
+    ``seconds=None`` runs until stopped. ``virtual_time`` for a lock-step emulator.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        board: Any,
+        *,
+        shm: LoopShm | None = None,
+        controller: Any = None,
+        limiter: Any = None,
+        rate_hz: float | None = None,
+        seconds: float | None = None,
+        virtual_time: bool = False,
+        zero: bool = True,
+        rest_s: float = REST_S,
+        wait_timeout_s: float = 0.5,
+    ) -> None:
+        self.cfg = cfg
+        self.board = board
+        self.rate_hz = float(rate_hz or cfg.control.rate_hz)
+        if self.rate_hz <= 0:
+            raise LoopError(f"rate must be positive, not {self.rate_hz}")
+        self.period_ns = round(1e9 / self.rate_hz)
+        self.spin_ns = min(int(cfg.control.spin_us * 1e3), self.period_ns // 4)
+        self.seconds = seconds
+        self.virtual_time = virtual_time
+        self.zero = zero
+        self.rest_ticks = max(1, round(rest_s * self.rate_hz))
+        self.ramp_ticks = max(1, round(cfg.control.ramp_s * self.rate_hz))
+        self.wait_timeout_s = wait_timeout_s
+        self._own_shm = shm is None
+        self.shm = shm if shm is not None else LoopShm.create(cfg.control.ring_frames)
+        self.controller = controller if controller is not None else HoldController(cfg)
+        self.limiter = limiter if limiter is not None else PassThroughLimiter(cfg)
+        self.estimator = JointEstimator(cfg, self.rate_hz)
+        self.hand = HandleKinematics.from_config(cfg)
+        self.state = LoopState()
+        self.result = LoopResult()
+        self.rt_report: rt.RtReport | None = None
+        self._stop_reason = ""
+        self.axis = cfg.estimator.imu_axis
+        self.accel_range = cfg.sensors.accel_range
+        self.max_tau = cfg.robot.motor_torque_max * cfg.robot.gear_ratio
+
+    # -- control from outside --------------------------------------------------------------
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Ask the loop to end after the current tick (safe from a signal handler)."""
+        if not self._stop_reason:
+            self._stop_reason = reason
+        self.shm.control[STOP] = 1
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _event(self, kind: EventKind, message: str, trial: int = -1, **data: Any) -> None:
+        self.shm.events.push_json(
+            {
+                "t_ns": self.state.t_ns,
+                "tick": self.state.tick,
+                "kind": kind.name,
+                "trial_index": trial,
+                "message": message,
+                "data": data,
+            }
+        )
+
+    def _phase(self, p: LoopPhase) -> None:
+        self.shm.status["phase"] = int(p)
+
+    def _zero_torque(self) -> None:
+        for _ in range(2):
+            try:
+                self.board.send_torque((0.0, 0.0), False)
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                break
+
+    def _commands(self) -> None:
+        for msg in self.shm.commands.pop_json():
+            c = self.controller
+            kind = msg.get("cmd", "params")
+            if kind == "params" and hasattr(c, "set_params"):
+                c.set_params(msg.get("params", {}))
+                self._event(EventKind.PARAMETER_CHANGE, "parameters changed", **msg)
+            elif kind == "stop":
+                self.request_stop("stop command")
+            elif hasattr(c, "command"):
+                c.command(msg)
+            else:
+                self._event(EventKind.NOTE, f"command ignored: {kind}", **msg)
+
+    def _link_status(self) -> None:
+        st, s = self.shm.status, getattr(self.board, "stats", None)
+        if s is None:
+            return
+        st["crc_errors"] = getattr(s, "crc_errors", 0)
+        st["drops"] = getattr(s, "drops", 0)
+        st["sequence_gaps"] = getattr(s, "sequence_gaps", 0)
+        st["reconnects"] = getattr(s, "reconnects", 0)
+        rtt = getattr(s, "rtt_ms", math.nan)
+        st["rtt_us"] = rtt * 1e3 if rtt == rtt else -1.0
+
+    # -- run -----------------------------------------------------------------------------------
+    def run(self, *, realtime: bool = False, rt_kwargs: dict[str, Any] | None = None) -> LoopResult:
+        """Run to the end; torque is zero on every way out. Exceptions from the controller or
+        the board are recorded in the result (``error``) after the torque is zeroed."""
+        st = self.shm.status
+        st["pid"] = os.getpid()
+        st["rate_hz"] = self.rate_hz
+        self._phase(LoopPhase.STARTING)
+        try:
+            if realtime:
+                self.rt_report = rt.acquire(**(rt_kwargs or {}))
+                g = RtGranted.NONE
+                r = self.rt_report
+                g |= RtGranted.SCHED_FIFO if r.sched_fifo else 0
+                g |= RtGranted.AFFINITY if r.affinity else 0
+                g |= RtGranted.MLOCKALL if r.mlockall else 0
+                g |= RtGranted.GC_FROZEN if r.gc_frozen else 0
+                st["rt"] = int(g)
+                self.result.rt = r.to_dict()
+            self._phase(LoopPhase.HANDSHAKE)
+            info = self.board.open()
+            st["connected"] = 1
+            self._event(EventKind.NOTE, "board connected", info=_todict(info))
+            if self.zero:
+                self._phase(LoopPhase.ZEROING)
+                self.board.zero()
+                st["zeroed"] = 1
+            self._ticks()
+            if self.result.reason == "":
+                self.result.reason = self._stop_reason or "stopped"
+            self._phase(LoopPhase.STOPPED)
+        except BaseException as e:  # noqa: BLE001 - zero torque first, then report
+            self._zero_torque()
+            self.result.error = f"{type(e).__name__}: {e}"
+            self.result.reason = self.result.reason or (
+                "interrupted" if isinstance(e, KeyboardInterrupt) else "error"
+            )
+            self.shm.set_error(self.result.error)
+            self._phase(LoopPhase.FAILED)
+            if not isinstance(e, Exception):
+                raise
+        finally:
+            self._zero_torque()
+            self.result.final_torque = (0.0, 0.0)
+            try:
+                self.result.link = _todict(getattr(self.board, "stats", {}))
+            except Exception:  # noqa: BLE001
+                pass
+            try:
+                self.board.close()
+            except Exception:  # noqa: BLE001
+                pass
+            st["connected"] = 0
+            self.result.estimator = self.estimator.stats()
+            self.result.ring_overflows = self.shm.frames.overflows
+            if self.rt_report is not None:
+                rt.release(self.rt_report)
+        return self.result
+
+    def _ticks(self) -> None:  # noqa: C901 - one tick, in order, on purpose
+        board, shm, est, hand, state = self.board, self.shm, self.estimator, self.hand, self.state
+        st = shm.status
+        ring = shm.frames
+        ctl = shm.control
+        ctl_word = shm._control_word
+        commands = shm.commands
+        controller, limiter = self.controller, self.limiter
+        virtual = self.virtual_time
+        period_ns = self.period_ns
+        nominal_dt = period_ns * 1e-9
+        late_ns = int(LATE_FRACTION * period_ns)
+        spin_ns = self.spin_ns
+        axis = self.axis
+        max_tau = self.max_tau
+        rest_ticks, ramp_ticks = self.rest_ticks, self.ramp_ticks
+        n_ticks = None if self.seconds is None else max(1, round(self.seconds * self.rate_hz))
+        res = self.result
+
+        # preallocated field views of the frame record
+        v = {name: ring.view(name) for name in ring.record.dtype.names}
+        f_t, f_tick, f_btime = v["t_ns"], v["tick"], v["board_time_us"]
+        f_enc, f_acc, f_gyr = v["encoder_counts"], v["imu_accel"], v["imu_gyro"]
+        f_cur, f_force, f_emg = v["motor_current"], v["force_sensor"], v["emg"]
+        f_q, f_qd, f_qdd = v["joint_angle"], v["joint_velocity"], v["joint_acceleration"]
+        f_bias, f_nis = v["accel_bias"], v["kf_innovation"]
+        f_p, f_v, f_a = v["hand_pos"], v["hand_vel"], v["hand_acc"]
+        f_tp, f_tv = v["target_pos"], v["target_vel"]
+        f_ex, f_trial, f_phase = v["exercise_id"], v["trial_index"], v["phase"]
+        f_tau, f_hf, f_if = v["joint_torque_cmd"], v["handle_force_cmd"], v["interaction_force"]
+        f_lvl, f_k, f_b = v["assist_level"], v["stiffness"], v["damping"]
+        f_safe, f_fault = v["safety_flags"], v["fault_flags"]
+        f_per, f_comp, f_over = v["period_us"], v["compute_us"], v["overrun"]
+        rest = np.full((rest_ticks, 2), np.nan)
+        tau = np.zeros(2)
+        sq, sqd, sqdd = state.q, state.qd, state.qdd
+        sp, sv, sa, sj = state.hand_pos, state.hand_vel, state.hand_acc, state.jacobian
+
+        monotonic_ns = time.monotonic_ns
+        sleep = time.sleep
+        t_start = monotonic_ns()
+        t_next = t_start
+        t_prev = t_start
+        last_seq: int | None = None
+        last_btime = -1
+        last_sample_ns = t_start
+        ramp_start = rest_ticks
+        prev_faults = 0
+        pending_skip = 0
+        paused = False
+        tick = 0
+        self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
+        while True:
+            # ---- wait for the deadline --------------------------------------------------------
+            if virtual:
+                now = monotonic_ns()
+                t_ns = t_start + tick * period_ns
+                period_meas = period_ns
+                lateness = 0
+            else:
+                rest_ns = t_next - spin_ns - monotonic_ns()
+                if rest_ns > 0:
+                    sleep(rest_ns * 1e-9)
+                now = monotonic_ns()
+                while now < t_next:
+                    now = monotonic_ns()
+                lateness = now - t_next
+                t_ns = now
+                period_meas = now - t_prev
+            t_prev = now
+            state.tick, state.t_ns = tick, t_ns
+            state.t = (t_ns - t_start) * 1e-9
+            # ---- flags and commands -----------------------------------------------------------
+            if ctl_word[0]:
+                if ctl[ESTOP]:
+                    self._zero_torque()
+                    st["estopped"] = 1
+                    if hasattr(limiter, "estop"):
+                        limiter.estop()
+                    self._event(EventKind.ESTOP, "emergency stop")
+                    res.reason = "estop"
+                    break
+                if ctl[STOP]:
+                    res.reason = self._stop_reason or "stop requested"
+                    break
+                p = bool(ctl[PAUSE])
+                if p != paused:
+                    paused = p
+                    self._event(
+                        EventKind.PAUSE if p else EventKind.RESUME, "paused" if p else "resumed"
+                    )
+                    self._phase(LoopPhase.PAUSED if p else LoopPhase.RUNNING)
+                    if not p:
+                        ramp_start = tick
+            elif paused:
+                paused = False
+                self._event(EventKind.RESUME, "resumed")
+                self._phase(LoopPhase.RUNNING)
+                ramp_start = tick
+            if commands.pending():
+                self._commands()
+            # ---- newest board state -----------------------------------------------------------
+            if virtual and tick > 0:
+                s = board.wait_state(last_seq, self.wait_timeout_s)
+            else:
+                s = board.latest()
+            fresh = s is not None and s.seq != last_seq
+            if s is None:
+                if tick * period_ns > 1e9 * max(1.0, self.wait_timeout_s) or virtual and tick:
+                    raise LoopError("no state from the board")
+            elif fresh:
+                a1, a2 = board.joint_angles(s)
+                acc = s.imu_accel
+                tan1, tan2 = float(acc[axis]), float(acc[3 + axis])
+                bt = s.board_time_us
+                if last_seq is None:
+                    est.reset((a1, a2))
+                else:
+                    dt = (bt - last_btime) * 1e-6 if bt > last_btime else nominal_dt
+                    if abs(tan1) >= self.accel_range:
+                        tan1 = math.nan
+                    if abs(tan2) >= self.accel_range:
+                        tan2 = math.nan
+                    est.step(dt, a1, a2, tan1, tan2)
+                if tick < rest_ticks:
+                    rest[tick, 0], rest[tick, 1] = tan1, tan2
+                last_seq, last_btime = s.seq, bt
+                last_sample_ns = now
+                sq[0], sq[1], sqd[0], sqd[1] = est.q1, est.q2, est.qd1, est.qd2
+                sqdd[0], sqdd[1] = est.qdd1, est.qdd2
+                # raw sensors into the frame
+                f_btime[0] = bt
+                c = s.encoder_counts
+                f_enc[0], f_enc[1] = c[0], c[1]
+                f_acc[:] = acc
+                f_gyr[:] = s.imu_gyro
+                f_cur[:] = s.motor_current
+                if s.force:
+                    f_force[:] = s.force[:2]
+                    state.interaction_force[:] = s.force[:2]
+                if s.emg:
+                    f_emg[:] = s.emg[:2]
+            else:
+                res.missed_samples += 1
+                q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
+                sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1] = q1, q2, w1, w2, al1, al2
+            state.fresh = fresh
+            ok = hand.update(sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1])
+            sp[0], sp[1], sv[0], sv[1], sa[0], sa[1] = (
+                hand.x,
+                hand.y,
+                hand.vx,
+                hand.vy,
+                hand.ax,
+                hand.ay,
+            )
+            sj[0, 0], sj[0, 1], sj[1, 0], sj[1, 1] = hand.j00, hand.j01, hand.j10, hand.j11
+            faults = int(getattr(board, "faults", 0))
+            if not ok:
+                faults |= Fault.ESTIMATE_OUT_OF_BOUNDS
+            state.faults, state.dt, state.paused = faults, period_meas * 1e-9, paused
+            # ---- control ----------------------------------------------------------------------
+            safety = 0
+            out = None
+            if tick >= rest_ticks:
+                if tick == rest_ticks:
+                    b1 = rest_bias(rest[:, 0])
+                    b2 = rest_bias(rest[:, 1])
+                    est.reset((sq[0], sq[1]), (b1, b2))
+                    self._phase(LoopPhase.RAMP)
+                    self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
+                try:
+                    out = controller.step(state, state.dt)
+                except Exception as e:
+                    faults |= Fault.CONTROLLER_EXCEPTION
+                    self._zero_torque()
+                    f_fault[0] = faults
+                    self._event(EventKind.FAULT, f"controller raised {type(e).__name__}: {e}")
+                    raise
+                ct = out.tau
+                tau[0], tau[1] = float(ct[0]), float(ct[1])
+                if tau[0] != tau[0] or tau[1] != tau[1]:
+                    tau[0] = tau[1] = 0.0
+                    safety |= Safety.ZERO_TORQUE
+                safety |= int(getattr(out, "flags", 0))
+                tau_l, lf = limiter.apply(tau, state)
+                safety |= int(lf)
+                t1, t2 = float(tau_l[0]), float(tau_l[1])
+                if t1 > max_tau:
+                    t1, safety = max_tau, safety | Safety.TORQUE_LIMIT
+                elif t1 < -max_tau:
+                    t1, safety = -max_tau, safety | Safety.TORQUE_LIMIT
+                if t2 > max_tau:
+                    t2, safety = max_tau, safety | Safety.TORQUE_LIMIT
+                elif t2 < -max_tau:
+                    t2, safety = -max_tau, safety | Safety.TORQUE_LIMIT
+                k = tick - ramp_start
+                if k < ramp_ticks:
+                    g = max(0.0, k / ramp_ticks)
+                    t1, t2 = t1 * g, t2 * g
+                    safety |= Safety.RAMP
+                elif k == ramp_ticks:
+                    self._phase(LoopPhase.RUNNING)
+                if paused or faults:
+                    t1 = t2 = 0.0
+                    safety |= Safety.ZERO_TORQUE
+                enable = not paused
+            else:
+                t1 = t2 = 0.0
+                safety |= Safety.ZERO_TORQUE
+                enable = False
+            # ---- torques out ------------------------------------------------------------------
+            sent_faults = board.send_torque((t1, t2), enable)
+            if sent_faults:
+                faults |= int(sent_faults)
+            if faults and not prev_faults:
+                res.faults_seen += 1
+                self._event(
+                    EventKind.FAULT,
+                    getattr(board, "fault_reason", "") or f"fault {Fault(faults)!r}",
+                    faults=faults,
+                )
+            elif prev_faults and not faults:
+                ramp_start = tick  # ramp back in after a fault clears
+            prev_faults = faults
+            # ---- the frame ----------------------------------------------------------------------
+            f_t[0], f_tick[0] = t_ns, tick
+            f_q[0], f_q[1], f_qd[0], f_qd[1] = sq[0], sq[1], sqd[0], sqd[1]
+            f_qdd[0], f_qdd[1] = sqdd[0], sqdd[1]
+            f_bias[0], f_bias[1], f_nis[0], f_nis[1] = est.bias1, est.bias2, est.nis1, est.nis2
+            f_p[0], f_p[1], f_v[0], f_v[1], f_a[0], f_a[1] = (
+                sp[0],
+                sp[1],
+                sv[0],
+                sv[1],
+                sa[0],
+                sa[1],
+            )
+            f_tau[0], f_tau[1] = t1, t2
+            if out is not None:
+                tp, tv, hf = out.target_pos, out.target_vel, out.force
+                f_tp[0], f_tp[1], f_tv[0], f_tv[1] = tp[0], tp[1], tv[0], tv[1]
+                f_hf[0], f_hf[1] = hf[0], hf[1]
+                f_ex[0], f_trial[0], f_phase[0] = out.exercise_id, out.trial_index, out.phase
+                f_lvl[0], f_k[0], f_b[0] = out.assist_level, out.stiffness, out.damping
+                fi = state.interaction_force
+                f_if[0], f_if[1] = fi[0], fi[1]
+                if out.events:
+                    for e in out.events:
+                        e.setdefault("t_ns", t_ns)
+                        e.setdefault("tick", tick)
+                        e.setdefault("trial_index", int(out.trial_index))
+                        shm.events.push_json(e)
+                    out.events.clear()
+                scr = out.screen
+                if scr is None:
+                    st["screen_on"] = 0
+                else:
+                    st["screen"] = scr
+                    st["screen_on"] = 1
+            else:
+                f_tp[0] = f_tp[1] = math.nan
+                f_trial[0] = -1
+            f_safe[0], f_fault[0] = safety, faults
+            late = lateness > late_ns or pending_skip > 0
+            f_per[0] = period_meas * 1e-3
+            f_over[0] = 1 if late else 0
+            if late:
+                res.overruns += 1
+            pending_skip = 0
+            f_comp[0] = (monotonic_ns() - now) * 1e-3
+            if not ring.push():
+                st["ring_overflows"] = ring.overflows
+            st["tick"], st["t_ns"], st["fault_flags"], st["safety_flags"] = (
+                tick,
+                t_ns,
+                faults,
+                safety,
+            )
+            if tick % 250 == 0:
+                self._link_status()
+                st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
+            tick += 1
+            res.ticks = tick
+            if out is not None and out.done:
+                res.reason = "end of plan"
+                break
+            if n_ticks is not None and tick >= n_ticks:
+                res.reason = "duration reached"
+                break
+            # ---- next deadline ----------------------------------------------------------------
+            if not virtual:
+                t_next += period_ns
+                end = monotonic_ns()
+                if end > t_next:
+                    skip = (end - t_next) // period_ns + 1
+                    t_next += skip * period_ns
+                    res.skipped_deadlines += skip
+                    pending_skip = skip
+        self._phase(LoopPhase.STOPPING)
+        st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
+        self._link_status()
+
+
+def _todict(obj: Any) -> dict[str, Any]:
+    if obj is None:
+        return {}
+    if isinstance(obj, dict):
+        return dict(obj)
+    if hasattr(obj, "to_dict"):
+        return obj.to_dict()
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    return {"value": str(obj)}
+
+
+# --- the control process ---------------------------------------------------------------------
+@dataclass
+class LoopSpec:
+    """Everything the control process needs, picklable (spawn)."""
+
+    cfg: Config
+    url: str
+    shm_name: str
+    seconds: float | None = None
+    rate_hz: float | None = None
+    controller: PluginSpec = None
+    limiter: PluginSpec = None
+    realtime: bool = True
+    rt_kwargs: dict[str, Any] = field(default_factory=dict)
+    virtual_time: bool = False
+    zero: bool = True
+    board_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+def build_loop(spec: LoopSpec, shm: LoopShm, board: Any = None) -> ControlLoop:
+    """The loop of ``spec`` with its board, controller and limiter built here (in the child)."""
+    cfg = spec.cfg
+    if board is None:
+        from rehabdata.drivers.board import BoardDriver
+
+        board = BoardDriver(spec.url, cfg, **spec.board_kwargs)
+    cf, ck = resolve(spec.controller, DEFAULT_CONTROLLER)
+    lf, lk = resolve(spec.limiter, default_limiter_spec())
+    return ControlLoop(
+        cfg,
+        board,
+        shm=shm,
+        controller=cf(cfg, **ck),
+        limiter=lf(cfg, **lk),
+        rate_hz=spec.rate_hz,
+        seconds=spec.seconds,
+        virtual_time=spec.virtual_time,
+        zero=spec.zero,
+    )
+
+
+def _child_main(spec: LoopSpec, conn: Any) -> None:
+    """Entry point of the control process."""
+    shm = LoopShm.attach(spec.shm_name)
+    loop: ControlLoop | None = None
+    code = 0
+    try:
+        loop = build_loop(spec, shm)
+
+        def on_signal(signum: int, frame: Any) -> None:
+            loop.request_stop(f"signal {signal.Signals(signum).name}")
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        res = loop.run(realtime=spec.realtime, rt_kwargs=spec.rt_kwargs)
+        code = 1 if res.error else 0
+        if res.error:
+            sys.stderr.write(f"rehab control loop: {res.error}\n")
+        conn.send(res.to_dict())
+    except BaseException as e:  # noqa: BLE001 - report, never a silent death
+        msg = f"{type(e).__name__}: {e}"
+        shm.set_error(msg)
+        shm.status["phase"] = int(LoopPhase.FAILED)
+        sys.stderr.write(f"rehab control loop: {msg}\n")
+        if not isinstance(e, RehabError):
+            traceback.print_exc(file=sys.stderr)
+        try:
+            conn.send({"error": msg, "reason": "error"})
+        except Exception:  # noqa: BLE001
+            pass
+        code = 1
+    finally:
+        conn.close()
+        shm.close()
+    sys.exit(code)
+
+
+class ControlProcess:
+    """Handle of the control process started by :func:`start_control_process`."""
+
+    def __init__(self, proc: Any, conn: Any, shm: LoopShm) -> None:
+        self.process, self._conn, self.shm = proc, conn, shm
+        self.result: dict[str, Any] | None = None
+
+    @property
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def stop(self, timeout: float = 5.0) -> dict[str, Any]:
+        """Ask the loop to stop (control flag, then SIGTERM, then kill) and collect its result."""
+        self.shm.request_stop()
+        self.join(timeout)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.join(timeout)
+        if self.process.is_alive():
+            self.process.kill()
+            self.join(timeout)
+        return self.result or {}
+
+    def join(self, timeout: float | None = None) -> dict[str, Any] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.result is None:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if self._conn.poll(left if left is not None else 0.1):
+                try:
+                    self.result = self._conn.recv()
+                except EOFError:
+                    self.result = {"error": "control process ended without a result"}
+            elif not self.process.is_alive():
+                if not self._conn.poll(0.05):
+                    self.result = {"error": f"control process exit code {self.process.exitcode}"}
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        self.process.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return self.result
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.process.exitcode
+
+
+def start_control_process(spec: LoopSpec, shm: LoopShm) -> ControlProcess:
+    """Start the control loop in a ``spawn`` child; ``shm`` must exist (the parent owns it)."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    spec = dataclasses.replace(spec, shm_name=shm.name)
+    proc = ctx.Process(target=_child_main, args=(spec, child), name="rehab-control", daemon=True)
+    proc.start()
+    child.close()
+    return ControlProcess(proc, parent, shm)
