@@ -281,17 +281,31 @@ class BoardDriver:
             self.link.heartbeat()
         return self._state
 
-    def wait_state(self, newer_than: int | None, timeout_s: float) -> P.State | None:
-        """Block up to ``timeout_s`` (wall) for a state whose seq differs from ``newer_than``."""
+    def wait_state(self, timeout_s: float, for_cmd: int | None = None) -> P.State | None:
+        """Block up to ``timeout_s`` (wall) for a new state report and return the newest state.
+
+        With ``for_cmd``, wait for the state that answers torque command ``for_cmd`` (its
+        ``cmd_seq``), as a lock-step emulator sends; otherwise for any state newer than the
+        current one. Returns the newest state (possibly old) when the time runs out.
+        """
         deadline = time.monotonic() + timeout_s
+        old = self._state
         while True:
             s = self.latest()
-            if s is not None and s.seq != newer_than:
+            if s is not None and (
+                (for_cmd is None and s is not old)
+                or (for_cmd is not None and ((s.cmd_seq - for_cmd) & 0xFFFFFFFF) < 0x80000000)
+            ):
                 return s
             left = deadline - time.monotonic()
             if left <= 0:
                 return s
             self.link.wait(min(left, 0.002))
+
+    def step(self, tau: Any, enable: bool = True, timeout_s: float = 0.5) -> P.State | None:
+        """Lock-step tick: send torques, then wait for the state that answers them."""
+        self.send_torque(tau, enable)
+        return self.wait_state(timeout_s, for_cmd=self._seq)
 
     # -- commanding ----------------------------------------------------------------------
     def send_torque(self, tau: Any, enable: bool = True) -> int:

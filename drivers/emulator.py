@@ -33,6 +33,7 @@ import itertools
 import os
 import select
 import socket
+import struct
 import tempfile
 import threading
 import time
@@ -391,6 +392,8 @@ class FirmwareEmulator:
         if r.has_emg:
             caps |= P.Capability.EMG
         self.capabilities = int(caps)
+        self._has_force = bool(r.has_force_sensor)
+        self._has_emg = bool(r.has_emg)
         self._scale = 2 * np.pi / (r.encoder_cpr * r.gear_ratio)
         self._direct_port: DirectPort | None = None
         if transport == "pty":
@@ -438,6 +441,8 @@ class FirmwareEmulator:
         self.count_offset = np.asarray(self.sim.sensors().encoder_counts, dtype=np.int64).copy()
         self.offsets = (0.0, 0.0)
         self.stuck_counts: tuple[int, int] | None = None
+        self._stuck_until = -1.0
+        self._sat_until = -1.0
         self.sim.command(np.zeros(2), False)
 
     @property
@@ -542,18 +547,34 @@ class FirmwareEmulator:
         self.applied_on = on and bool(self.tau[0] or self.tau[1])
 
     def _advance(self, duration: float) -> None:
-        """Integrate ``duration`` in whole substeps of dt, enforcing the watchdog per substep."""
+        """Integrate ``duration`` in whole substeps of dt, enforcing the watchdog per substep.
+
+        While the watchdog cannot trip and no event is due within ``duration``, the substeps
+        go to the simulator in one call (same result, less overhead).
+        """
         sim = self.sim
         dt = self.dt
-        for _ in range(max(1, round(duration / dt))):
+        n = max(1, round(duration / dt))
+        t = float(sim.t)
+        end = t + n * dt
+        ev = self._next_event_s
+        if (self.tripped or end - self.last_cmd_s <= self.watchdog_s + 1e-9) and (
+            ev is None or end - self._t0 < ev
+        ):
+            sim.advance(n * dt)
+            if self.applied_on:
+                self._torque_until = float(sim.t)
+            return
+        for _ in range(n):
             t = float(sim.t)
             if not self.tripped and t + dt - self.last_cmd_s > self.watchdog_s + 1e-9:
                 self._trip(t)
             sim.advance(dt)
             if self.applied_on:
                 self._torque_until = float(sim.t)
-            if self.faults.events:
+            if ev is not None:
                 self._events()
+                ev = self._next_event_s
 
     def _trip(self, t: float) -> None:
         self.tripped = True
@@ -569,6 +590,13 @@ class FirmwareEmulator:
         self._out(
             P.encode(P.FaultReport(self.seq, self._board_us(), int(Fault.WATCHDOG), 1)),
         )
+
+    @property
+    def _next_event_s(self) -> float | None:
+        for e in self.faults.events:
+            if not e.done:
+                return e.at_s
+        return None
 
     def _events(self) -> None:
         for e in self.faults.events:
@@ -625,20 +653,21 @@ class FirmwareEmulator:
         if not self.streaming:
             return
         s = self.sim.sensors()
-        raw = np.asarray(s.encoder_counts, dtype=np.int64)
         t = float(self.sim.t)
-        faults = int(getattr(s, "faults", 0))
-        if self.stuck_counts is not None and t < getattr(self, "_stuck_until", 0.0):
-            raw = np.asarray(self.stuck_counts, dtype=np.int64)
-        else:
-            self.stuck_counts = None
-        counts = raw - self.count_offset
-        accel = np.asarray(s.imu_accel, dtype=float)
-        if t < getattr(self, "_sat_until", -1.0):
+        faults = int(s.faults)
+        raw = s.encoder_counts
+        if self.stuck_counts is not None:
+            if t < self._stuck_until:
+                raw = self.stuck_counts
+            else:
+                self.stuck_counts = None
+        off = self.count_offset
+        accel = s.imu_accel.tolist()
+        if t < self._sat_until:
             rng = self.cfg.sensors.accel_range
-            accel = np.where(accel >= 0, rng, -rng)
+            accel = [rng if a >= 0 else -rng for a in accel]
             faults |= int(Fault.IMU_SATURATED)
-        status = int(getattr(s, "status", 0))
+        status = int(s.status)
         if self.enable and not self.tripped:
             status |= P.Status.ENABLED
         if self.zeroed:
@@ -647,28 +676,30 @@ class FirmwareEmulator:
             status |= P.Status.WATCHDOG
         if self.board_s < 0.1:
             status |= P.Status.BOOTED
-        force = (
-            tuple(np.asarray(s.force_sensor, float)[:2].tolist())
-            if self.cfg.robot.has_force_sensor
-            else ()
-        )
-        emg = tuple(np.asarray(s.emg, float)[:2].tolist()) if self.cfg.robot.has_emg else ()
+        extra = []
+        if self._has_force:
+            extra += s.force_sensor[:2].tolist()
+        if self._has_emg:
+            extra += s.emg[:2].tolist()
         self.seq = (self.seq + 1) & 0xFFFFFFFF
-        st = P.State(
+        head = P.STATE_HEAD.pack(
             self.seq,
             self._board_us(),
-            (int(counts[0]), int(counts[1])),
-            tuple(accel.tolist()),
-            tuple(np.asarray(s.imu_gyro, float).tolist()),
-            tuple(np.asarray(s.motor_current, float).tolist()),
+            int(raw[0]) - int(off[0]),
+            int(raw[1]) - int(off[1]),
+            *accel,
+            *s.imu_gyro.tolist(),
+            *s.motor_current.tolist(),
             status & 0xFFFF,
             faults & 0xFFFFFFFF,
             self.cmd_seq,
-            force,
-            emg,
+            2 if self._has_force else 0,
+            2 if self._has_emg else 0,
         )
+        if extra:
+            head += struct.pack(f"<{len(extra)}f", *extra)
         self.states_sent += 1
-        self._out(P.encode(st))
+        self._out(P.frame(P.MsgType.STATE, head))
 
     def _out(self, frame: bytes) -> None:
         f = self.faults
