@@ -530,7 +530,7 @@ class ControlLoop:
                 self._commands()
             # ---- newest board state -----------------------------------------------------------
             if virtual and tick > 0:
-                s = board.wait_state(last_seq, self.wait_timeout_s)
+                s = board.wait_state(timeout_s=self.wait_timeout_s, for_cmd=board.last_sent[0])
             else:
                 s = board.latest()
             fresh = s is not None and s.seq != last_seq

@@ -1,0 +1,272 @@
+"""``rehab run``: the control loop on the simulator (or a board) with its timing figures.
+
+``rehab run --sim [--rate HZ] --seconds S --json`` starts the firmware emulator over a
+pseudo-terminal in wall-clock time in this process, the control loop in a spawned real-time
+process that opens the pty like a serial device, drains the frame ring here, and prints the
+timing figures (keys in :data:`TIMING_KEYS`). ``--virtual`` runs the emulator in lock-step
+virtual time instead (as fast as possible; the recorded period is the nominal one).
+
+Extension points (for ``--plan FILE | --exercise E --level N``): :func:`add_controller_options`
+adds options, :func:`controller_spec` turns them into the loop's controller plug-in, and
+:func:`extra_figures` adds keys computed from the frames and events of the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from rehabdata.cli import add_json
+from rehabdata.config import Config, load_config
+from rehabdata.errors import UserError
+from rehabdata.loop import (
+    DEFAULT_CONTROLLER,
+    LoopSpec,
+    PluginSpec,
+    start_control_process,
+    timing_summary,
+)
+from rehabdata.ring import LoopShm
+
+TIMING_KEYS = (
+    "rate_hz_achieved",
+    "rate_error_pct",
+    "period_error_p99_ms",
+    "missed_deadline_pct",
+    "tick_compute_median_us",
+    "tick_compute_p99_us",
+    "ring_overflows",
+)
+
+
+# --- extension points --------------------------------------------------------------------------
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """Options that choose the controller (the plan runner adds its own here)."""
+    p.add_argument(
+        "--hold",
+        action="store_true",
+        help="softly hold the start pose instead of the default zero torque",
+    )
+
+
+def controller_spec(args: argparse.Namespace, cfg: Config) -> PluginSpec:
+    """The controller plug-in for these options (built inside the control process)."""
+    return (DEFAULT_CONTROLLER, {"mode": "hold" if args.hold else "zero"})
+
+
+def extra_figures(
+    args: argparse.Namespace, cfg: Config, frames: np.ndarray, events: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """Keys beyond the timing figures (e.g. tracking error of a plan)."""
+    return {}
+
+
+# --- the command ------------------------------------------------------------------------------
+def with_rate(cfg: Config, rate_hz: float | None) -> Config:
+    if rate_hz is None:
+        return cfg
+    if not 50.0 <= rate_hz <= 2000.0:
+        raise UserError(f"--rate {rate_hz:g} is out of range [50, 2000] Hz")
+    return dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=rate_hz))
+
+
+def run_sim(
+    cfg: Config,
+    seconds: float,
+    *,
+    controller: PluginSpec = None,
+    limiter: PluginSpec = None,
+    realtime: bool | None = None,
+    virtual: bool = False,
+    faults: str | None = None,
+    seed: int = 0,
+    cpu: int | None = -1,
+    progress: bool = False,
+) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any]]:
+    """Run the loop process against the emulator over a pty; returns (frames, events, info)."""
+    from rehabdata.drivers.emulator import emulator_for
+
+    if seconds <= 0:
+        raise UserError(f"--seconds must be positive, not {seconds:g}")
+    emu = emulator_for(
+        cfg,
+        seed=seed,
+        transport="pty",
+        time_mode="lockstep" if virtual else "wall",
+        faults=faults,
+    )
+    url = emu.start()
+    shm = LoopShm.create(cfg.control.ring_frames)
+    chunks: list[np.ndarray] = []
+    events: list[dict[str, Any]] = []
+    proc = None
+    try:
+        spec = LoopSpec(
+            cfg=cfg,
+            url=url,
+            shm_name=shm.name,
+            seconds=seconds,
+            controller=controller,
+            limiter=limiter,
+            realtime=cfg.control.realtime if realtime is None else realtime,
+            rt_kwargs={"cpu": cpu},
+            virtual_time=virtual,
+        )
+        proc = start_control_process(spec, shm)
+        st = shm.status
+        screen_on = False
+        t_report = time.monotonic() + 1.0
+        while True:
+            try:
+                alive = proc.alive
+                chunks.append(shm.frames.read())
+                events += shm.events.pop_json()
+                on = bool(st["screen_on"])
+                if on or screen_on:
+                    emu.show_target(np.array(st["screen"]) if on else None)
+                    screen_on = on
+                if progress and time.monotonic() > t_report:
+                    t_report += 1.0
+                    sys.stderr.write(f"\rtick {int(st['tick'])}  ")
+                    sys.stderr.flush()
+                if not alive:
+                    break
+                time.sleep(0.02)
+            except KeyboardInterrupt:
+                shm.request_stop()
+        result = proc.join(5.0) or {}
+        chunks.append(shm.frames.read())
+        events += shm.events.pop_json()
+        status = shm.status_dict()
+    finally:
+        if proc is not None and proc.alive:
+            proc.stop()
+        if progress:
+            sys.stderr.write("\n")
+        emu.stop()
+        shm.close()
+        shm.unlink()
+    frames = np.concatenate(chunks) if chunks else np.zeros(0)
+    info = {
+        "result": result,
+        "status": status,
+        "emulator": emu.report(),
+        "exitcode": proc.exitcode if proc is not None else None,
+        "last_torque": list(getattr(emu, "tau", [0.0, 0.0])),
+        "torque_enabled_at_end": bool(getattr(emu, "enable", False)),
+    }
+    return frames, events, info
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
+    if not args.sim:
+        raise UserError("only --sim is supported so far: add --sim to run on the simulator")
+    cfg = with_rate(load_config(args.config), args.rate)
+    frames, events, info = run_sim(
+        cfg,
+        args.seconds,
+        controller=controller_spec(args, cfg),
+        realtime=False if args.no_realtime else None,
+        virtual=args.virtual,
+        faults=args.faults,
+        seed=args.seed,
+        cpu=None if args.cpu is None or args.cpu < -1 else args.cpu,
+        progress=not args.json,
+    )
+    res = info["result"]
+    out: dict[str, Any] = {
+        "ok": not res.get("error"),
+        "mode": "virtual" if args.virtual else "wall",
+    }
+    timing = timing_summary(frames, cfg.control.rate_hz, res.get("skipped_deadlines", 0))
+    out.update({k: timing.get(k) for k in TIMING_KEYS if k != "ring_overflows"})
+    out["ring_overflows"] = int(info["status"].get("ring_overflows", 0))
+    out.update(
+        {
+            "rate_hz": cfg.control.rate_hz,
+            "seconds": args.seconds,
+            "ticks": int(len(frames)),
+            "period_error_median_ms": timing.get("period_error_median_ms"),
+            "period_error_max_ms": timing.get("period_error_max_ms"),
+            "tick_compute_max_us": timing.get("tick_compute_max_us"),
+            "skipped_deadlines": res.get("skipped_deadlines", 0),
+            "missed_samples": res.get("missed_samples", 0),
+            "reason": res.get("reason", ""),
+            "error": res.get("error", ""),
+            "realtime": res.get("rt", {}),
+            "events": len(events),
+            "torque_zero_at_end": not info["torque_enabled_at_end"],
+            "link": {
+                k: res.get("link", {}).get(k)
+                for k in ("crc_errors", "drops", "sequence_gaps", "reconnects", "rtt_ms_mean")
+            },
+        }
+    )
+    est = res.get("estimator", {})
+    if est:
+        out["estimator"] = {
+            j: {k: d[k] for k in ("fast_steps", "full_steps", "gated", "nis_mean")}
+            for j, d in est.items()
+        }
+    out.update(extra_figures(args, cfg, frames, events))
+    return out
+
+
+def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
+    def g(k: str, fmt: str) -> str:
+        v = result.get(k)
+        return "n/a" if v is None else format(v, fmt)
+
+    print(
+        f"{result['mode']} clock, {result['ticks']} ticks at {result['rate_hz']:g} Hz "
+        f"({result['reason'] or 'ended'})"
+    )
+    print(
+        f"  rate achieved      {g('rate_hz_achieved', '.4f')} Hz "
+        f"(error {g('rate_error_pct', '.4f')} %)"
+    )
+    print(
+        f"  period error       p99 {g('period_error_p99_ms', '.3f')} ms, "
+        f"max {g('period_error_max_ms', '.3f')} ms"
+    )
+    print(f"  missed deadlines   {g('missed_deadline_pct', '.3f')} %")
+    print(
+        f"  tick compute       median {g('tick_compute_median_us', '.1f')} us, "
+        f"p99 {g('tick_compute_p99_us', '.1f')} us"
+    )
+    print(f"  ring overflows     {result['ring_overflows']}")
+    rtd = result.get("realtime") or {}
+    if rtd:
+        refused = rtd.get("refused") or {}
+        print(
+            f"  real-time          fifo={rtd.get('sched_fifo')} cpu={rtd.get('affinity')} "
+            f"mlock={rtd.get('mlockall')} gc={rtd.get('gc_frozen')}"
+            + (f"  not granted: {refused}" if refused else "")
+        )
+    if result.get("error"):
+        print(f"  error: {result['error']}")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the real-time control loop (on the simulator: --sim)")
+    p.add_argument("--sim", action="store_true", help="the simulator over a pseudo-terminal")
+    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default: config)")
+    p.add_argument("--seconds", type=float, default=10.0, metavar="S", help="run time (10)")
+    p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
+    p.add_argument(
+        "--virtual", action="store_true", help="lock-step virtual time (as fast as possible)"
+    )
+    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO etc.")
+    p.add_argument(
+        "--cpu", type=int, default=-1, metavar="N", help="pin the loop to CPU N (-1: last, -2: no)"
+    )
+    p.add_argument("--faults", metavar="SPEC", help="emulator fault injection, e.g. drop=1e-3")
+    p.add_argument("--seed", type=int, default=0, help="simulator and patient seed")
+    add_controller_options(p)
+    add_json(p)
+    p.set_defaults(func=_run, render=_render)
