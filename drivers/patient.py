@@ -352,7 +352,9 @@ class VirtualPatient:
         ax_ = ay_ = 0.0
         if self._active:
             self._active_time += dt
-            s = self.strength()
+            s = 1.0 - p.weakness
+            if p.fatigue > 0.0:
+                s *= 1.0 - p.fatigue * (1.0 - math.exp(-self._active_time / p.fatigue_time))
             xd, yd, vxd, vyd, axd, ayd = self.intention(t)
             m = p.mass
             k = p.stiffness
@@ -389,6 +391,9 @@ class VirtualPatient:
         return fx, fy
 
     def _spasm_force(self, t: float) -> tuple[float, float]:
+        if not self._spasms and t < self._next_spasm:
+            self.in_spasm = False
+            return 0.0, 0.0
         p = self.params
         rng = self._spasm_rng
         while t >= self._next_spasm:
