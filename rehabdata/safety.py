@@ -11,10 +11,12 @@ order:
    ``min_dexterity`` the controller's force is scaled down by dexterity/min_dexterity and the
    hand is damped, harder when moving fast), workspace wall (WORKSPACE_WALL: a spring-damper
    beyond the user ellipse grown by ``workspace_margin``; the controller may not push outward);
-3. joint-space soft walls ``joint_margin_deg`` inside the joint limits (JOINT_WALL) and, for the
+3. torque limit on the controller's torques, scaling the vector to keep its direction
+   (TORQUE_LIMIT);
+4. joint-space soft walls ``joint_margin_deg`` inside the joint limits (JOINT_WALL) and, for the
    five-bar, inside the 30-150 deg proximal-distal stops (STOP_WALL): the controller's torque
-   into the wall is removed and a spring-damper wall pushes back;
-4. per-joint torque limit, scaling the vector to keep its direction (TORQUE_LIMIT).
+   into the wall is removed and a spring-damper wall pushes back; the walls come after the
+   scaling so they keep full authority, and the sum is clipped per joint to the limit.
 
 Passivity bound (FIELD-NOTES "Virtual walls at 250 Hz"). The classic passivity condition of a
 sampled wall (Colgate & Schenkel 1997) is ``b > K T / 2 + |B|``; it assumes a backward-difference
@@ -140,6 +142,12 @@ class SafetyLimiter:
         # braking damping for the speed limit and singularity guard, within what the loop
         # period allows for the smallest plausible moving mass (0.5 kg): B T / m < 1
         self.b_brake = min(40.0, 0.5 / self.period)
+        r = cfg.robot
+        # joint inertia estimate for the braking zone (rotor through the gearbox, links, handle
+        # and a 2 kg arm at the reach of the first link)
+        base = r.rotor_inertia * r.gear_ratio**2 + r.link_mass * r.l1**2 / 3
+        self.inertia_min = base + (r.link_mass + r.handle_mass) * r.l1**2  # no arm: damping
+        self.inertia = base + (r.link_mass + r.handle_mass + 2.0) * r.l1**2  # with arm: speed
         self.estopped = False
         self.count = 0
 
@@ -229,20 +237,46 @@ class SafetyLimiter:
         f_tot = f + extra
         # tau = Jx^T F (left as is where Jx is singular; the torque limit still applies)
         t = np.where(ok[:, None], np.einsum("nji,nj->ni", jx, f_tot), t)
-        # 3. joint soft walls and stop walls
-        t, flags = self._joint_walls(t, q, qd, flags)
-        # 4. torque limit (keep direction)
+        # 3. torque limit on the controller's part, keeping its direction
         m = np.max(np.abs(t), axis=1)
         big = m > self.tau_max
         if big.any():
             t[big] *= (self.tau_max / m[big])[:, None]
             flags[big] |= np.uint32(Safety.TORQUE_LIMIT)
+        # 4. joint soft walls and stop walls (they take priority), then a per-joint clip
+        t, flags = self._joint_walls(t, q, qd, flags)
+        over = np.abs(t) > self.tau_max
+        if over.any():
+            t = np.clip(t, -self.tau_max, self.tau_max)
+            flags[over.any(axis=1)] |= np.uint32(Safety.TORQUE_LIMIT)
+        t[bad] = 0.0
         self.count += int(np.count_nonzero(flags))
         return (t[0], int(flags[0])) if single else (t, flags)
+
+    def _brake(self, t, flags, bit, depth, grad, rate):
+        """Braking zone before a soft wall: moving towards the hard limit faster than the
+        wall and the torque limit could stop (w_allow = sqrt(a d), a = tau_max / (2 I_max)) is
+        damped with B = 0.8 I_min / T (passive: damping only, B T / I < 1 for any I >= I_min)."""
+        dist = self.margin - depth  # to the hard limit
+        zone = (depth > -2.0 * self.margin) & (rate < 0)
+        if not zone.any():
+            return t, flags
+        w_allow = np.sqrt(np.maximum(dist, 0.0) * self.tau_max / (2.0 * self.inertia))
+        excess = np.maximum(-rate - w_allow, 0.0)
+        act = zone & (excess > 0)
+        if act.any():
+            into = _dot(t, grad)
+            g2 = np.maximum(_dot(grad, grad), 1e-12)
+            rem = act & (into < 0)
+            t[rem] -= (into[rem] / g2[rem])[:, None] * grad[rem]
+            t[act] += (0.8 * self.inertia_min / self.period * excess[act])[:, None] * grad[act]
+            flags[act] |= np.uint32(bit)
+        return t, flags
 
     def _wall(self, t, flags, bit, depth, grad, rate):
         """Add a one-sided spring-damper wall on a coordinate c with gradient ``grad`` = dc/dq,
         ``depth`` > 0 inside the wall (c pushed the wrong way), ``rate`` = dc/dt."""
+        t, flags = self._brake(t, flags, bit, depth, grad, rate)
         inside = depth > 0
         if not inside.any():
             return t, flags
@@ -272,7 +306,7 @@ class SafetyLimiter:
         if r.name == "fivebar":
             gam = np.atleast_2d(r.distal_angles(q))
             near = np.any(
-                (gam < r.stop_min + self.margin) | (gam > r.stop_max - self.margin), axis=1
+                (gam < r.stop_min + 3 * self.margin) | (gam > r.stop_max - 3 * self.margin), axis=1
             )
             if not near.any():
                 return t, flags
@@ -291,8 +325,8 @@ class SafetyLimiter:
             for k in range(2):
                 g = grad[:, k, :]
                 rate = _dot(g, qd)
-                d_lo = np.where(near, r.stop_min + self.margin - gam[:, k], 0.0)
-                d_hi = np.where(near, gam[:, k] - (r.stop_max - self.margin), 0.0)
+                d_lo = np.where(near, r.stop_min + self.margin - gam[:, k], -9.0)
+                d_hi = np.where(near, gam[:, k] - (r.stop_max - self.margin), -9.0)
                 t, flags = self._wall(t, flags, Safety.STOP_WALL, d_lo, g, rate)
                 t, flags = self._wall(t, flags, Safety.STOP_WALL, d_hi, -g, -rate)
         return t, flags
