@@ -341,7 +341,7 @@ class LossEpisode:
 
     @property
     def torque_after_loss_ms(self) -> float:
-        return max(0.0, self.torque_until_s - self.last_cmd_s) * 1e3
+        return round(max(0.0, self.torque_until_s - self.last_cmd_s) * 1e3, 6)  # to the ns
 
 
 class FirmwareEmulator:
@@ -421,6 +421,7 @@ class FirmwareEmulator:
         self.disconnects = 0
         self.write_failures = 0
         self.episodes: list[LossEpisode] = []
+        self.crash = ""
         self.log: list[dict[str, Any]] = []
         self._delayed: list[tuple[float, bytes]] = []
         self._disconnected_until = -1.0
@@ -742,9 +743,20 @@ class FirmwareEmulator:
             return self.url
         self._running = True
         target = self._run_wall if self.time_mode == "wall" else self._run_lockstep
-        self._thread = threading.Thread(target=target, name="firmware-emulator", daemon=True)
+        self._thread = threading.Thread(
+            target=self._guard, args=(target,), name="firmware-emulator", daemon=True
+        )
         self._thread.start()
         return self.url
+
+    def pause(self) -> None:
+        """Stop physics and state reports but keep the port open (to drain the wire)."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        with self.lock:
+            self.streaming = False
 
     def stop(self) -> None:
         self._running = False
@@ -765,10 +777,18 @@ class FirmwareEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def _guard(self, target: Any) -> None:
+        try:
+            target()
+        except Exception as e:  # a firmware crash: record it, the tests look for it
+            self.crash = f"{type(e).__name__}: {e}"
+            self._note("crash", error=self.crash)
+            raise
+
     def _wait_input(self, timeout: float) -> bytes:
         fd = self.transport.fileno()
         if fd < 0:
-            time.sleep(timeout)
+            time.sleep(max(0.0, min(timeout, 0.05)))
             return b""
         try:
             r, _, _ = select.select([fd], [], [], max(0.0, timeout))
@@ -849,6 +869,7 @@ class FirmwareEmulator:
             "resets": self.resets,
             "write_failures": self.write_failures,
             "board_time_s": self.board_s_total(),
+            "crash": self.crash,
         }
 
 
