@@ -252,7 +252,7 @@ def test_imu_bias_random_walk_variance_grows_linearly():
     T = 40.0
     drift = []
     for seed in range(40):
-        sim = RobotSim(cfg, seed=seed)
+        sim = RobotSim(cfg, seed=seed, dt=0.05)  # at rest: a coarse step is enough here
         b0 = sim.truth()["imu_accel_bias"]
         for _ in range(40):
             sim.advance(1.0)
