@@ -52,6 +52,8 @@ def _dashboard(args: argparse.Namespace) -> dict | None:
 
     if not args.out and not args.serve:
         raise DashboardError("give --out SITE/ to build the site, or --serve to serve it")
+    if not Path(args.data).is_dir():
+        raise DashboardError(f"{args.data}: no such data folder")
     today = _today(args.today)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rehab-dashboard-"))
     server = make_server(out, args.port) if args.serve else None  # fail fast on a busy port
