@@ -254,7 +254,7 @@ class ImpedanceConfig:
         30.0, lo=0.0, hi=200.0, unit="N s/m", doc="level 1 attractor damping"
     )
     channel_stiffness: float = spec(
-        1000.0, lo=0.0, hi=20000.0, unit="N/m", doc="level 2 wall stiffness normal to the path"
+        2000.0, lo=0.0, hi=20000.0, unit="N/m", doc="level 2 wall stiffness normal to the path"
     )
     channel_damping: float = spec(
         20.0, lo=0.0, hi=200.0, unit="N s/m", doc="level 2 damping normal to the path"
