@@ -21,7 +21,7 @@ Two paths compute the same filter:
 * the steady-state fast path: the constant gain ``K = P H^T (H P H^T + R)^-1`` where ``P`` solves
   the discrete algebraic Riccati equation ``P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + Q``
   (``scipy.linalg.solve_discrete_are``), written out in plain floats. The filter returns to it
-  once every element of the full filter's gain is back within ``GAIN_RTOL`` (0.1 %) of it.
+  once every element of the full filter's gain is back within ``GAIN_RTOL`` (1 %) of it.
 
 Innovation gating: the normalised innovation squared ``NIS = y^T S^-1 y`` is chi-square with 2
 degrees of freedom for a consistent filter; above the ``gate_probability`` quantile the step goes
@@ -44,8 +44,9 @@ from scipy.stats import chi2
 from rehabdata.config import Config
 
 #: the fast path takes over again once every element of the full filter's gain is within this
-#: fraction of the steady-state gain (about 11 steps after one missed sample at 250 Hz)
-GAIN_RTOL = 1e-3
+#: fraction of the steady-state gain (a few steps after one missed sample at 250 Hz; the slow
+#: bias row of the gain would take thousands of steps to reach 0.1 %, for no visible benefit)
+GAIN_RTOL = 1e-2
 #: after this many consecutive rejections of one measurement the filter trusts it again
 MAX_REJECTED_RUN = 5
 SQRT2 = math.sqrt(2.0)
@@ -147,6 +148,7 @@ class InnovationStats:
         "nis_sum",
         "nis_last",
         "nis_max",
+        "nis_n",
         "recoveries",
     )
 
@@ -154,10 +156,10 @@ class InnovationStats:
         self.steps = self.fast_steps = self.full_steps = 0
         self.gated = self.rejected_angle = self.rejected_accel = 0
         self.nis_sum = self.nis_last = self.nis_max = 0.0
-        self.recoveries = 0
+        self.recoveries = self.nis_n = 0
 
     def to_dict(self) -> dict:
-        n = max(self.steps, 1)
+        n = max(self.nis_n, 1)
         return {
             "steps": self.steps,
             "fast_steps": self.fast_steps,
@@ -291,6 +293,7 @@ class JointKalman:
                 self.bias = p3 + self._k30 * y0 + self._k31 * y1
                 self.nis = nis
                 st.fast_steps += 1
+                st.nis_n += 1
                 st.nis_sum += nis
                 st.nis_last = nis
                 if nis > st.nis_max:
@@ -359,9 +362,11 @@ class JointKalman:
             kf.update(z[idx], R=R[np.ix_(idx, idx)], H=H[idx])
         self.theta, self.omega, self.alpha, self.bias = (float(v) for v in kf.x[:, 0])
         self.nis = nis
-        st.nis_sum += nis
         st.nis_last = nis
-        st.nis_max = max(st.nis_max, nis)
+        if use.all():  # the consistency statistic counts accepted joint updates only
+            st.nis_n += 1
+            st.nis_sum += nis
+            st.nis_max = max(st.nis_max, nis)
         if (
             self.use_steady_state
             and nominal
@@ -380,6 +385,16 @@ def rest_bias(tangential_accel: np.ndarray) -> float:
     a = np.asarray(tangential_accel, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.mean(a)) if a.size else 0.0
+
+
+def link2_tangential(tan2: float, q2: float, qd1: float, qdd1: float, l1: float) -> float:
+    """Serial 2R: the part ``r phi2_dd + b2`` of the link-2 IMU's tangential reading.
+
+    The IMU point is ``E + r u(phi2)`` with the elbow ``E = l1 u(theta1)``; the elbow's
+    acceleration ``l1 (theta1_dd u_perp(theta1) - theta1_d^2 u(theta1))`` has the component
+    ``l1 (theta1_dd cos theta2 + theta1_d^2 sin theta2)`` along the link-2 tangent, removed here.
+    """
+    return tan2 - l1 * (qdd1 * math.cos(q2) + qd1 * qd1 * math.sin(q2))
 
 
 class JointEstimator:
@@ -447,8 +462,7 @@ class JointEstimator:
         j1, j2 = self.joints
         j1.step(dt, z1, t1)
         if self.serial:
-            s, c = math.sin(angle2), math.cos(angle2)
-            t2 = t2 - self.l1 * (j1.alpha * c + j1.omega * j1.omega * s)
+            t2 = link2_tangential(t2, angle2, j1.omega, j1.alpha, self.l1)
         j2.step(dt, z2, t2)
         self._publish()
 
