@@ -496,3 +496,80 @@ def from_fields(type_name: str, d: dict[str, Any]) -> Any:
     cls = CLASSES[MsgType[type_name]]
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return cls(**kw)
+
+
+def example_messages() -> list[tuple[str, Any]]:
+    """Representative messages of every type (float values exact in float32) for the vectors."""
+    return [
+        ("hello", Hello(PROTOCOL_VERSION)),
+        ("hello_reply_fivebar", HelloReply(1, 1, 0, 0, RobotType.FIVEBAR, 0b100, 0, 8192, 0xE1A7)),
+        (
+            "hello_reply_boot_serial2r",
+            HelloReply(1, 1, 2, 3, RobotType.SERIAL2R, 0b111, 1, 4096, 7),
+        ),
+        ("torque_enabled", TorqueCommand(1, 1, 0.5, -1.25)),
+        ("torque_disabled", TorqueCommand(0xFFFFFFFF, 0, 0.0, 0.0)),
+        ("torque_zero_bytes", TorqueCommand(256, 1, 0.0, 2.0)),
+        ("heartbeat", Heartbeat(7, 123_456_789)),
+        ("heartbeat_echo", HeartbeatEcho(7, 123_456_789, 1_000_000)),
+        ("zero_imu", ZeroRequest(1, ZeroMethod.IMU, 0.0, 0.0)),
+        ("zero_set", ZeroRequest(2, ZeroMethod.SET, 1.5, 0.25)),
+        ("zero_reply", ZeroReply(2, ZeroResult.OK, 2.5, -0.75)),
+        ("fault_report", FaultReport(99, 20_000, 1 << 3, 1)),
+        (
+            "state_fivebar",
+            State(
+                42,
+                168_000,
+                (12345, -6789),
+                (0.0, 0.5, 9.75, -0.125, 0.25, 9.8125),
+                (0.0, 0.0, 0.5, 0.0, 0.0, -0.5),
+                (0.25, -0.25),
+                3,
+                0,
+                41,
+            ),
+        ),
+        (
+            "state_serial2r_force_emg",
+            State(
+                1,
+                4_000,
+                (0, 1 << 20),
+                (1.0,) * 6,
+                (-1.0,) * 6,
+                (0.0, 0.0),
+                2,
+                1 << 7,
+                0,
+                (1.5, -2.5),
+                (12.0, 3.5),
+            ),
+        ),
+        ("state_all_zero", State()),
+    ]
+
+
+def write_vectors(path: str) -> None:
+    """Write the test vectors file (``drivers/vectors.json``)."""
+    import json
+
+    vectors = [
+        {"name": n, "type": MsgType(m.TYPE).name, "fields": to_fields(m), "hex": encode(m).hex()}
+        for n, m in example_messages()
+    ]
+    doc = {
+        "protocol_version": PROTOCOL_VERSION,
+        "framing": "COBS(type | payload | crc16_le) | 0x00; crc16 = CRC-16/CCITT-FALSE over "
+        "type | payload (poly 0x1021, init 0xFFFF); payload little-endian packed",
+        "vectors": vectors,
+    }
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(doc, f, indent=1)
+        f.write("\n")
+
+
+if __name__ == "__main__":  # pragma: no cover - regenerate the vectors file
+    import sys
+
+    write_vectors(sys.argv[1] if len(sys.argv) > 1 else "drivers/vectors.json")
