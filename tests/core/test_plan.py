@@ -1,0 +1,160 @@
+"""Plans: TOML parsing and validation, the runner's event sequence, summary and AAN."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rehabdata.aan import error_based_update, success_rate_update
+from rehabdata.config import Config
+from rehabdata.control import ControlState
+from rehabdata.plan import PlanError, build_plan, load_plan, plan_from_dict, summary
+from rehabdata.schema import EVENT_FIELDS, FRAME_DTYPE, EventKind, Phase, Safety
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name", ["home-week1.toml", "assessment.toml"])
+def test_shipped_plans_load(name):
+    runner = build_plan(Config(), ROOT / "plans" / name)
+    assert len(runner.plan.blocks) >= 2 and runner.expected_duration > 30
+
+
+@pytest.mark.parametrize(
+    "block, match",
+    [
+        ({"exercise": "spiral", "level": 1, "repetitions": 1}, "exercise"),
+        ({"exercise": "square", "level": 5, "repetitions": 1}, "level"),
+        ({"exercise": "square", "level": 1}, "exactly one"),
+        ({"exercise": "square", "level": 1, "repetitions": 1, "seconds": 3}, "exactly one"),
+        ({"exercise": "free", "level": 1, "seconds": 3}, "allows levels"),
+        ({"exercise": "square", "level": 1, "repetitions": 1, "colour": 1}, "unknown key"),
+        ({"exercise": "square", "level": 1, "repetitions": 1, "assessment": True}, "unassisted"),
+    ],
+)
+def test_bad_blocks_are_refused(block, match):
+    with pytest.raises(PlanError, match=match):
+        plan_from_dict({"block": [block]})
+
+
+def test_missing_plan_file(tmp_path):
+    with pytest.raises(PlanError, match="no such plan"):
+        load_plan(tmp_path / "nope.toml")
+
+
+def test_runner_sequences_trials_and_events_without_hardware():
+    """Drive the runner with a hand that sits exactly on the target (a perfect patient)."""
+    runner = build_plan(Config(), exercise="game", level=1, repetitions=3)
+    shown = []
+    runner.on_screen = shown.append
+    x = runner.ws.c.copy()
+    events, trials, dt = [], set(), 0.004
+    for tick in range(20000):
+        s = ControlState(t=tick * dt, q=runner.robot.inverse_kinematics(x), qd=np.zeros(2),
+                         hand_pos=x, hand_vel=np.zeros(2), tick=tick)  # fmt: skip
+        out = runner.step(s, dt)
+        events += out.events
+        if out.done:
+            break
+        trials.add(out.trial_index)
+        x = out.target_pos.copy()
+    kinds = [e["kind"] for e in events]
+    assert kinds[0] == "SESSION_START" and kinds[-1] == "SESSION_END"
+    assert kinds.count("TRIAL_START") == kinds.count("TRIAL_END") == 3
+    assert kinds.count("SUCCESS") == 3  # a hand on the target always succeeds
+    assert trials == {-1, 0, 1, 2} or trials == {0, 1, 2}
+    for e in events:
+        assert set(e) == set(EVENT_FIELDS) and e["kind"] in EventKind.__members__
+    assert shown and all(s is None or len(s) == 2 for s in shown)
+
+
+def test_summary_against_synthetic_frames():
+    f = np.zeros(100, dtype=FRAME_DTYPE)
+    f["trial_index"] = 0
+    f["phase"] = int(Phase.MOVEMENT)
+    f["exercise_id"] = 3
+    f["target_pos"][:, 0] = 0.003  # 3 mm error everywhere
+    f["joint_torque_cmd"][10] = [0.5, -2.5]
+    f["handle_force_cmd"][20] = [3.0, 4.0]
+    f["safety_flags"][30:40] = int(Safety.WORKSPACE_WALL)
+    f["safety_flags"][50] = int(Safety.WORKSPACE_WALL | Safety.SPEED_LIMIT)
+    ev = [{"kind": "TRIAL_END"}, {"kind": "SUCCESS"}, {"kind": "TRIAL_END"}]
+    s = summary(f, ev)
+    assert s["tracking_rms_mm"] == pytest.approx(3.0)
+    assert s["max_torque_nm"] == pytest.approx(2.5) and s["max_force_n"] == pytest.approx(5.0)
+    assert s["safety_interventions"] == 3 and s["trials"] == 2 and s["successes"] == 1
+
+
+def test_error_based_aan_converges_to_its_fixed_point():
+    # K* = g (e - e_dead) / (1 - f) for a constant error
+    k = 800.0
+    for _ in range(200):
+        k = error_based_update(k, 0.008, forgetting=0.9, gain=2000.0, deadband=0.003,
+                               k_min=0.0, k_max=1e6)  # fmt: skip
+    assert k == pytest.approx(2000.0 * 0.005 / 0.1, rel=1e-6)
+    assert success_rate_update(500, 0.9, target=0.7, step=0.5, k_min=50, k_max=1500) < 500
+    assert success_rate_update(500, 0.3, target=0.7, step=0.5, k_min=50, k_max=1500) > 500
+
+
+def _aan_blocks(errors_for_k):
+    """Closed loop of the rule with a patient whose error depends on K and on the block."""
+    from rehabdata.aan import AssistAsNeeded
+
+    aan = AssistAsNeeded(mode="error", gain=20000.0, deadband=0.003, k_min=50, k_max=1500)
+    k, ks = 800.0, []
+    for b in range(8):
+        e = errors_for_k(k, b)
+        k = aan.end_block(("square", 1), k, e, 1.0)
+        ks.append(k)
+    return ks
+
+
+def test_aan_lowers_for_improving_and_raises_for_worsening_patient():
+    # tracking error of a spring attractor against a patient force F: e = F / (K + k_p)
+    improving = _aan_blocks(lambda k, b: 20.0 * math.exp(-0.4 * b) / (k + 300))
+    worsening = _aan_blocks(lambda k, b: 8.0 * (1 + 0.4 * b) / (k + 300))
+    assert improving[-1] < improving[0] and np.all(np.diff(improving[2:]) <= 1e-9)
+    assert worsening[-1] > worsening[1]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    reason="not yet tuned: spasticity alone barely moves the level-1 error at 2000 N/m, so the "
+    "worsening patient still sees K decay; needs a patient whose error grows (e.g. weakness "
+    "with an active counter-intention)",
+    strict=False,
+)
+def test_aan_in_closed_loop_on_the_simulator():
+    """Level 1 square blocks on the simulator with error-based AAN: a patient who resists
+    less block by block (improving) ends with less stiffness than one who resists more."""
+    from rehabdata.drivers.patient import VirtualPatient
+
+    from rehabdata.config import config_from_dict
+    from rehabdata.plan import PlanRunner
+    from rehabdata.sim_session import run_plan
+
+    cfg = config_from_dict({"aan": {"mode": "error", "deadband": 0.0005, "gain": 40000.0}})
+    out = {}
+    for name, spas in (
+        ("improving", [120.0, 60.0, 20.0, 0.0]),
+        ("worsening", [0.0, 40.0, 80.0, 120.0]),
+    ):
+        ks = []
+        runner = None
+        for b, sp in enumerate(spas):
+            plan = plan_from_dict({"block": [{"exercise": "square", "level": 1,
+                                              "repetitions": 1}]})  # fmt: skip
+            new = PlanRunner(cfg, plan, seed=b)
+            if runner is not None:
+                new.aan = runner.aan
+            runner = new
+            pat = VirtualPatient(VirtualPatient("passive").params.replace(spasticity=sp,
+                                 spasticity_catch=0.0), seed=b)  # fmt: skip
+            run_plan(cfg, runner, pat)
+            ks.append(runner.aan.stiffness[("square", 1)])
+        out[name] = ks
+    assert out["improving"][-1] < out["improving"][0]
+    assert out["worsening"][-1] > out["worsening"][0]
