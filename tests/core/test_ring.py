@@ -1,0 +1,121 @@
+"""Shared-memory ring: round trips, wrap-around, overflow, another process, no allocation."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tracemalloc
+
+import numpy as np
+
+from rehabdata.ring import LoopPhase, LoopShm
+from rehabdata.schema import FRAME_DTYPE
+
+
+def _fill(ring, i: int) -> None:
+    ring.view("tick")[0] = i
+    ja = ring.view("joint_angle")
+    ja[0], ja[1] = 0.5 * i, -float(i)
+
+
+def test_round_trip_and_wrap_around():
+    with LoopShm.create(64) as shm:
+        r = LoopShm.attach(shm.name)
+        got = []
+        for i in range(1000):
+            _fill(shm.frames, i)
+            assert shm.frames.push()
+            if i % 37 == 0:
+                got.append(r.frames.read())
+        got.append(r.frames.read())
+        frames = np.concatenate(got)
+        assert frames.dtype == FRAME_DTYPE
+        np.testing.assert_array_equal(frames["tick"], np.arange(1000))
+        np.testing.assert_array_equal(frames["joint_angle"][:, 0], 0.5 * np.arange(1000))
+        assert shm.frames.overflows == 0
+        r.close()
+
+
+def test_full_ring_drops_and_counts_never_blocks():
+    with LoopShm.create(64) as shm:
+        for i in range(100):
+            _fill(shm.frames, i)
+            shm.frames.push()
+        assert shm.frames.overflows == 36
+        assert shm.status_dict()["ring_overflows"] == 36
+        frames = shm.frames.read()
+        np.testing.assert_array_equal(frames["tick"], np.arange(64))  # the newest were dropped
+        _fill(shm.frames, 100)
+        assert shm.frames.push()
+        assert shm.frames.read()["tick"].tolist() == [100]  # the gap shows in tick
+
+
+def test_events_commands_flags_status():
+    with LoopShm.create(64, n_events=4, event_bytes=64) as shm:
+        other = LoopShm.attach(shm.name)
+        assert shm.events.push_json({"kind": "NOTE", "tick": 3})
+        assert not shm.events.push(b"x" * 65)  # too long: refused and counted
+        assert other.events.pop_json() == [{"kind": "NOTE", "tick": 3}]
+        for _ in range(5):
+            shm.events.push(b"{}")
+        assert shm.events.overflows == 2
+        assert other.control_word() == 0
+        other.set_pause(True)
+        assert shm.control_word() != 0 and shm.paused
+        other.set_pause(False)
+        other.estop()
+        assert shm.estop_requested and not shm.stop_requested
+        other.send_command({"cmd": "params", "params": {"stiffness": 200}})
+        assert shm.commands.pending()
+        assert shm.commands.pop_json()[0]["params"]["stiffness"] == 200
+        shm.status["phase"] = int(LoopPhase.RUNNING)
+        shm.status["tick"] = 42
+        shm.set_error("boom")
+        d = other.status_dict()
+        assert d["phase"] == "running" and d["tick"] == 42 and d["error"] == "boom"
+        other.close()
+
+
+PRODUCER = """
+import sys
+from rehabdata.ring import LoopShm
+shm = LoopShm.attach(sys.argv[1])
+ring = shm.frames
+tick, ja = ring.view("tick"), ring.view("joint_angle")
+for i in range(int(sys.argv[2])):
+    tick[0] = i
+    ja[0], ja[1] = 0.5 * i, -float(i)
+    while not ring.push():
+        pass
+shm.close()
+"""
+
+
+def test_another_process_produces_while_we_consume():
+    with LoopShm.create(128) as shm:
+        p = subprocess.Popen([sys.executable, "-c", PRODUCER, shm.name, "20000"])
+        got = []
+        while p.poll() is None or shm.frames.available():
+            got.append(shm.frames.read())
+        assert p.wait() == 0
+        frames = np.concatenate(got)
+        np.testing.assert_array_equal(frames["tick"], np.arange(20_000))
+        np.testing.assert_array_equal(frames["joint_angle"][:, 1], -np.arange(20_000.0))
+
+
+def test_push_does_not_allocate():
+    with LoopShm.create(4096) as shm:
+        ring = shm.frames
+        tick = ring.view("tick")
+        for i in range(100):
+            tick[0] = i
+            ring.push()
+        tracemalloc.start()
+        before = tracemalloc.take_snapshot()
+        for i in range(3000):
+            tick[0] = i
+            ring.push()
+        after = tracemalloc.take_snapshot()
+        tracemalloc.stop()
+        grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
+        assert grown < 4096  # a few snapshot-internal blocks at most, not 3000 records
