@@ -486,6 +486,7 @@ class FirmwareEmulator:
             if self.time_mode == "lockstep":
                 for _ in range(ticks):
                     self._advance(self.period_s)
+                    self._release_delayed()
                     self._send_state()
 
     def _handle(self, m: Any) -> int:

@@ -48,9 +48,10 @@ def open_port(url: str, baudrate: int = 1_000_000, exclusive: bool = True) -> An
             return _REGISTRY[url]()
         except OSError as e:
             raise NoDeviceError(f"no device at {url}: {e}", url) from None
-    kw: dict[str, Any] = {"baudrate": baudrate, "timeout": 0, "write_timeout": 0}
-    if not url.startswith(("socket://", "loop://", "rfc2217://")):
+    kw: dict[str, Any] = {"baudrate": baudrate, "timeout": 0}
+    if "://" not in url:  # a device path: written with os.write, non-blocking
         kw["exclusive"] = exclusive
+        kw["write_timeout"] = 0
     try:
         return serial.serial_for_url(url, **kw)
     except (serial.SerialException, OSError, ValueError) as e:

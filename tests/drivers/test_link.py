@@ -1,0 +1,177 @@
+"""Serial link on serial_for_url: loop://, socket://, pty; errors, counters, reconnects."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+import tty
+
+import pytest
+from rehabdata.drivers import protocol as P
+from rehabdata.drivers.emulator import _PtyTransport
+from rehabdata.drivers.errors import NoDeviceError, PortBusyError
+from rehabdata.drivers.link import SerialLink
+
+from rehabdata.errors import UserError
+
+
+def _poll_until(link: SerialLink, n: int, timeout: float = 1.0) -> list:
+    out: list = []
+    end = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        out += link.poll()
+        link.wait(0.01)
+    return out
+
+
+def test_loop_echo_round_trip() -> None:
+    link = SerialLink("loop://")
+    link.open()
+    msgs = [P.TorqueCommand(i, 1, 0.5 * i, -0.25) for i in range(1, 6)]
+    for m in msgs:
+        assert link.send(m)
+    assert _poll_until(link, 5) == msgs
+    assert link.stats.frames_out == 5 and link.stats.frames_in == 5
+    link.close()
+
+
+def test_sequence_gaps_and_drops_are_counted() -> None:
+    link = SerialLink("loop://")
+    link.open()
+    for seq in (1, 2, 5, 6, 7, 10):
+        link.send(P.State(seq=seq))
+    assert len(_poll_until(link, 6)) == 6
+    assert link.stats.sequence_gaps == 2
+    assert link.stats.drops == 2 + 2
+    assert link.stats.states == 6
+
+
+def test_crc_errors_are_counted_and_link_resumes() -> None:
+    link = SerialLink("loop://")
+    link.open()
+    body = bytes((P.MsgType.HEARTBEAT,)) + P.STRUCTS[P.MsgType.HEARTBEAT].pack(1, 2)
+    crc = P.crc16(body) ^ 0x0100  # a frame whose CRC is wrong by one bit
+    link.send_frame(P._cobs_encode(body + crc.to_bytes(2, "little")) + b"\x00")
+    link.send_frame(b"\x13\x37garbage")  # no delimiter yet: joins the next frame's segment
+    link.send_frame(b"\x00")
+    link.send(P.Heartbeat(3, 4))
+    assert _poll_until(link, 1) == [P.Heartbeat(3, 4)]
+    assert link.stats.crc_errors == 1
+    assert link.stats.bad_frames == 2
+
+
+def test_socket_url() -> None:
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+
+    def echo() -> None:
+        c, _ = srv.accept()
+        data = c.recv(4096)
+        c.sendall(data)
+        time.sleep(0.2)
+        c.close()
+
+    th = threading.Thread(target=echo, daemon=True)
+    th.start()
+    link = SerialLink(f"socket://127.0.0.1:{port}")
+    link.open()
+    link.send(P.Hello())
+    assert _poll_until(link, 1) == [P.Hello()]
+    link.close()
+    th.join(1)
+    srv.close()
+
+
+def test_no_device_names_the_port(tmp_path) -> None:
+    path = str(tmp_path / "ttyACM9")
+    with pytest.raises(NoDeviceError) as e:
+        SerialLink(path).open()
+    assert path in str(e.value) and isinstance(e.value, UserError)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    with pytest.raises(NoDeviceError, match=f"127.0.0.1:{port}"):
+        SerialLink(f"socket://127.0.0.1:{port}").open()
+
+
+def test_busy_port_names_the_port() -> None:
+    m, s = os.openpty()
+    tty.setraw(m)
+    path = os.ttyname(s)
+    a = SerialLink(path)
+    a.open()
+    try:
+        with pytest.raises(PortBusyError) as e:
+            SerialLink(path).open()
+        assert path in str(e.value) and "busy" in str(e.value)
+    finally:
+        a.close()
+        os.close(m)
+        os.close(s)
+
+
+def test_pty_reconnects_after_device_comes_back(tmp_path) -> None:
+    tr = _PtyTransport(str(tmp_path / "ttyEMU0"))
+    tr.up()
+    link = SerialLink(tr.url, reconnect_s=0.01)
+    link.open()
+    reconnected = []
+    link.on_reconnect = lambda: reconnected.append(True)
+    tr.write(P.encode(P.State(seq=1)))
+    assert len(_poll_until(link, 1)) == 1
+    tr.down()  # unplugged
+    end = time.monotonic() + 1
+    while link.connected and time.monotonic() < end:
+        link.poll()
+        time.sleep(0.005)
+    assert not link.connected and link.stats.disconnects == 1
+    for _ in range(5):  # device still absent: retries fail quietly
+        assert link.poll() == []
+        time.sleep(0.012)
+    tr.up()  # plugged back in (a new pty behind the same path)
+    end = time.monotonic() + 1
+    while not link.connected and time.monotonic() < end:
+        link.poll()
+        time.sleep(0.005)
+    assert link.connected and reconnected == [True] and link.stats.reconnects == 1
+    tr.write(P.encode(P.State(seq=2)))
+    assert [m.seq for m in _poll_until(link, 1)] == [2]
+    assert link.send(P.Hello())
+    time.sleep(0.02)
+    assert P.FrameDecoder().feed(tr.read()) == [P.Hello()]
+    link.close()
+    tr.down()
+
+
+def test_poll_is_non_blocking_and_cheap() -> None:
+    m, s = os.openpty()
+    tty.setraw(m)
+    link = SerialLink(os.ttyname(s))
+    link.open()
+    frame = P.encode(P.State(seq=1))
+    try:
+        n = 2000
+        t0 = time.perf_counter()
+        for _ in range(n):
+            assert link.poll() == []
+        empty_us = (time.perf_counter() - t0) / n * 1e6
+        total = 0
+        spent = 0.0
+        for i in range(n):
+            os.write(m, P.encode(P.State(seq=i + 2)) if i else frame)
+            t0 = time.perf_counter()
+            total += len(link.poll())
+            spent += time.perf_counter() - t0
+        assert total >= n - 5  # a pty may split a frame across two reads
+        state_us = spent / n * 1e6
+    finally:
+        link.close()
+        os.close(m)
+        os.close(s)
+    assert empty_us < 50, empty_us
+    assert state_us < 50, state_us
