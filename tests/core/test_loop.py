@@ -1,0 +1,203 @@
+"""Control loop: virtual-time runs, exit paths with zero torque, SIGTERM, e-stop, timing maths."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from rehabdata.drivers.board import BoardDriver
+from rehabdata.drivers.emulator import emulator_for
+
+from rehabdata.config import Config
+from rehabdata.loop import (
+    ControlLoop,
+    FailingController,
+    HoldController,
+    LoopSpec,
+    start_control_process,
+    timing_summary,
+)
+from rehabdata.ring import LoopPhase, LoopShm
+from rehabdata.schema import FRAME_DTYPE, Safety
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _rated(rate: float) -> Config:
+    import dataclasses
+
+    c = Config()
+    return dataclasses.replace(c, control=dataclasses.replace(c.control, rate_hz=rate))
+
+
+def _virtual(cfg: Config, controller, seconds: float, **kw):
+    emu = emulator_for(cfg, transport="direct", time_mode="lockstep")
+    url = emu.start()
+    board = BoardDriver(url, cfg, clock=emu)
+    shm = LoopShm.create(16384)
+    loop = ControlLoop(
+        cfg, board, shm=shm, controller=controller, seconds=seconds, virtual_time=True, **kw
+    )
+    return emu, shm, loop
+
+
+@pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0])
+def test_virtual_time_run_records_nominal_timing_and_tracks_the_sim(rate):
+    cfg = _rated(rate)
+    emu, shm, loop = _virtual(cfg, HoldController(cfg, mode="hold"), 2.0)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+        truth = emu.sim.truth()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.error == "" and res.reason == "duration reached"
+    n = round(2.0 * rate)
+    assert len(frames) == n
+    np.testing.assert_array_equal(frames["tick"], np.arange(n))
+    np.testing.assert_allclose(np.diff(frames["t_ns"]), round(1e9 / rate))
+    np.testing.assert_allclose(frames["period_us"][1:], 1e6 / rate, rtol=1e-6)
+    assert not frames["overrun"].any()
+    q_step = 2 * math.pi / (cfg.robot.encoder_cpr * cfg.robot.gear_ratio)
+    # the last estimate is within a few counts of the simulator's truth (one period earlier)
+    assert np.max(np.abs(frames["joint_angle"][-1] - truth["q"])) < 20 * q_step
+    # rest window: zero torque; then the ramp
+    rest = round(0.2 * rate)
+    assert (frames["safety_flags"][:rest] & Safety.ZERO_TORQUE).all()
+    assert (frames["safety_flags"][rest + 1] & Safety.RAMP) != 0
+    assert res.estimator["joint1"]["fast_steps"] > 0.9 * n
+
+
+def test_exception_in_the_controller_leaves_the_emulator_at_zero_torque():
+    cfg = Config()
+    emu, shm, loop = _virtual(cfg, FailingController(cfg, after=200, torque=0.4), 5.0)
+    cfg_ramp = round(cfg.control.ramp_s * 250)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+        events = shm.events.pop_json()
+        status = shm.status_dict()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert "failed on purpose" in res.error
+    assert status["phase"] == "failed" and "failed on purpose" in status["error"]
+    assert any(e["kind"] == "FAULT" for e in events)
+    # torque had been flowing before the failure ...
+    assert cfg_ramp < 200 and np.abs(frames["joint_torque_cmd"][-1]).max() > 0.3
+    # ... and the board holds zero torque, disabled, after it
+    assert not emu.enable and np.all(emu.tau == 0)
+    assert emu.sim.truth()["tau_cmd"].tolist() == [0.0, 0.0]
+
+
+def test_estop_flag_ends_the_loop_with_zero_torque():
+    cfg = Config()
+    emu, shm, loop = _virtual(cfg, FailingController(cfg, after=10**9, torque=0.4), 10.0)
+
+    class Tripwire:
+        def apply(self, tau, state):
+            if state.tick == 300:
+                shm.estop()
+            return tau, 0
+
+    loop.limiter = Tripwire()
+    try:
+        res = loop.run()
+        status = shm.status_dict()
+        events = shm.events.pop_json()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.reason == "estop" and res.ticks == 301
+    assert status["estopped"] == 1 and any(e["kind"] == "ESTOP" for e in events)
+    assert not emu.enable and np.all(emu.tau == 0)
+
+
+def test_pause_zeroes_torque_and_resume_ramps_back():
+    cfg = Config()
+    emu, shm, loop = _virtual(cfg, FailingController(cfg, after=10**9, torque=0.4), 3.0)
+
+    class Pauser:
+        def apply(self, tau, state):
+            if state.tick == 250:
+                shm.set_pause(True)
+            if state.tick == 400:
+                shm.set_pause(False)
+            return tau, 0
+
+    loop.limiter = Pauser()
+    try:
+        loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    tau = np.abs(frames["joint_torque_cmd"][:, 0])
+    assert tau[240] == pytest.approx(0.4, rel=1e-6)
+    assert np.all(tau[252:400] == 0)
+    assert 0 < tau[410] < 0.4 and tau[-1] == pytest.approx(0.4, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_sigterm_mid_run_ends_cleanly_with_zero_torque():
+    cfg = Config()
+    emu = emulator_for(cfg, transport="pty", time_mode="lockstep")
+    url = emu.start()
+    shm = LoopShm.create(8192)
+    spec = LoopSpec(
+        cfg=cfg,
+        url=url,
+        shm_name=shm.name,
+        seconds=None,
+        controller=("rehabdata.loop:FailingController", {"after": 10**9, "torque": 0.4}),
+        limiter="rehabdata.loop:PassThroughLimiter",
+        realtime=False,
+        virtual_time=True,
+    )
+    proc = start_control_process(spec, shm)
+    try:
+        deadline = time.monotonic() + 60
+        while shm.status["tick"] < 300 and time.monotonic() < deadline and proc.alive:
+            shm.frames.read()
+            time.sleep(0.01)
+        assert shm.status["tick"] >= 300 and emu.enable and np.abs(emu.tau).max() > 0.3
+        os.kill(proc.process.pid, signal.SIGTERM)
+        result = proc.join(30)
+    finally:
+        if proc.alive:
+            proc.stop()
+        status = shm.status_dict()
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert proc.exitcode == 0
+    assert result["reason"] == "signal SIGTERM" and result["error"] == ""
+    assert status["phase"] == "stopped"
+    assert not emu.enable and np.all(emu.tau == 0)
+
+
+def test_timing_summary_on_known_frames():
+    rate = 250.0
+    f = np.zeros(1001, FRAME_DTYPE)
+    period = 4_000_000
+    t = np.arange(1001, dtype=np.int64) * period
+    t[500:] += 1_000_000  # one tick 1 ms late, the rest back on the grid is not: all shifted
+    f["t_ns"] = t
+    f["period_us"][1:] = np.diff(t) * 1e-3
+    f["compute_us"] = 50.0
+    f["overrun"][500] = 1
+    s = timing_summary(f, rate, skipped=0)
+    assert s["rate_hz_achieved"] == pytest.approx(1000 / (1000 * 0.004 + 0.001))
+    assert s["period_error_max_ms"] == pytest.approx(1.0)
+    assert s["missed_deadline_pct"] == pytest.approx(100 / 1001)
+    assert s["tick_compute_median_us"] == 50.0
+    assert LoopPhase.RUNNING.name == "RUNNING"
