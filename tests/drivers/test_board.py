@@ -1,0 +1,204 @@
+"""Board driver against the firmware emulator: handshake, zeroing, faults, errors, cost."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+import pytest
+from rehabdata.drivers import protocol as P
+from rehabdata.drivers.board import BoardDriver, RobotMismatchError
+from rehabdata.drivers.clock import VirtualClock
+from rehabdata.drivers.emulator import FirmwareEmulator
+from rehabdata.drivers.errors import (
+    HandshakeError,
+    NoDeviceError,
+    PortBusyError,
+    ProtocolVersionError,
+)
+from rehabdata.drivers.physics import RobotSim
+
+from rehabdata.config import Config, serial2r_config
+from rehabdata.schema import Fault
+
+
+def make(cfg: Config | None = None, **kw) -> tuple[FirmwareEmulator, BoardDriver]:
+    cfg = cfg or Config()
+    emu = FirmwareEmulator(
+        RobotSim(cfg, seed=1), cfg, transport=kw.pop("transport", "direct"), **kw
+    )
+    url = emu.start()
+    return emu, BoardDriver(url, cfg, clock=emu)
+
+
+def test_handshake_and_zeroing_give_true_angles() -> None:
+    emu, b = make()
+    info = b.open()
+    assert (info.protocol, info.robot_type, info.encoder_cpr) == (1, "fivebar", 8192)
+    assert info.firmware == "1.0.0" and not info.has_emg
+    b.zero()
+    cfg = Config()
+    res = 2 * math.pi / (cfg.robot.encoder_cpr * cfg.robot.gear_ratio)
+    slack = res + math.radians(cfg.robot.backlash_deg)
+    for _ in range(100):
+        s = b.step((0.3, -0.2))
+        q = b.joint_angles(s)
+        qt = emu.sim.truth()["q"]
+        assert abs(q[0] - qt[0]) <= slack and abs(q[1] - qt[1]) <= slack
+    assert s.cmd_seq == b.last_sent[0]
+    assert b.faults == 0 and b.stats.drops == 0
+    b.close()
+    assert not emu.enable  # close() commanded zero torque
+    emu.stop()
+
+
+def test_serial2r_state_carries_force_and_emg() -> None:
+    cfg = serial2r_config()
+    emu, b = make(cfg)
+    info = b.open()
+    assert info.robot_type == "serial2r" and info.has_force_sensor and info.has_emg
+    s = b.step((0.0, 0.0))
+    assert len(s.force) == 2 and len(s.emg) == 2
+    emu.stop()
+
+
+def test_protocol_version_mismatch_names_port_and_versions() -> None:
+    emu, b = make(protocol=2)
+    with pytest.raises(ProtocolVersionError) as e:
+        b.open()
+    msg = str(e.value)
+    assert emu.url in msg and "version 2" in msg and "version 1" in msg
+    emu.stop()
+
+
+def test_robot_mismatch() -> None:
+    cfg = serial2r_config()
+    emu = FirmwareEmulator(RobotSim(cfg), cfg, transport="direct")
+    url = emu.start()
+    with pytest.raises(RobotMismatchError, match="serial2r"):
+        BoardDriver(url, Config(), clock=emu).open()
+    emu.stop()
+
+
+def test_no_answer_no_device_busy() -> None:
+    with pytest.raises(HandshakeError, match="loop://"):
+        BoardDriver("loop://", Config(), handshake_timeout_s=0.1).open()
+    with pytest.raises(NoDeviceError, match="/nonexistent/ttyACM0"):
+        BoardDriver("/nonexistent/ttyACM0", Config()).open()
+    emu, b = make(transport="pty")
+    b.open()
+    with pytest.raises(PortBusyError, match=emu.url):
+        BoardDriver(emu.url, Config()).open()
+    b.close()
+    emu.stop()
+
+
+def test_stale_state_commands_zero_torque() -> None:
+    cfg = Config()
+    emu = FirmwareEmulator(RobotSim(cfg), cfg, transport="direct")
+    clock = VirtualClock()
+    b = BoardDriver(emu.start(), cfg, clock=clock)
+    b.open()
+    b.zero()
+    assert b.send_torque((0.4, 0.4)) == 0
+    assert emu.enable and emu.tau[0] == pytest.approx(0.4)
+    b.latest()
+    clock.advance(cfg.control.stale_ms * 1e-3 + 1e-3)  # host time moves, no new state
+    f = b.send_torque((0.4, 0.4))
+    assert f & Fault.STALE_STATE
+    assert "stale" in b.fault_reason and "20 ms" in b.fault_reason
+    assert not emu.enable and not emu.tau.any()  # the board got zero torque, enable off
+    b.latest()  # the state answering that command is fresh: the fault clears
+    assert b.faults == 0
+    assert b.send_torque((0.4, 0.4)) == 0 and emu.enable
+    emu.stop()
+
+
+def test_board_fault_and_bad_frame_burst_zero_torque() -> None:
+    emu, b = make(faults="imu_saturation@0.1:0.2")
+    b.open()
+    b.zero()
+    seen = 0
+    for _ in range(50):  # 0.2 s
+        s = b.step((0.2, 0.2))
+        if s.faults & Fault.IMU_SATURATED:
+            seen += 1
+            assert b.send_torque((0.2, 0.2)) & Fault.BOARD_FAULT
+            assert "board reports" in b.fault_reason
+            assert not emu.enable
+    assert seen >= 20
+    emu.stop()
+    emu, b = make()
+    b.open()
+    b.zero()
+    emu.faults.bitflip = 0.2  # from now on nearly every frame is damaged
+    for _ in range(20):
+        b.send_torque((0.2, 0.2))
+        b.latest()
+    assert b.faults & Fault.BAD_FRAMES and "bad frames in a row" in b.fault_reason
+    assert b.last_sent[1] is False and b.last_sent[2:] == (0.0, 0.0)
+    emu.stop()
+
+
+@pytest.mark.parametrize("transport", ["direct", "pty"])
+def test_board_reset_latches_until_rezeroed(transport: str) -> None:
+    emu, b = make(faults="reset@0.2", transport=transport)
+    b.open()
+    b.zero()
+    for _ in range(100):
+        b.step((0.1, 0.1))
+    assert b.board_resets == 1 and b.offsets is None
+    assert b.faults & Fault.BOARD_FAULT and "reset" in b.fault_reason
+    assert b.send_torque((0.1, 0.1)) and not emu.enable
+    b.zero()
+    s = b.step((0.1, 0.1))
+    assert b.faults == 0 and emu.enable
+    q = b.joint_angles(s)
+    assert np.allclose(q, emu.sim.truth()["q"], atol=2e-3)
+    b.close()
+    emu.stop()
+
+
+def test_heartbeat_gives_rtt() -> None:
+    emu, b = make(transport="pty", time_mode="wall")
+    b = BoardDriver(emu.url, Config())  # wall clock
+    b.open()
+    for _ in range(3):
+        b.heartbeat()
+        time.sleep(0.01)
+        b.latest()
+    assert b.stats.rtt_samples >= 2 and 0 <= b.stats.rtt_ms < 50
+    b.close()
+    emu.stop()
+
+
+def test_latest_and_send_torque_cost_under_50us() -> None:
+    """The hot path over a pty, with the emulator thread paused (only the driver is timed)."""
+    emu, b = make(transport="pty")
+    b = BoardDriver(emu.url, Config())
+    b.open()
+    emu.pause()
+    master = emu.transport.master
+    frames = [P.encode(P.State(seq=i + 100, board_time_us=10 * i)) for i in range(2000)]
+    t_latest = 0.0
+    t_send = 0.0
+    for i, fr in enumerate(frames):
+        os.write(master, fr)
+        t0 = time.perf_counter()
+        s = b.latest()
+        t1 = time.perf_counter()
+        b.send_torque((0.1, 0.1))
+        t2 = time.perf_counter()
+        t_latest += t1 - t0
+        t_send += t2 - t1
+        if i % 100 == 0:  # keep the pty's buffer towards the emulator from filling
+            while emu.transport.read():
+                pass
+    n = len(frames)
+    assert s is not None and s.seq >= 100 + n - 5
+    print(f"latest {t_latest / n * 1e6:.1f} us, send_torque {t_send / n * 1e6:.1f} us")
+    assert t_latest / n < 50e-6 and t_send / n < 50e-6
+    b.close()
+    emu.stop()
