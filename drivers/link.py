@@ -178,12 +178,12 @@ class SerialLink:
         self.close()
         self.stats.disconnects += 1
         self.disconnect_reason = reason
-        self._next_try = self.clock.now_ns()
+        self._next_try = time.monotonic_ns()  # reopening is about a real device: wall time
         if self.on_disconnect is not None:
             self.on_disconnect(reason)
 
     def _try_reopen(self) -> bool:
-        now = self.clock.now_ns()
+        now = time.monotonic_ns()
         if now < self._next_try:
             return False
         self._next_try = now + self.reconnect_ns
