@@ -290,11 +290,13 @@ class BoardDriver:
         """
         deadline = time.monotonic() + timeout_s
         old = self._state
+        resets = self.board_resets
         while True:
             s = self.latest()
             if s is not None and (
                 (for_cmd is None and s is not old)
                 or (for_cmd is not None and ((s.cmd_seq - for_cmd) & 0xFFFFFFFF) < 0x80000000)
+                or self.board_resets != resets  # a reset board never answers that command
             ):
                 return s
             left = deadline - time.monotonic()
