@@ -750,7 +750,7 @@ class FirmwareEmulator:
         self._thread.start()
         return self.url
 
-    def pause(self) -> None:
+    def pause(self) -> dict[str, Any]:
         """Stop physics and state reports but keep the port open (to drain the wire)."""
         self._running = False
         if self._thread is not None:
@@ -758,6 +758,7 @@ class FirmwareEmulator:
             self._thread = None
         with self.lock:
             self.streaming = False
+            return self.report()
 
     def stop(self) -> None:
         self._running = False
@@ -811,6 +812,10 @@ class FirmwareEmulator:
         t_sim0 = float(self.sim.t)
         next_state = t_sim0 + self.period_s
         while self._running:
+            data = self.transport.read()  # what arrived while this thread was not running
+            while data:  # is handled before the catch-up (a UART interrupt would have)
+                self._on_bytes(data)
+                data = self.transport.read()
             target = t_sim0 + (time.monotonic() - t_wall0)
             with self.lock:
                 if self._disconnected_until >= 0 and float(self.sim.t) >= self._disconnected_until:
@@ -866,6 +871,7 @@ class FirmwareEmulator:
             "watchdog_trips": self.watchdog_trips,
             "link_loss_episodes": len(self.episodes),
             "max_torque_after_link_loss_ms": self.max_torque_after_link_loss_ms(),
+            "watchdog_trips_at_s": [round(e.trip_s - self._t0, 4) for e in self.episodes[:20]],
             "disconnects": self.disconnects,
             "resets": self.resets,
             "write_failures": self.write_failures,
@@ -892,6 +898,7 @@ def emulator_for(cfg: Config | None = None, *, seed: int = 0, **kw: Any) -> Firm
 
 __all__ = [
     "DirectPort",
+    "EmulatorProcess",
     "FaultSpec",
     "FaultSpecError",
     "FirmwareEmulator",
@@ -899,3 +906,149 @@ __all__ = [
     "emulator_for",
     "parse_faults",
 ]
+
+
+# -- as a separate process ---------------------------------------------------------------------
+class EmulatorProcess:
+    """The firmware emulator in its own process (no GIL shared with the control loop).
+
+    ``start()`` returns the URL to open; ``show_target(xy)`` is the side channel to the
+    virtual patient; ``report()`` and ``stop()`` return :meth:`FirmwareEmulator.report`.
+    Commands travel as JSON lines on the child's stdin, answers on its stdout.
+    """
+
+    def __init__(
+        self,
+        cfg: Config | None = None,
+        *,
+        transport: str = "pty",
+        time_mode: str = "wall",
+        faults: str | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.cfg = cfg or Config()
+        self.args = ["--transport", transport, "--time", time_mode, "--seed", str(seed)]
+        if faults:
+            self.args += ["--inject", faults]
+        self.proc: Any = None
+        self.url = ""
+
+    def start(self, timeout_s: float = 30.0) -> str:
+        import subprocess
+        import sys
+
+        import tomli_w
+
+        fd, path = tempfile.mkstemp(prefix="rehab-emu-", suffix=".toml")
+        with os.fdopen(fd, "wb") as f:
+            tomli_w.dump(self.cfg.to_dict(), f)
+        self._cfg_path = path
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rehabdata.drivers.emulator", "--config", path, *self.args],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.url = self._answer(timeout_s)["url"]
+        return self.url
+
+    def _answer(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        import json
+
+        r, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        line = self.proc.stdout.readline() if r else ""
+        if not line:
+            raise UserError("the firmware emulator process did not answer")
+        return json.loads(line)
+
+    def _ask(self, **cmd: Any) -> dict[str, Any]:
+        import json
+
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+        return self._answer()
+
+    def show_target(self, xy: Any) -> None:
+        self._ask(cmd="show_target", xy=None if xy is None else [float(xy[0]), float(xy[1])])
+
+    def report(self) -> dict[str, Any]:
+        return self._ask(cmd="report")
+
+    def pause(self) -> dict[str, Any]:
+        """Stop physics and state reports, keep the port open; returns the report."""
+        return self._ask(cmd="pause")
+
+    def stop(self) -> dict[str, Any]:
+        if self.proc is None:
+            return {}
+        try:
+            rep = self._ask(cmd="stop")
+        except (UserError, OSError, ValueError):
+            rep = {}
+        try:
+            self.proc.wait(timeout=5)
+        except Exception:  # noqa: BLE001
+            self.proc.kill()
+        self.proc = None
+        try:
+            os.unlink(self._cfg_path)
+        except OSError:
+            pass
+        return rep
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rehabdata.drivers.emulator``: serve one emulated board (see EmulatorProcess)."""
+    import argparse
+    import json
+    import sys
+
+    from rehabdata.config import load_config
+
+    p = argparse.ArgumentParser(prog="python -m rehabdata.drivers.emulator")
+    p.add_argument("--config")
+    p.add_argument("--transport", default="pty", choices=("pty", "socket"))
+    p.add_argument("--time", default="wall", choices=("wall", "lockstep"))
+    p.add_argument("--inject", default="")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--link-path")
+    a = p.parse_args(argv)
+    cfg = load_config(a.config)
+    emu = emulator_for(
+        cfg,
+        seed=a.seed,
+        transport=a.transport,
+        time_mode=a.time,
+        faults=a.inject,
+        link_path=a.link_path,
+    )
+
+    def say(obj: dict[str, Any]) -> None:
+        sys.stdout.write(json.dumps(obj) + "\n")
+        sys.stdout.flush()
+
+    say({"url": emu.start()})
+    try:
+        for line in sys.stdin:
+            cmd = json.loads(line)
+            kind = cmd.get("cmd")
+            if kind == "show_target":
+                emu.show_target(cmd.get("xy"))
+                say({"ok": True})
+            elif kind == "report":
+                say(emu.report())
+            elif kind == "pause":
+                emu.pause()
+                say(emu.report())
+            elif kind == "stop":
+                break
+            else:
+                say({"error": f"unknown command {kind!r}"})
+    finally:
+        emu.stop()
+        say(emu.report())
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -13,6 +13,7 @@ import dataclasses
 import gc
 import math
 import os
+import sys
 import time
 from typing import Any
 
@@ -85,18 +86,26 @@ def _hold_loop(
     return {"ticks": ticks, "overruns": overruns, "late_max_ms": late_max / 1e6, "rezeros": rezeros}
 
 
-def _realtime() -> bool:
-    """Ask for SCHED_FIFO (inherited by the emulator thread started later); False if refused."""
+def _realtime() -> tuple[int, int] | None:
+    """Ask for SCHED_FIFO (inherited by the emulator started later); the old policy, or None."""
     try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-        return True
+        return old
     except (AttributeError, PermissionError, OSError):
-        return False
+        return None
+
+
+def _restore(old: tuple[int, int] | None) -> None:
+    if old is not None:
+        try:
+            os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
+        except OSError:
+            pass
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
-    from rehabdata.drivers.board import BoardDriver
-    from rehabdata.drivers.emulator import emulator_for, parse_faults
+    from rehabdata.drivers.emulator import parse_faults
 
     if args.seconds <= 0 or not math.isfinite(args.seconds):
         raise UserError(f"--seconds {args.seconds}: must be a positive number")
@@ -105,14 +114,33 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     cfg = load_config(args.config)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=args.rate))
     faults = parse_faults(args.inject)
-    realtime = cfg.control.realtime and not args.no_realtime and _realtime()
+    old_policy = _realtime() if cfg.control.realtime and not args.no_realtime else None
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)  # the emulator thread must not hold the GIL for 5 ms
     gc.collect()
     gc.freeze()
+    try:
+        return _run_with(args, cfg, faults, old_policy is not None)
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(old_switch)
+        _restore(old_policy)
+
+
+def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -> dict[str, Any]:
+    from rehabdata.drivers.board import BoardDriver
+    from rehabdata.drivers.emulator import EmulatorProcess, emulator_for
+
     if not args.sim:
         if args.inject:
             raise UserError("--inject needs --sim (faults are injected by the emulator)")
         url = args.port or cfg.link.port
         emu = None
+    elif args.process:
+        emu = EmulatorProcess(
+            cfg, seed=args.seed, transport=args.transport, time_mode="wall", faults=args.inject
+        )
+        url = emu.start()
     else:
         emu = emulator_for(
             cfg, seed=args.seed, transport=args.transport, time_mode="wall", faults=faults
@@ -124,8 +152,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         board.zero()
         kp, kd, bias = (0.0, 0.0, 0.0) if args.zero_torque else (args.kp, args.kd, args.bias)
         loop = _hold_loop(board, args.seconds, args.rate, kp, kd, bias)
-        if emu is not None:
-            emu.pause()  # no more states or physics; then drain what is on the wire
+        rep = emu.pause() if emu is not None else None  # no more states; drain the wire
         t_drain = time.monotonic() + 0.1
         while time.monotonic() < t_drain:
             board.latest()
@@ -135,6 +162,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         board.close()
         if emu is not None:
             emu.stop()
+    if rep is None and emu is not None:
+        rep = emu.report()
     out: dict[str, Any] = {
         "port": url,
         "seconds": args.seconds,
@@ -143,9 +172,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "realtime": realtime,
         "firmware": info.firmware,
         "robot_type": info.robot_type,
-        "frames_sent": emu.states_sent if emu else None,
+        "emulator": ("process" if args.process else "thread") if emu else None,
+        "frames_sent": rep["states_sent"] if rep else None,
         "frames_received": st["states"],
-        "lost_frames": (emu.states_sent - st["states"]) if emu else st["drops"],
+        "lost_frames": (rep["states_sent"] - st["states"]) if rep else st["drops"],
         "crc_errors": st["crc_errors"],
         "bad_frames": st["bad_frames"],
         "sequence_gaps": st["sequence_gaps"],
@@ -161,12 +191,12 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         **{f"loop_{k}": v for k, v in loop.items()},
         "fault_reasons": sorted({r for _, f, r in board.fault_log if f and r})[:12],
     }
-    if emu is not None:
-        rep = emu.report()
+    if rep is not None:
         out.update(
             watchdog_trips=rep["watchdog_trips"],
             max_torque_after_link_loss_ms=rep["max_torque_after_link_loss_ms"],
             link_loss_episodes=rep["link_loss_episodes"],
+            watchdog_trips_at_s=rep["watchdog_trips_at_s"],
             board_commands_received=rep["commands"],
             board_bad_frames_in=rep["bad_frames_in"],
             injected={
@@ -215,6 +245,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inject", metavar="SPEC", help="faults, e.g. bitflip=1e-3,disconnect@3")
     p.add_argument("--rate", type=float, default=250.0, help="control rate (Hz)")
     p.add_argument("--transport", choices=("pty", "socket"), default="pty")
+    p.add_argument("--process", action="store_true", help="run the emulator in its own process")
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--kp", type=float, default=2.0, help="hold-position stiffness (N m/rad)")
