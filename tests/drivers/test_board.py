@@ -182,8 +182,8 @@ def test_latest_and_send_torque_cost_under_50us() -> None:
     emu.pause()
     master = emu.transport.master
     frames = [P.encode(P.State(seq=i + 100, board_time_us=10 * i)) for i in range(2000)]
-    t_latest = 0.0
-    t_send = 0.0
+    t_latest = np.empty(len(frames))
+    t_send = np.empty(len(frames))
     for i, fr in enumerate(frames):
         os.write(master, fr)
         t0 = time.perf_counter()
@@ -191,14 +191,16 @@ def test_latest_and_send_torque_cost_under_50us() -> None:
         t1 = time.perf_counter()
         b.send_torque((0.1, 0.1))
         t2 = time.perf_counter()
-        t_latest += t1 - t0
-        t_send += t2 - t1
+        t_latest[i] = t1 - t0
+        t_send[i] = t2 - t1
         if i % 100 == 0:  # keep the pty's buffer towards the emulator from filling
             while emu.transport.read():
                 pass
     n = len(frames)
     assert s is not None and s.seq >= 100 + n - 5
-    print(f"latest {t_latest / n * 1e6:.1f} us, send_torque {t_send / n * 1e6:.1f} us")
-    assert t_latest / n < 50e-6 and t_send / n < 50e-6
+    # medians: robust to preemption by other processes on a shared machine
+    lat, snd = np.median(t_latest) * 1e6, np.median(t_send) * 1e6
+    print(f"latest {lat:.1f} us, send_torque {snd:.1f} us (medians)")
+    assert lat < 50 and snd < 50
     b.close()
     emu.stop()
