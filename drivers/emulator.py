@@ -45,6 +45,7 @@ import numpy as np
 import serial
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.link import register_url
+from rehabdata.drivers.physics import SimStatus
 
 from rehabdata.config import Config
 from rehabdata.errors import UserError
@@ -669,7 +670,12 @@ class FirmwareEmulator:
             rng = self.cfg.sensors.accel_range
             accel = [rng if a >= 0 else -rng for a in accel]
             faults |= int(Fault.IMU_SATURATED)
-        status = int(s.status)
+        sim_status = int(s.status)  # SimStatus bits, mapped to the board's own
+        status = 0
+        if sim_status & SimStatus.TORQUE_SATURATED:
+            status |= P.Status.TORQUE_SATURATED
+        if sim_status & SimStatus.AT_HARD_STOP:
+            status |= P.Status.AT_HARD_STOP
         if self.enable and not self.tripped:
             status |= P.Status.ENABLED
         if self.zeroed:

@@ -81,6 +81,8 @@ class Status(IntFlag):
     ZEROED = 1 << 1  # homing done since power-on
     WATCHDOG = 1 << 2  # watchdog holds torque at zero (no valid command for 20 ms)
     BOOTED = 1 << 3  # first reports after a reset
+    TORQUE_SATURATED = 1 << 4  # a commanded torque exceeded the motor limit and was clipped
+    AT_HARD_STOP = 1 << 5  # a joint is against a mechanical stop (limit switch)
 
 
 class ZeroMethod(IntEnum):
