@@ -24,11 +24,23 @@ DRAIN_MAX = 4096
 IDLE_SLEEP_S = 0.004
 
 
-def drain_once(shm: Any, writer: Any, live: Any = None, last_tick: list[int] | None = None) -> int:
-    """Move everything now in the rings into ``writer``; returns the number of frames moved."""
-    for ev in shm.events.pop_json():
+def drain_once(
+    shm: Any,
+    writer: Any,
+    live: Any = None,
+    last_tick: list[int] | None = None,
+    tap: Any = None,
+) -> int:
+    """Move everything now in the rings into ``writer``; returns the number of frames moved.
+
+    ``tap(events, frames)``, when given, sees the same events and frames after they were
+    written (the session app's live feed, :mod:`rehabdata.recorders.app_tap`)."""
+    events = shm.events.pop_json()
+    for ev in events:
         writer.write_event(ev)
     frames = shm.frames.read(DRAIN_MAX)
+    if tap is not None:
+        tap(events, frames)
     if len(frames):
         if last_tick is not None:
             ticks = frames["tick"]
@@ -55,8 +67,12 @@ def recorder_main(
     plan: dict[str, Any] | None = None,
     options: dict[str, Any] | None = None,
     stop: Any = None,
+    tap_queue: Any = None,
 ) -> None:
-    """Entry point of the recorder process (all arguments picklable)."""
+    """Entry point of the recorder process (all arguments picklable).
+
+    ``tap_queue`` (a ``multiprocessing`` queue): the newest frame, at most 60 times a second,
+    and every event go there too, for the session app (:mod:`rehabdata.recorders.app_tap`)."""
     from rehabdata.config import config_from_dict
     from rehabdata.ring import LoopPhase, LoopShm
 
@@ -77,12 +93,17 @@ def recorder_main(
         fsync=opts.get("fsync", True),
     )
     live = make_live_view(cfg) if opts.get("live") else None
+    tap = None
+    if tap_queue is not None:
+        from .app_tap import AppTap
+
+        tap = AppTap(tap_queue, shm)
     done_phases = (int(LoopPhase.STOPPED), int(LoopPhase.FAILED))
     ticks = [-1, 0]  # last tick, gaps
     phase = -1
     try:
         while True:
-            moved = drain_once(shm, writer, live, ticks)
+            moved = drain_once(shm, writer, live, ticks, tap)
             if moved:
                 continue
             phase = int(shm.status["phase"])
@@ -91,6 +112,8 @@ def recorder_main(
                 break
             time.sleep(IDLE_SLEEP_S)
         writer.ring_overflows = shm.frames.overflows
+        if tap is not None:
+            tap.flush()
         status = "complete" if phase == int(LoopPhase.STOPPED) else "interrupted"
         writer.close(
             status,

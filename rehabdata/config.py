@@ -282,6 +282,9 @@ class ImpedanceConfig:
     spasm_jerk: float = spec(
         150.0, lo=1.0, hi=1e5, unit="m/s^3", doc="or when the handle jerk exceeds this"
     )
+    spasm_accel: float = spec(
+        2.5, lo=0.1, hi=100.0, unit="m/s^2", doc="or the acceleration exceeds max(this, 2 a_ref)"
+    )
     spasm_extra_damping: float = spec(
         60.0, lo=0.0, hi=200.0, unit="N s/m", doc="damping added while a spasm lasts"
     )
@@ -406,6 +409,16 @@ class LinkConfig:
 
 
 @dataclass(frozen=True)
+class AppConfig:
+    """The session app (``rehab app``, rehabdata.app, docs/app.md)."""
+
+    pin: str = spec("2468", doc="PIN that unlocks the specialist tab (change it per home)")
+    state_rate_hz: float = spec(
+        50.0, lo=30.0, hi=60.0, unit="Hz", doc="live state messages sent to the page"
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole effective configuration."""
 
@@ -419,6 +432,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
     aan: AANConfig = field(default_factory=AANConfig)
+    app: AppConfig = field(default_factory=AppConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -49,8 +49,16 @@ def _response(status: int, body: bytes, ctype: str) -> Response:
 class AppServer:
     """Serve the app for one backend. ``start()`` runs it in a background thread."""
 
-    def __init__(self, backend: Any, *, host: str = "127.0.0.1", port: int = 8765,
-                 pin: str = "2468", rate_hz: float = 50.0, token: str | None = None) -> None:
+    def __init__(
+        self,
+        backend: Any,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        pin: str = "2468",
+        rate_hz: float = 50.0,
+        token: str | None = None,
+    ) -> None:
         if not 30.0 <= rate_hz <= 60.0:
             raise AppError(f"app state rate {rate_hz} Hz must be in [30, 60]")
         self.backend = backend
@@ -59,7 +67,9 @@ class AppServer:
         self.pin = str(pin)
         self.rate_hz = rate_hz
         self.local = host in LOCAL_HOSTS
-        self.token = token if token is not None else ("" if self.local else secrets.token_urlsafe(16))
+        self.token = (
+            token if token is not None else ("" if self.local else secrets.token_urlsafe(16))
+        )
         self._clients: dict[ServerConnection, dict[str, Any]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -83,8 +93,9 @@ class AppServer:
                 return _response(403, b"forbidden: token required", "text/plain")
             return None  # continue with the WebSocket handshake
         if name == "index.html" and not self._authorised(request.path):
-            return _response(403, b"forbidden: open the address printed with its token",
-                             "text/plain")
+            return _response(
+                403, b"forbidden: open the address printed with its token", "text/plain"
+            )
         if "/" in name or name.startswith("."):
             return _response(404, b"not found", "text/plain")
         f = STATIC / name
@@ -127,7 +138,11 @@ class AppServer:
         cmd = msg.get("cmd")
         b = self.backend
         if cmd == "stop":
-            b.stop()
+            sent_at = msg.get("sent_at")
+            try:
+                b.stop(sent_at_ms=float(sent_at)) if sent_at is not None else b.stop()
+            except TypeError:
+                b.stop()
             return None
         if cmd in ("start", "pause", "resume"):
             getattr(b, cmd)()
@@ -142,14 +157,24 @@ class AppServer:
             if not self._clients[ws]["specialist"]:
                 return {"type": "result", "ok": False, "message": "Unlock with the PIN first."}
             if cmd == "set_preset":
-                ok, text = b.set_preset(str(msg["exercise"]), int(msg["level"]),
-                                        float(msg["stiffness"]), float(msg["damping"]),
-                                        str(msg.get("who", "specialist"))[:40])
-                return {"type": "result", "target": "imp-msg", "ok": ok, "message": text,
-                        "presets": b.presets()}
+                ok, text = b.set_preset(
+                    str(msg["exercise"]),
+                    int(msg["level"]),
+                    float(msg["stiffness"]),
+                    float(msg["damping"]),
+                    str(msg.get("who", "specialist"))[:40],
+                )
+                return {
+                    "type": "result",
+                    "target": "imp-msg",
+                    "ok": ok,
+                    "message": text,
+                    "presets": b.presets(),
+                }
             if cmd == "select":
-                ok, text = b.select(str(msg["exercise"]), int(msg["level"]),
-                                    float(msg.get("seconds", 60)))
+                ok, text = b.select(
+                    str(msg["exercise"]), int(msg["level"]), float(msg.get("seconds", 60))
+                )
                 return {"type": "result", "target": "imp-msg", "ok": ok, "message": text}
             if cmd == "set_plan":
                 ok, text = b.set_plan(str(msg["text"]))
@@ -167,8 +192,9 @@ class AppServer:
                 for m in messages:
                     payload.append(json.dumps(m, allow_nan=False, default=float))
                 if state is not None:
-                    payload.append(json.dumps({"type": "state", **state}, allow_nan=False,
-                                              default=float))
+                    payload.append(
+                        json.dumps({"type": "state", **state}, allow_nan=False, default=float)
+                    )
                     self.sent_states += 1
                 for ws in list(self._clients):
                     for p in payload:
@@ -181,8 +207,13 @@ class AppServer:
     async def _main(self) -> None:
         self._stop = asyncio.Event()
         try:
-            server = await serve(self._handler, self.host, self.port,
-                                 process_request=self._process_request, max_size=2**16)
+            server = await serve(
+                self._handler,
+                self.host,
+                self.port,
+                process_request=self._process_request,
+                max_size=2**16,
+            )
         except OSError as e:
             self._error = AppError(f"cannot listen on {self.host}:{self.port}: {e.strerror}")
             self._ready.set()
@@ -204,6 +235,7 @@ class AppServer:
 
     def start(self) -> str:
         """Start in a background thread; returns the URL (with the token when needed)."""
+
         def run() -> None:
             self._loop = asyncio.new_event_loop()
             self._loop.run_until_complete(self._main())

@@ -79,8 +79,9 @@ function updatePanel(s) {
   const st = s.status || {};
   setStatus(st.level || "warn", st.text || "", st.action || "");
   $("exercise").textContent = s.exercise_label || "–";
+  $("task").textContent = s.running ? (s.task || "") : "";
   $("reps").textContent = s.reps ?? 0;
-  $("reps-total").textContent = s.reps_total ?? 0;
+  $("reps-total").textContent = s.reps_total ?? "–";
   $("time-left").textContent = s.time_left_s == null ? "–" : fmtTime(s.time_left_s);
   const frac = s.progress ?? 0;
   $("bar-fill").style.width = `${Math.round(100 * Math.min(1, Math.max(0, frac)))}%`;
@@ -172,8 +173,10 @@ function draw() {
 // ---- controls ------------------------------------------------------------------------------
 $("start").onclick = () => send({ cmd: "start" });
 $("pause").onclick = () => send({ cmd: view.last && view.last.paused ? "resume" : "pause" });
-$("stop").onclick = () => send({ cmd: "stop" });
-document.addEventListener("keydown", (e) => { if (e.key === "Escape") send({ cmd: "stop" }); });
+// STOP first, before anything else: the page's clock goes along so the app can tell the delay
+const stop = () => send({ cmd: "stop", sent_at: Date.now() });
+$("stop").onclick = stop;
+document.addEventListener("keydown", (e) => { if (e.key === "Escape") stop(); });
 $("show-track").onchange = (e) => { view.showTrack = e.target.checked; };
 $("show-links").onchange = (e) => { view.showLinks = e.target.checked; };
 
