@@ -3,14 +3,21 @@
 - Trend per metric (unassisted session medians, in session order): Theil-Sen slope per session
   (``scipy.stats.theilslopes``) and Spearman rank correlation with the session number
   (``scipy.stats.spearmanr``).
-- Minimal detectable change: MDC95 = 1.96 * sqrt(2) * SEM (Weir, J Strength Cond Res 19(1) 2005;
-  Haley & Fragala-Pinkham, Phys Ther 86(5) 2006). The SEM is estimated from test-retest
-  repeatability *within* sessions, so real progress between sessions does not inflate it: each
-  session gives two repeated measurements of the same state, the medians of its even and of its
-  odd trials (``summary.split_half``); with d the differences of the two halves over all of the
-  patient's sessions, SD(d)/sqrt(2) is the SEM of a half-session value and the full session
-  (twice the trials) has SEM = SD(d)/2. A change between two sessions is "significant" only
-  when it exceeds MDC95.
+- Minimal detectable change (test-retest): MDC95 = z * sqrt(2) * SEM (Weir, J Strength Cond
+  Res 19(1) 2005 for the SEM; Lexell & Downham, Am J Phys Med Rehabil 84(9) 2005 and Haley &
+  Fragala-Pinkham, Phys Ther 86(5) 2006 for the MDC). The SEM is that of the *session value*
+  (the median over the session's unassisted trials) between sessions, in two parts combined in
+  quadrature: the within-session sampling error, the RMS over sessions of the bootstrap SE of
+  the session median (``summary.bootstrap_se``; the older split-half SEM when absent), and the
+  day-to-day variability, from the successive differences d of the session values:
+  SEM_succ = sqrt(mean(d^2)) / sqrt(2) (von Neumann's MSSD; a steady trend of b per session adds
+  only b^2/2 to SEM^2, so real progress barely widens it). SEM^2 = SE_within^2 +
+  max(0, SEM_succ^2 - SE_within^2). The session being judged (the last) is left out of the
+  estimate when 3 sessions precede it. With few sessions the SEM is itself uncertain, so z is
+  the two-sided 95 % Student t quantile with the MSSD's equivalent degrees of freedom
+  nu = 2 (n - 1)^2 / (3 n - 4) (Hopkins, Sports Med 30(1) 2000: t, not 1.96, for small
+  samples); z = 1.96 when fewer than 3 sessions give no day-to-day estimate. A change between
+  two sessions is "significant" only when it exceeds MDC95.
 - Alerts: ``missed_days`` (fewer sessions than prescribed since the first session),
   ``decline_beyond_mdc`` (the last session worse than the mean of the previous three by more than
   the MDC), ``rising_assistance`` (assist level trending up: Spearman rho > 0.5, p < 0.05, and a
@@ -55,9 +62,87 @@ def sem_split_half(a, b) -> float:
     return float(np.std(d, ddof=1) / 2.0)
 
 
-def mdc95(sem: float) -> float:
-    """MDC95 = 1.96 * sqrt(2) * SEM."""
-    return MDC_Z * math.sqrt(2.0) * sem
+def sem_day_to_day(values, method: str = "mssd") -> float:
+    """Between-session test-retest SEM of a session value from successive sessions.
+
+    With d_i = y_{i+1} - y_i the differences of consecutive sessions, a stable patient has
+    Var(d) = 2 SEM^2 (Weir 2005: SEM = SD(d)/sqrt(2) for a test-retest pair), so
+    SEM = SD(d)/sqrt(2) with SD(d) from ``method``:
+
+    - ``"mssd"`` (default): sqrt(mean(d^2)), the von Neumann mean square successive difference
+      (von Neumann et al., Ann Math Stat 12, 1941); a steady trend of b per session adds only
+      b^2/2 to SEM^2, so real progress barely inflates it;
+    - ``"mad"``: 1.4826 * median(|d - median(d)|), robust to an outlying session, but with
+      about a third of the efficiency (a much wider MDC for 10-20 sessions).
+
+    nan below 3 finite sessions (2 differences).
+    """
+    y = np.asarray(values, float)
+    y = y[np.isfinite(y)]
+    if y.size < 3:
+        return float("nan")
+    d = np.diff(y)
+    if method == "mssd":
+        sd = math.sqrt(float(np.mean(d**2)))
+    elif method == "mad":
+        sd = 1.4826 * float(np.median(np.abs(d - np.median(d))))
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    return sd / math.sqrt(2.0)
+
+
+def sem_test_retest(values, within_se=None, halves=None, method: str = "mssd") -> float:
+    """Test-retest SEM of a session value (module doc): the within-session sampling error
+    (RMS over sessions of the bootstrap SE of the session median, or the split-half SEM when no
+    bootstrap SE is stored) combined in quadrature with the day-to-day component,
+    SEM^2 = SE_within^2 + max(0, SEM_succ^2 - SE_within^2) = max(SE_within, SEM_succ)^2,
+    SEM_succ from :func:`sem_day_to_day`. nan if neither part can be estimated."""
+    within = float("nan")
+    if within_se is not None:
+        w = np.asarray(within_se, float)
+        w = w[np.isfinite(w)]
+        if w.size:
+            within = math.sqrt(float(np.mean(w**2)))
+    if not math.isfinite(within) and halves is not None:
+        within = sem_split_half(*halves)
+    succ = sem_day_to_day(values, method)
+    parts = [x for x in (within, succ) if math.isfinite(x)]
+    if not parts:
+        return float("nan")
+    day2 = max(0.0, succ**2 - within**2) if len(parts) == 2 else 0.0
+    w = within if math.isfinite(within) else 0.0
+    return math.sqrt(w**2 + day2) if math.isfinite(within) else succ
+
+
+def successive_df(n_sessions: int) -> float:
+    """Equivalent chi-square degrees of freedom of the MSSD variance estimate from n sessions:
+    nu = 2 (n - 1)^2 / (3 n - 4) (from Var(sum d^2) = (12 n - 16) sigma^4 for independent
+    normal session values); inf below 3 sessions (no day-to-day estimate: z = 1.96)."""
+    n = int(n_sessions)
+    return 2.0 * (n - 1) ** 2 / (3 * n - 4) if n >= 3 else math.inf
+
+
+def mdc95(sem: float, df: float = math.inf) -> float:
+    """MDC95 = z * sqrt(2) * SEM, z = 1.96, or the two-sided 95 % Student t quantile with
+    ``df`` degrees of freedom when the SEM comes from few sessions (the MDC is then a 95 %
+    prediction bound for the difference of two new sessions; Hopkins, Sports Med 30(1) 2000)."""
+    z = MDC_Z if not math.isfinite(df) else float(stats.t.ppf(0.975, df))
+    return z * math.sqrt(2.0) * sem
+
+
+def session_mdc(values, within_se=None, halves=None) -> tuple[float, float]:
+    """(SEM, MDC95) of a patient's session values in time order (module doc).
+
+    The last session is left out of the estimate when at least 3 sessions precede it, so a
+    real sudden change does not widen its own threshold; the MDC uses the t quantile for the
+    sessions used (:func:`successive_df`)."""
+    y = np.asarray(values, float)
+    se = None if within_se is None else np.asarray(within_se, float)
+    if np.isfinite(y[:-1]).sum() >= 3:
+        y = y[:-1]
+        se = None if se is None else se[:-1]
+    sem = sem_test_retest(y, se, halves)
+    return sem, mdc95(sem, successive_df(int(np.isfinite(y).sum())))
 
 
 def significant_pairs(values, mdc: float) -> tuple[int, int]:
@@ -84,6 +169,7 @@ def progress_from_tables(
     values: dict[str, list[float]],
     halves: dict[str, tuple[list[float], list[float]]],
     *,
+    within_se: dict[str, list[float]] | None = None,
     prescription: PatientConfig | None = None,
     today: _dt.datetime | None = None,
 ) -> dict[str, Any]:
@@ -100,9 +186,7 @@ def progress_from_tables(
         if np.isfinite(y).sum() >= 3:
             ok = np.isfinite(y)
             pv = float(stats.spearmanr(np.arange(y.size)[ok], y[ok])[1])
-        a, b = halves.get(k, ([], []))
-        sem = sem_split_half(a, b)
-        mdc = mdc95(sem)
+        sem, mdc = session_mdc(y, (within_se or {}).get(k), halves.get(k))
         fin = y[np.isfinite(y)]
         first = float(fin[0]) if fin.size else float("nan")
         last = float(fin[-1]) if fin.size else float("nan")
@@ -216,10 +300,11 @@ def patient_progress(
     n = len(sessions)
     values: dict[str, list[float]] = {}
     halves: dict[str, tuple[list[float], list[float]]] = {}
+    ses: dict[str, list[float]] = {}
     for k in TREND_METRICS:
         sub = df[df["name"] == k]
         v = np.full(n, np.nan)
-        ha, hb = np.full(n, np.nan), np.full(n, np.nan)
+        ha, hb, se = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
         for sid, ti, val in zip(sub["session_id"], sub["trial_index"], sub["value"], strict=True):
             i = order.get(sid)
             if i is None:
@@ -230,9 +315,14 @@ def patient_progress(
                 ha[i] = val
             elif ti == -3:
                 hb[i] = val
+            elif ti == -4:
+                se[i] = val
         values[k] = list(v)
         halves[k] = (list(ha), list(hb))
-    out = progress_from_tables(sessions, values, halves, prescription=prescription, today=today)
+        ses[k] = list(se)
+    out = progress_from_tables(
+        sessions, values, halves, within_se=ses, prescription=prescription, today=today
+    )
     out["patient_id"] = patient_id
     out["sessions"] = [
         {k: s[k] for k in ("session_id", "started_at", "score_unassisted", "mean_assist_level")}

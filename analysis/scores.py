@@ -4,7 +4,7 @@ Scoring follows the Kinarm Standard Tests convention (Scott & Dukelow; Simmatis 
 2017): each metric becomes a z-score against a reference population (the shipped healthy
 virtual cohort, or the patient's own baseline), signed so that positive is worse, clipped at 0
 (one-sided), and a trial's task score is the root-mean-square of its one-sided z-scores: 0 is
-best, about 1 is typical healthy variability. Assisted trials (assist level > 0) and unassisted
+best, about 1 is typical healthy variability. Assisted trials (levels 1, 2, 4) and unassisted
 trials are summarised and scored apart. Dose comes first: active minutes and repetitions
 against the prescription (:class:`rehabdata.config.PatientConfig`).
 """
@@ -61,6 +61,9 @@ UNITS: dict[str, str] = {
 
 #: Handle force above which the robot counts as "taking over" for the active movement index.
 ROBOT_ACTIVE_FORCE_N = 1.0
+#: assist levels whose trials count as unassisted: 0 (no controller) and 3 (transparent: the
+#: plan's unassisted assessment level, :mod:`rehabdata.plan`); 1, 2 guide, 4 perturbs
+UNASSISTED_LEVELS = (0, 3)
 
 
 def trial_metrics(
@@ -272,7 +275,7 @@ def analyze_trials(
                 "trial_index": k,
                 "t_start_s": float((cols["t_ns"][a] - cols["t_ns"][0]) / 1e9),
                 "duration_s": float((b - a) / fs),
-                "assisted": level > 0,
+                "assisted": level not in UNASSISTED_LEVELS,
                 "assist_level": level,
                 "metrics": met,
                 "z": z,
@@ -350,6 +353,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
             "unassisted": summarise(un),
             "assisted": summarise(asd),
             "split_half": split_half(un),
+            "bootstrap_se": bootstrap_se(un),
         },
     }
 
@@ -365,6 +369,31 @@ def split_half(trials: list[dict[str, Any]]) -> dict[str, tuple[float, float]]:
             return _nanmedian([t["score"] if k == "score" else t["metrics"].get(k) for t in ts])
 
         out[k] = (val(a), val(b))
+    return out
+
+
+#: Bootstrap resamples for :func:`bootstrap_se` (seeded: the same trials give the same SE).
+BOOTSTRAP_N = 200
+
+
+def bootstrap_se(
+    trials: list[dict[str, Any]], n_boot: int = BOOTSTRAP_N, seed: int = 0
+) -> dict[str, float]:
+    """Bootstrap standard error of each session value (the median over trials, as in
+    :func:`summarise`): the SD of the median over ``n_boot`` resamples of the trials with
+    replacement (Efron & Tibshirani, An Introduction to the Bootstrap, 1993, ch. 6). It is the
+    within-session part of the test-retest SEM (:mod:`rehabdata.analysis.progress`); nan with
+    fewer than 3 finite trial values."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k in (*SCORED, "score"):
+        x = np.array([t["score"] if k == "score" else t["metrics"].get(k) for t in trials], float)
+        x = x[np.isfinite(x)]
+        if x.size < 3:
+            out[k] = float("nan")
+            continue
+        idx = rng.integers(0, x.size, (n_boot, x.size))
+        out[k] = float(np.std(np.median(x[idx], axis=1), ddof=1))
     return out
 
 

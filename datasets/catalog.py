@@ -355,6 +355,17 @@ class Catalog:
                         "unit": UNITS.get(k, ""),
                     }
                 )
+        for k, v in (summ.get("bootstrap_se") or {}).items():
+            metrics.append(
+                {
+                    "session_id": sid,
+                    "trial_index": -4,  # bootstrap SE of the unassisted session value
+                    "assisted": False,
+                    "name": k,
+                    "value": _num(v),
+                    "unit": UNITS.get(k, ""),
+                }
+            )
         if trials:
             db.execute(insert(TrialRow), trials)
         if metrics:

@@ -30,6 +30,38 @@ def test_sem_mdc_and_pairs():
     assert pg.significant_pairs([0, 1, 3], 1.5) == (2, 3)
 
 
+def test_test_retest_sem_and_mdc():
+    rng = np.random.default_rng(0)
+    y = rng.normal(0.0, 1.0, 4000)  # stable patient, session SD 1 -> SEM 1
+    assert pg.sem_day_to_day(y) == pytest.approx(1.0, rel=0.05)
+    assert pg.sem_day_to_day(y, "mad") == pytest.approx(1.0, rel=0.08)
+    # a steady trend barely inflates the successive-difference SEM
+    assert pg.sem_day_to_day(y + 0.1 * np.arange(y.size)) == pytest.approx(1.0, rel=0.05)
+    assert math.isnan(pg.sem_day_to_day([1.0, 2.0]))
+    # quadrature: the within-session bootstrap SE is a floor, the day-to-day part adds
+    assert pg.sem_test_retest(y, within_se=[0.5] * y.size) == pytest.approx(pg.sem_day_to_day(y))
+    assert pg.sem_test_retest([0.0, 0.0, 0.0], within_se=[0.3] * 3) == pytest.approx(0.3)
+    assert pg.sem_test_retest([1.0, 2.0], within_se=[0.3, 0.3]) == pytest.approx(0.3)
+    assert pg.successive_df(12) == pytest.approx(2 * 11**2 / 32)
+    assert pg.mdc95(1.0, pg.successive_df(12)) > pg.mdc95(1.0)
+    # the session judged is left out of its own MDC
+    sem, mdc = pg.session_mdc([1.0, 1.0, 1.0, 1.0, 5.0], within_se=[0.1] * 5)
+    assert sem == pytest.approx(0.1)
+
+
+def test_bootstrap_se_of_the_session_median():
+    from rehabdata.analysis.scores import SCORED, bootstrap_se
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.0, 1.0, 400)
+    trials = [{"score": v, "metrics": dict.fromkeys(SCORED, v)} for v in x]
+    se = bootstrap_se(trials)
+    # SE of a normal median ~ 1.2533 sd / sqrt(n)
+    assert se["score"] == pytest.approx(1.2533 / 20, rel=0.2)
+    assert se == bootstrap_se(trials)  # seeded
+    assert math.isnan(bootstrap_se(trials[:2])["sparc"])
+
+
 def test_alerts():
     day = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
     sessions = [
