@@ -197,10 +197,13 @@ class LeRobotFastWriter:
             self.info = json.loads(info_path.read_text())
             if int(self.info["fps"]) != int(fps):
                 raise ValueError(f"{self.root}: dataset fps {self.info['fps']} != {fps}")
-            tasks = pq.read_table(self.root / "meta" / "tasks.parquet").to_pandas()
-            self.tasks = {
-                str(t): int(i) for t, i in zip(tasks.index, tasks["task_index"], strict=True)
-            }
+            tasks_path = self.root / "meta" / "tasks.parquet"
+            tasks = pq.read_table(tasks_path).to_pandas() if tasks_path.exists() else None
+            self.tasks = (
+                {}
+                if tasks is None
+                else {str(t): int(i) for t, i in zip(tasks.index, tasks["task_index"], strict=True)}
+            )
             ep_path = self.root / EPISODES_PATH
             self._episode_rows = pq.read_table(ep_path).to_pylist() if ep_path.exists() else []
             keys = list(self.features)
@@ -228,6 +231,8 @@ class LeRobotFastWriter:
             self.tasks = {}
             self._episode_rows = []
             self._episode_stats = []
+            # an empty, committed dataset: the folder is well-formed before the first episode
+            atomic_write_bytes(info_path, json.dumps(self.info, indent=4).encode(), fsync)
 
     @property
     def total_episodes(self) -> int:

@@ -103,8 +103,12 @@ def new_manifest(
     patient_id: str,
     cfg: Any,
     plan: dict[str, Any] | None = None,
+    started_utc: str | None = None,
 ) -> dict[str, Any]:
-    """The start-of-session manifest (status ``recording``)."""
+    """The start-of-session manifest (status ``recording``).
+
+    ``started_utc`` (ISO 8601, ``...Z``) overrides the start time, which is otherwise now: a
+    simulated programme (``rehab demo``) dates its sessions over the weeks it simulates."""
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -115,7 +119,7 @@ def new_manifest(
         "software_version": __version__,
         "schema_version": schema.SCHEMA_VERSION,
         "plan": plan or {},
-        "started_utc": utc_now(),
+        "started_utc": started_utc or utc_now(),
         "ended_utc": None,
         "status": "recording",
         "counts": {},

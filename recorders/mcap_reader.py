@@ -114,7 +114,18 @@ def _scan_chunk(buf: bytes, st: _State, keep_out: list | None) -> None:
                 data = bytes(mv[body + 22 : end])
                 st.message(ch, data)
                 if keep_out is not None:
-                    keep_out.append(("message", Message(ch, seq, log_t, pub_t, data)))
+                    keep_out.append(
+                        (
+                            "message",
+                            Message(
+                                channel_id=ch,
+                                sequence=seq,
+                                log_time=log_t,
+                                publish_time=pub_t,
+                                data=data,
+                            ),
+                        )
+                    )
         elif op == _OP_CHANNEL:
             rec = Channel.read(ReadDataStream(BytesIO(bytes(mv[body:end]))))
             st.channel(rec)

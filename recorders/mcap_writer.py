@@ -159,6 +159,10 @@ class McapSessionWriter:
         self._started = False
         if "t0_ns" in session_info:
             self._start_message(int(session_info["t0_ns"]))
+        # header, metadata and attachments reach the disk before the first frame
+        self._w.flush()
+        if fsync:
+            os.fsync(self._fh.fileno())
         self._pending: list[np.ndarray] = []
         self._pending_n = 0
         self._seq = 0

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-DRAIN_MAX = 4096
+DRAIN_MAX = 64  # 0.26 s at 250 Hz: what a crash can hold in hand, besides the unflushed chunk
 IDLE_SLEEP_S = 0.004
 
 

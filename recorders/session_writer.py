@@ -42,6 +42,14 @@ def default_task(exercise_id: int, plan: dict[str, Any] | None = None) -> str:
     return str(name) if name else f"exercise {int(exercise_id)}"
 
 
+def _after(started_utc: str, seconds: float) -> str:
+    """``started_utc`` plus ``seconds``, in the manifest's format."""
+    import datetime as dt
+
+    t = dt.datetime.fromisoformat(started_utc.replace("Z", "+00:00"))
+    return (t + dt.timedelta(seconds=float(seconds))).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
 class TrialSplitter:
     """Cut a frame stream into trials: maximal runs of equal ``trial_index >= 0``.
 
@@ -84,7 +92,11 @@ class TrialSplitter:
 
 
 class SessionWriter:
-    """Write one session folder (which must be new): manifest, session.mcap, lerobot/."""
+    """Write one session folder (which must be new): manifest, session.mcap, lerobot/.
+
+    The MCAP chunk is closed every ``flush_period_s`` (0.75 s) so that, with the recorder's
+    drain batch of at most 64 frames (0.26 s), a crash loses at most about one second.
+    """
 
     def __init__(
         self,
@@ -99,10 +111,14 @@ class SessionWriter:
         json_frames: bool = True,
         fsync: bool = True,
         task_for: Callable[[int], str] | None = None,
+        started_utc: str | None = None,
+        flush_period_s: float = 0.75,
     ) -> None:
         self.folder = Path(folder)
         self.plan = plan or {}
-        self.manifest = new_manifest(session_id, patient_id, cfg, self.plan)
+        # a given start time (a simulated programme) also dates the end: start + duration
+        self.started_utc = started_utc
+        self.manifest = new_manifest(session_id, patient_id, cfg, self.plan, started_utc)
         self.folder.mkdir(parents=True, exist_ok=False)
         write_manifest(self.folder, self.manifest)
         rate = float(cfg.control.rate_hz)
@@ -123,6 +139,7 @@ class SessionWriter:
             calibration=calibration or {"robot": cfg.to_dict()["robot"]},
             json_frames=json_frames,
             fsync=fsync,
+            flush_period_s=flush_period_s,
         )
         self.lerobot = (
             LeRobotFastWriter(
@@ -183,6 +200,8 @@ class SessionWriter:
         if last is not None:
             self._episode(last)
         counts = self.counts()
+        if self.started_utc and "ended_utc" not in extra:
+            extra["ended_utc"] = _after(self.started_utc, counts["duration_s"])
         self.mcap.close({"status": status, "counts": counts})
         self.closed = True
         self.manifest = finish_manifest(self.folder, self.manifest, status, counts, **extra)

@@ -47,8 +47,11 @@ def write_session_from_frames(
     lerobot: bool = True,
     fsync: bool = False,
     batch: int = 250,
+    started_utc: str | None = None,
 ) -> Path:
     """Write a complete session folder from in-memory frames and events; return the folder.
+
+    ``started_utc`` (ISO 8601 ``...Z``) dates the session (default: now).
 
     ``frames`` is a :data:`rehabdata.schema.FRAME_DTYPE` array (or an iterable of batches);
     events are dicts with :data:`rehabdata.schema.EVENT_FIELDS` (interleaved by ``t_ns``).
@@ -74,6 +77,7 @@ def write_session_from_frames(
         plan=plan_info,
         lerobot=lerobot,
         fsync=fsync,
+        started_utc=started_utc,
     )
     j = 0
     for b in batches:
@@ -154,7 +158,7 @@ def _feeder_main(
                 if wait > 0:
                     time.sleep(wait)
             else:
-                while ring.available() >= ring.n:
+                while ring.available() >= ring.n and not shm.stop_requested:
                     time.sleep(0.001)
             ring.record[0] = frames[i]
             ring.push()

@@ -1,0 +1,176 @@
+"""Recover: truncated MCAPs become complete again; crash tests with kill -9 (recorder, session)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from rehabdata.datasets.recover import recover_session
+from rehabdata.recorders.manifest import finish_manifest, read_manifest
+from rehabdata.recorders.mcap_reader import read_mcap
+from rehabdata.recorders.synthetic import synthetic_frames
+
+from rehabdata.config import Config
+from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
+
+PLAN = {"exercise": "reach", "level": 1, "seconds": 12}
+
+
+def _trials(fr):
+    ks = sorted({int(k) for k in fr["trial_index"] if k >= 0})
+    return {k: fr[fr["trial_index"] == k] for k in ks}
+
+
+def _check_recovered(folder, expected):
+    """Recovered MCAP is a bit-exact prefix; every LeRobot episode is a whole expected trial."""
+    s = read_mcap(folder / "session.mcap")
+    assert s.complete
+    n = len(s.frames)
+    assert s.frames.tobytes() == expected[:n].tobytes()
+    info_path = folder / "lerobot/meta/info.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {"total_episodes": 0}
+    trials = _trials(expected)
+    for k in range(info["total_episodes"]):
+        tab = pq.read_table(folder / f"lerobot/data/chunk-000/file-{k:03d}.parquet")
+        np.testing.assert_array_equal(tab.column("rehab.tick").to_numpy(), trials[k]["tick"])
+    ended = [k for k, t in trials.items() if n and t["tick"][-1] < s.frames["tick"][-1]]
+    assert info["total_episodes"] >= len(ended) - 1
+    assert read_manifest(folder)["status"] == "recovered"
+    return s
+
+
+def test_recover_truncated_file(tmp_path):
+    fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    m = read_manifest(folder)
+    assert m["status"] == "complete" and m["counts"]["frames"] == len(fr)
+    data = (folder / "session.mcap").read_bytes()
+    (folder / "session.mcap").write_bytes(data[: len(data) // 2])
+    finish_manifest(folder, m, "interrupted", {})
+    out = recover_session(folder)
+    assert out["mcap"]["rewritten"] and out["status"] == "recovered"
+    s = _check_recovered(folder, fr)
+    assert 0 < len(s.frames) < len(fr)
+    assert (folder / "session.mcap.damaged").exists()
+    assert s.info["patient_id"] == "P001" and "config.json" in s.attachments
+
+
+def test_existing_session_refused(tmp_path):
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.2, rest_s=0.1)
+    write_session_from_frames(tmp_path, "P001", fr, ev, session_id="a")
+    from rehabdata.session import SessionExistsError
+
+    with pytest.raises(SessionExistsError):
+        session_folder(tmp_path, "P001", "a")
+
+
+def _recorder_crash_run(tmp_path, seed, delay):
+    from rehabdata.recorders.process import recorder_main
+
+    from rehabdata.ring import LoopShm
+    from rehabdata.session import _feeder_main
+
+    cfg = Config()
+    ctx = mp.get_context("spawn")
+    shm = LoopShm.create(1024)
+    folder = tmp_path / "P001" / f"r{seed}"
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    rec = ctx.Process(
+        target=recorder_main,
+        args=(shm.name, str(folder), f"r{seed}", "P001", cfg.to_dict(), PLAN, {"fsync": False}),
+    )
+    rec.start()
+    while not (folder / "manifest.json").exists():
+        time.sleep(0.01)
+    feed = ctx.Process(target=_feeder_main, args=(shm.name, cfg.to_dict(), PLAN, seed, False))
+    feed.start()
+    time.sleep(delay)
+    os.kill(rec.pid, signal.SIGKILL)
+    rec.join()
+    consumed = shm.frames.written - shm.frames.available()  # the read index
+    shm.request_stop()
+    feed.join()
+    shm.close()
+    shm.unlink()
+    return folder, consumed, rec.exitcode
+
+
+@pytest.mark.slow
+def test_crash_kill_recorder(tmp_path):
+    """kill -9 the recorder at random moments (10 runs): at most ~1 s of frames lost."""
+    rng = np.random.default_rng(6)
+    expected, _ = frames_for_plan(Config(), PLAN, seed=0)
+    losses = []
+    for run in range(10):
+        folder, consumed, code = _recorder_crash_run(tmp_path, run, float(rng.uniform(0.05, 0.6)))
+        assert code == -signal.SIGKILL
+        assert read_manifest(folder)["status"] == "recording"
+        recover_session(folder)
+        exp, _ = frames_for_plan(Config(), PLAN, seed=run)
+        s = _check_recovered(folder, exp)
+        n = len(s.frames)
+        if consumed and n:
+            lost_s = (exp["t_ns"][consumed - 1] - exp["t_ns"][n - 1]) / 1e9
+            losses.append(lost_s)
+            assert lost_s <= 1.02  # 0.75 s chunk + 64-frame drain batch
+    sys.stderr.write(f"recorder kill: lost {np.round(losses, 3).tolist()} s\n")
+    del expected
+
+
+@pytest.mark.slow
+def test_crash_kill_whole_session(tmp_path):
+    """kill -9 the whole `rehab record` process group at random moments (10 runs)."""
+    rng = np.random.default_rng(7)
+    rehab = [sys.executable, "-m", "rehabdata"]
+    for run in range(10):
+        sid = f"w{run}"
+        p = subprocess.Popen(
+            [
+                *rehab,
+                "record",
+                "--sim",
+                "--patient",
+                "P001",
+                "--exercise",
+                "reach",
+                "--level",
+                "1",
+                "--seconds",
+                "12",
+                "--data",
+                str(tmp_path),
+                "--session-id",
+                sid,
+                "--seed",
+                str(run),
+            ],
+            start_new_session=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        folder = tmp_path / "P001" / sid
+        t0 = time.monotonic()
+        while not (folder / "session.mcap").exists() and time.monotonic() - t0 < 30:
+            time.sleep(0.01)
+        time.sleep(float(rng.uniform(0.0, 0.6)))
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        m = read_manifest(folder)
+        if m["status"] == "complete":  # finished before the kill
+            continue
+        assert m["status"] == "recording"
+        info = subprocess.run(
+            [*rehab, "info", str(folder), "--json"], capture_output=True, text=True, check=True
+        )
+        assert json.loads(info.stdout)["status"] == "interrupted"
+        recover_session(folder)
+        exp, _ = frames_for_plan(Config(), PLAN, seed=run)
+        _check_recovered(folder, exp)
