@@ -1,0 +1,132 @@
+"""Recorders: LeRobot fast path vs stock lerobot, MCAP read speed, bytes per recorded hour, and
+the same crash applied to both LeRobot writers.
+
+Baselines run in the same process: stock ``LeRobotDataset.add_frame`` + ``save_episode`` +
+``finalize`` on the same 60 s, 250 Hz frames. Timing is noisy on a shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_HOME", tempfile.mkdtemp(prefix="rehab-hf-"))
+
+RATE = 250
+# `python -m benchmarks` puts the repository root on sys.path, where the folder `datasets/` would
+# shadow Hugging Face `datasets` (which lerobot imports): drop it, the package is installed.
+_ROOT = str(Path(__file__).resolve().parents[1])
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _ROOT]
+if getattr(sys.modules.get("datasets"), "__file__", "").startswith(_ROOT):
+    del sys.modules["datasets"]
+_CRASH = r"""
+import os, sys
+from rehabdata.recorders.synthetic import synthetic_frames
+kind, root = sys.argv[1], sys.argv[2]
+fr, _ = synthetic_frames(n_trials=3, trial_s=0.2, rest_s=0.04)
+if kind == "stock":
+    from rehabdata.recorders.lerobot_stock import StockLeRobotWriter as W
+else:
+    from rehabdata.recorders.lerobot_writer import LeRobotFastWriter as W
+w = W(root, fps=250, robot_type="fivebar")
+for k in range(2):
+    w.add_episode(fr[fr["trial_index"] == k], "reach")
+os.kill(os.getpid(), 9)   # crash before finalize, in the third trial
+"""
+
+
+def _frames(seconds: float):
+    from rehabdata.analysis.reach_sim import session_frames
+
+    n = max(1, int(seconds // 3.4))
+    return session_frames(n, assist_level=2, seed=1, fs=RATE, trial_s=3.0, rest_s=0.4)
+
+
+def _crash_case(kind: str, tmp: Path) -> str:
+    root = tmp / f"crash-{kind}"
+    code = _CRASH
+    subprocess.run([sys.executable, "-c", code, kind, str(root)], capture_output=True, cwd=tmp)
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        ds = LeRobotDataset("rehabdata/crash", root=root)
+        return f"loads: {ds.num_episodes} episodes, {len(ds)} frames"
+    except Exception as e:  # noqa: BLE001
+        return f"unreadable ({type(e).__name__}: local files incomplete, falls back to the Hub)"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from rehabdata.recorders.lerobot_stock import StockLeRobotWriter
+    from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
+    from rehabdata.recorders.mcap_reader import read_mcap
+
+    from rehabdata.config import Config
+    from rehabdata.session import write_session_from_frames
+
+    quick = "--quick" in (argv or [])
+    tmp = Path(tempfile.mkdtemp(prefix="bench-rec-"))
+    out: dict = {}
+    # 1. LeRobot: one 60 s episode at 250 Hz
+    fr, _ = _frames(70)
+    ep = fr[:15000].copy()
+    ep["trial_index"] = 0
+    t = time.perf_counter()
+    w = LeRobotFastWriter(tmp / "fast", fps=RATE, robot_type="fivebar")
+    w.add_episode(ep, "reach")
+    w.close()
+    fast = time.perf_counter() - t
+    t = time.perf_counter()
+    s = StockLeRobotWriter(tmp / "stock", fps=RATE, robot_type="fivebar")
+    s.add_episode(ep, "reach")
+    s.close()
+    stock = time.perf_counter() - t
+    out["lerobot_fast_s_per_60s"] = fast
+    out["lerobot_stock_s_per_60s"] = stock
+    out["lerobot_speedup"] = stock / fast
+    print(f"LeRobot 60 s @250 Hz: fast {fast:.3f} s, stock {stock:.2f} s -> {stock / fast:.0f}x")
+
+    # 2. a recorded session: bytes per hour and MCAP read speed
+    seconds = 120 if quick else 600
+    fr, ev = _frames(seconds)
+    t = time.perf_counter()
+    folder = write_session_from_frames(tmp / "data", "P001", fr, ev, Config(), {}, session_id="b")
+    wr = time.perf_counter() - t
+    dur_h = len(fr) / RATE / 3600
+    mcap_b = (folder / "session.mcap").stat().st_size
+    lr_b = sum(p.stat().st_size for p in (folder / "lerobot").rglob("*") if p.is_file())
+    t = time.perf_counter()
+    sess = read_mcap(folder / "session.mcap")
+    rd = time.perf_counter() - t
+    assert len(sess.frames) == len(fr)
+    out.update(
+        {
+            "session_frames": len(fr),
+            "session_write_frames_per_s": len(fr) / wr,
+            "mcap_mb_per_hour": mcap_b / dur_h / 1e6,
+            "lerobot_mb_per_hour": lr_b / dur_h / 1e6,
+            "mcap_read_frames_per_s": len(fr) / rd,
+            "mcap_read_s_per_hour_extrapolated": 900_000 * rd / len(fr),
+        }
+    )
+    print(
+        f"session {len(fr)} frames: write {len(fr) / wr:.0f} frames/s; "
+        f"MCAP {mcap_b / dur_h / 1e6:.0f} MB/h, LeRobot {lr_b / dur_h / 1e6:.0f} MB/h; "
+        f"read {len(fr) / rd:.0f} frames/s -> {900_000 * rd / len(fr):.1f} s per 1-hour session"
+    )
+    # 3. the same crash (kill -9 during trial 3, before finalize) on both writers
+    out["crash_stock"] = _crash_case("stock", tmp)
+    out["crash_fast"] = _crash_case("fast", tmp)
+    print(f"crash after 2 trials: stock lerobot {out['crash_stock']}")
+    print(f"crash after 2 trials: fast writer   {out['crash_fast']}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
