@@ -124,18 +124,88 @@ def sim_emulator(cfg: Config, seed: int = 0, patient: str | None = None):
     return LoggingEmulator(sim, cfg, seed=seed, transport="pty", time_mode="wall")
 
 
+def _sim_board_main(cfg_dict: dict[str, Any], seed: int, patient: str | None, conn: Any) -> None:
+    """Entry point of the simulated board's process: the emulator, driven over ``conn``."""
+    from rehabdata import rt
+    from rehabdata.config import config_from_dict
+
+    cfg = config_from_dict(cfg_dict)
+    if cfg.control.realtime:  # it stands for hardware: host load should not slow its replies
+        rt.acquire(priority=40, cpu=None, lock_memory=False, freeze_gc=False)
+    emu = sim_emulator(cfg, seed, patient)
+    try:
+        conn.send(emu.start())
+        while True:
+            if not conn.poll(0.5):
+                continue
+            cmd, arg = conn.recv()
+            if cmd == "show":
+                emu.show_target(None if arg is None else np.asarray(arg, float))
+            elif cmd == "stop":
+                break
+    except (EOFError, OSError, KeyboardInterrupt):
+        pass
+    finally:
+        emu.stop()
+        try:
+            conn.send(list(emu.torque_log))
+        except (OSError, BrokenPipeError):
+            pass
+
+
+class SimBoard:
+    """The simulated robot in its own process, as a real board is outside the app: the app's
+    page and server never share a CPU lock (GIL) with the physics. Same use as the emulator:
+    ``start() -> url``, ``show_target(xy)``, ``stop()``; then ``torque_log``."""
+
+    def __init__(self, cfg: Config, seed: int = 0, patient: str | None = None) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_sim_board_main, args=(cfg.to_dict(), seed, patient,
+                                   child), name="rehab-sim-board", daemon=True)  # fmt: skip
+        self._child = child
+        self.torque_log: list[tuple[int, float, float, bool]] = []
+
+    def start(self, timeout: float = 30.0) -> str:
+        self.process.start()
+        self._child.close()
+        if not self._conn.poll(timeout):
+            raise RuntimeError("the simulated board did not start")
+        return self._conn.recv()
+
+    def show_target(self, xy: Any) -> None:
+        try:
+            self._conn.send(("show", None if xy is None else [float(xy[0]), float(xy[1])]))
+        except (OSError, BrokenPipeError):
+            pass
+
+    def stop(self) -> None:
+        try:
+            self._conn.send(("stop", None))
+            if self._conn.poll(10.0):
+                self.torque_log = self._conn.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            pass
+        self.process.join(5.0)
+        if self.process.is_alive():
+            self.process.terminate()
+
+
 def zero_torque_latency_ms(log: Any, since_ns: int) -> float | None:
-    """Milliseconds from ``since_ns`` to the first zero-torque (or disabled) command in ``log``,
-    None if none came; +inf if a non-zero enabled command came after that."""
+    """Milliseconds from ``since_ns`` to the zero-torque (or disabled) command in ``log`` after
+    which no non-zero enabled command came; None if the log does not end at zero torque.
+
+    (A transient zero before, e.g. while a stale state was being ridden out, does not count.)
+    """
     first = None
     for t, t1, t2, en in list(log):
         if t < since_ns:
             continue
         zero = (not en) or (t1 == 0.0 and t2 == 0.0)
-        if first is None and zero:
+        if zero and first is None:
             first = t
-        elif first is not None and not zero:
-            return math.inf
+        elif not zero:
+            first = None
     return None if first is None else (first - since_ns) * 1e-6
 
 
@@ -310,7 +380,7 @@ class SessionBackend:
                 if not s.recorder.is_alive() or time.monotonic() > t_end:
                     raise RuntimeError("the recorder did not start")
                 time.sleep(0.01)
-            s.emu = sim_emulator(cfg, self.seed, self.virtual_patient)
+            s.emu = SimBoard(cfg, self.seed, self.virtual_patient)
             url = s.emu.start()
             spec = LoopSpec(
                 cfg=cfg, url=url, shm_name=s.shm.name,
@@ -526,11 +596,11 @@ class SessionBackend:
 
         s.control.join(5.0)
         s.recorder.join(10.0)
+        status = s.shm.status_dict()
+        self._teardown(s)  # the board's torque log comes back when it stops
         latency = None
         if s.stop_ns is not None and s.emu is not None:
             latency = zero_torque_latency_ms(s.emu.torque_log, s.stop_ns)
-        status = s.shm.status_dict()
-        self._teardown(s)
         try:
             manifest = read_manifest(s.folder)
         except Exception:  # noqa: BLE001

@@ -87,8 +87,10 @@ class AppController:
         )  # fmt: skip
 
     def step(self, state: Any, dt: float) -> ControlOutput:
-        self.tick, self.t_ns = int(state.tick), int(state.t_ns)
-        out = self.runner.step(state, dt)
+        """One tick of the plan; while the loop is paused the plan's clock stands still (the
+        loop zeroes the torque), so a pause does not eat into the patient's trial."""
+        self.tick, self.t_ns = int(state.tick), int(getattr(state, "time_ns", 0) or 0)
+        out = self.runner.step(state, 0.0 if getattr(state, "paused", False) else dt)
         if self.notes:
             out.events.extend(self.notes)
             self.notes = []

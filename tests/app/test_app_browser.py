@@ -167,11 +167,12 @@ def test_session_from_the_page(app, chromium):
     assert server_ms is not None and page_ms is not None
     total_ms = page_ms + server_ms
     playwright_ms = zero_torque_latency_ms(last["torque_log"], t_click)
-    print(f"STOP pressed -> zero torque: {total_ms:.1f} ms ({page_ms:.1f} ms page -> app, "
-          f"{server_ms:.1f} ms app -> emulator; {playwright_ms:.1f} ms from Playwright's click "
-          "call, which includes its own round trips)")  # fmt: skip
-    assert server_ms <= 20.0
-    assert total_ms <= 20.0
+    report = (f"STOP pressed -> zero torque: {total_ms:.1f} ms ({page_ms:.1f} ms page -> app, "
+              f"{server_ms:.1f} ms app -> emulator; {playwright_ms:.1f} ms from Playwright's "
+              "click call, which includes its own round trips)")  # fmt: skip
+    print(report)
+    assert server_ms <= 20.0, report
+    assert total_ms <= 20.0, report
     assert last["control_result"]["reason"] == "estop"
     _wait(page, lambda v: v["last"] and not v["last"]["running"], 10, "the stopped state")
     assert "Stopped" in page.inner_text("#status-text")

@@ -37,15 +37,21 @@ function send(msg) {
 function handle(msg) {
   if (msg.type === "scene") {
     view.scene = msg;
+    touch(100);
     fillExercises(msg.exercises || []);
     if (msg.plan_text !== undefined) $("plan-text").value = msg.plan_text;
   } else if (msg.type === "trial") {
     view.trial = msg;
     view.track = [];
+    touch(100);
   } else if (msg.type === "state") {
     view.prev = view.last; view.prevAt = view.lastAt;
     view.last = msg; view.lastAt = performance.now();
     view.framesSeen += 1;
+    const p = view.prev;
+    if (!p || moved(p.hand, msg.hand) || moved(p.target, msg.target) || p.paused !== msg.paused) {
+      touch(Math.max(40, view.lastAt - view.prevAt));
+    }
     if (msg.hand) {
       view.track.push(msg.hand);
       if (view.track.length > 3000) view.track.shift();
@@ -125,7 +131,24 @@ function poly(points, close) {
 }
 function lerp(a, b, t) { return [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t]; }
 
+// redraw only when something changed or the cursor is still gliding between two samples:
+// an idle page costs the machine (and the control loop next to it) nothing
+let dirtyUntil = 0;
+function touch(ms) { dirtyUntil = Math.max(dirtyUntil, performance.now() + (ms || 0)); }
+
 function draw() {
+  if (performance.now() > view.feedbackUntil && $("feedback").textContent) {
+    $("feedback").textContent = "";
+  }
+  if (performance.now() > dirtyUntil + 50 || document.hidden) {
+    requestAnimationFrame(draw);
+    return;
+  }
+  paint();
+  requestAnimationFrame(draw);
+}
+
+function paint() {
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   if (view.scene && view.scene.boundary) {
     ctx.strokeStyle = "#ccc"; ctx.lineWidth = 3; ctx.setLineDash([10, 8]);
@@ -141,7 +164,7 @@ function draw() {
     ctx.strokeStyle = "#999"; ctx.lineWidth = 3; poly(tr.path, false);
   }
   const s = view.last;
-  if (!s) { requestAnimationFrame(draw); return; }
+  if (!s) return;
   // interpolate between the two newest samples over one sample interval
   let hand = s.hand;
   if (view.prev && view.prev.hand && s.hand) {
@@ -166,8 +189,6 @@ function draw() {
     ctx.fillStyle = "#0072b2"; ctx.strokeStyle = "#fff"; ctx.lineWidth = 4;
     ctx.beginPath(); ctx.arc(h[0], h[1], 14, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
   }
-  if (performance.now() > view.feedbackUntil) $("feedback").textContent = "";
-  requestAnimationFrame(draw);
 }
 
 // ---- controls ------------------------------------------------------------------------------
@@ -177,8 +198,15 @@ $("pause").onclick = () => send({ cmd: view.last && view.last.paused ? "resume" 
 const stop = () => send({ cmd: "stop", sent_at: Date.now() });
 $("stop").onclick = stop;
 document.addEventListener("keydown", (e) => { if (e.key === "Escape") stop(); });
-$("show-track").onchange = (e) => { view.showTrack = e.target.checked; };
-$("show-links").onchange = (e) => { view.showLinks = e.target.checked; };
+$("show-track").onchange = (e) => { view.showTrack = e.target.checked; touch(100); };
+$("show-links").onchange = (e) => { view.showLinks = e.target.checked; touch(100); };
+window.addEventListener("resize", () => touch(100));
+
+// more than half a millimetre (under a pixel) counts as a move
+function moved(a, b) {
+  if (!a || !b) return a !== b;
+  return Math.hypot(a[0] - b[0], a[1] - b[1]) > 5e-4;
+}
 
 function selectTab(which) {
   const patient = which === "patient";
