@@ -1,51 +1,129 @@
-"""``rehab demo``: PLACEHOLDER until the simulated-session demo exists.
+"""``rehab demo``: a simulated home programme, recorded, analysed, scored and shown.
 
-For now it runs the workspace analysis of both robots (``rehab workspace``) and writes its PNG
-figures to ``./out/workspace``. The engineer who builds the real demo replaces this module.
+``rehab demo [--patients N] [--weeks W] [--sessions-per-week K] [--out DIR] [--force]
+[--jobs J]`` records N virtual patients (improving, stable, worsening, ...) over W weeks of K
+home sessions through the real driver, firmware emulator, control loop and recorders in virtual
+time (:mod:`rehabdata.demo`), then indexes the catalog, analyses every session, scores each
+patient's progress, builds the dashboard into ``DIR/site`` and saves ``DIR/replay.rrd``.
+
+An existing ``DIR`` is never overwritten: a second run stops with a message, unless ``--force``
+(which replaces only a folder an earlier demo wrote) or another ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from rehabdata.cli import add_json
-from rehabdata.commands.workspace import (
-    render_fivebar,
-    render_serial2r,
-    run_fivebar,
-    run_serial2r,
-)
 
 
-def _demo(args: argparse.Namespace) -> dict:
+def _demo(args: argparse.Namespace) -> dict[str, Any]:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from rehabdata.demo import check_args, prepare_out, run_demo
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out)
-    sys.stderr.write(f"rehab demo (placeholder): workspace analysis, figures in {out}\n")
-    fivebar = run_fivebar(out=out)
-    serial = {m: run_serial2r(mount=m, out=out) for m in ("tabletop", "vertical")}
-    figures = fivebar.get("figures", []) + [f for r in serial.values() for f in r["figures"]]
-    return {
-        "placeholder": True,
-        "out": str(out),
-        "figures": figures,
-        "fivebar": fivebar,
-        "serial2r": serial,
-    }
+    check_args(args.patients, args.weeks, args.sessions_per_week, args.jobs)
+    prepare_out(out, args.force)  # refuse an earlier run before any work
+    console = Console(stderr=True)
+    if not args.json:
+        sys.stderr.write(
+            f"rehab demo: {args.patients} virtual patient(s), {args.weeks} week(s) of "
+            f"{args.sessions_per_week} session(s) a week, {args.jobs} worker(s), into {out}\n"
+        )
+    with Progress(
+        TextColumn("{task.description:32s}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=args.json,
+    ) as bar:
+        tasks: dict[str, Any] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        return run_demo(
+            args.out,
+            patients=args.patients,
+            weeks=args.weeks,
+            per_week=args.sessions_per_week,
+            jobs=args.jobs,
+            force=args.force,
+            tiny=args.tiny,
+            replay=not args.no_replay,
+            progress=progress,
+        )
 
 
-def _render(result: dict, args: argparse.Namespace) -> None:
-    render_fivebar({k: v for k, v in result["fivebar"].items() if k != "figures"})
-    for r in result["serial2r"].values():
-        print()
-        render_serial2r({k: v for k, v in r.items() if k != "figures"})
-    print()
-    for f in result["figures"]:
-        print(f"wrote {f}")
+def _fmt(v: Any, spec: str = ".3g") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def _render(r: dict[str, Any], args: argparse.Namespace) -> None:
+    t = r["timing_s"]
+    print(
+        f"\nrecorded {r['sessions']} sessions ({r['simulated_seconds']:.0f} s simulated at 250 Hz, "
+        f"{_fmt(t['realtime_factor'], '.1f')}x real time on {t['jobs']} worker(s)) "
+        f"in {t['total']:.0f} s"
+    )
+    for f in r["sessions_failed"]:
+        print(f"  FAILED {f['patient_id']}: {f['error']}")
+    for s in r["interrupted"]:
+        print(f"  interrupted: {s}")
+    print("\nwhere everything is:")
+    print(f"  data (one folder per session)  {r['out']}/<patient>/<session>/")
+    print(f"  catalog                        {r['catalog']}")
+    if r["site"]:
+        print(f"  dashboard                      {r['site']}")
+    if r["replay"]:
+        print(f"  replay of {r['replayed_session']}")
+        print(f"                                 {r['replay']}")
+    print("\nnext, try:")
+    for c in r["next"]:
+        print(f"  {c}")
+    print("\nwhat it found (unassisted score, lower is better):")
+    for p in r["patients"]:
+        print(
+            f"  {p['patient_id']} ({p['profile']}): {p['sessions']} sessions, score "
+            f"{_fmt(p['score_first'])} -> {_fmt(p['score_last'])} "
+            f"(slope {_fmt(p['score_slope_per_session'], '+.3g')}/session, MDC95 "
+            f"{_fmt(p['score_mdc95'])}): {p['trend']}"
+        )
+        for a in p["alerts"]:
+            print(f"      alert {a['kind']}: {a['message']}")
+        if not p["alerts"]:
+            print("      no alerts")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the demo (placeholder: the workspace analysis)")
-    p.add_argument("--out", metavar="DIR", default="out/workspace", help="figure folder")
+    p = sub.add_parser(
+        "demo",
+        help="simulate a home programme: record, analyse, dashboard, replay",
+        description="Simulate weeks of home sessions of virtual patients through the real "
+        "driver, emulator, control loop and recorders; index, analyse, build the dashboard "
+        "and save a replay. Never overwrites an earlier run unless --force.",
+    )
+    p.add_argument("--patients", type=int, default=3, metavar="N", help="virtual patients (3)")
+    p.add_argument("--weeks", type=int, default=4, metavar="W", help="weeks of programme (4)")
+    p.add_argument(
+        "--sessions-per-week", type=int, default=3, metavar="K", help="sessions a week (3)"
+    )
+    p.add_argument("--out", default="demo-data", metavar="DIR", help="output folder (demo-data)")
+    p.add_argument(
+        "--force", action="store_true", help="replace an earlier demo run in the output folder"
+    )
+    p.add_argument("--jobs", type=int, default=2, metavar="J", help="worker processes (2)")
+    p.add_argument("--no-replay", action="store_true", help="do not save the .rrd replay")
+    p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # tests: short sessions
     add_json(p)
     p.set_defaults(func=_demo, render=_render)
