@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 from rehabdata.analysis import metrics as m
-from rehabdata.analysis.segmentation import segment_reach
+from rehabdata.analysis.segmentation import ONSET_FC, segment_reach
 
 from rehabdata.config import PatientConfig
 
@@ -81,8 +81,10 @@ def trial_metrics(
     """Every reach metric of one trial, from its time [s] and hand positions (N, 2) [m].
 
     Positions are low-passed (:func:`metrics.lowpass`) and differentiated; the trial is
-    segmented (:func:`segmentation.segment_reach`), and smoothness and accuracy metrics are
-    taken from onset to final offset. A trial without movement gets nan movement metrics.
+    segmented (:func:`segmentation.segment_reach`; onset by the start-zone rule on positions
+    low-passed at :data:`segmentation.ONSET_FC`, robust to tremor), and smoothness and
+    accuracy metrics are taken from onset to final offset. A trial without movement gets nan
+    movement metrics.
     """
     pos = np.asarray(pos, float)
     if fs is None:
@@ -94,9 +96,17 @@ def trial_metrics(
         return out
     vel = m.velocity(pos, fs, fc if fc < fs / 2 else None)
     v = m.speed(vel)
-    seg = segment_reach(v, fs, target_on=target_on)
     target = np.asarray(target, float)
     start = pos[target_on] if start is None else np.asarray(start, float)
+    seg = segment_reach(
+        v,
+        fs,
+        target_on=target_on,
+        pos=pos,
+        start=start,
+        target=target,
+        onset_fc=ONSET_FC if ONSET_FC < fs / 2 else None,
+    )
     out["reaction_time"] = seg.reaction_time
     out["workspace_area"] = m.workspace_area(pos)
     if robot_force is not None:

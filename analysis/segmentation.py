@@ -2,10 +2,27 @@
 
 METRICS.md (after Kinarm Standard Tests, Visually Guided Reaching):
 
-- onset: the speed first exceeds a threshold after the target appears; the threshold is 10 % of
-  the trial's peak speed, or an absolute speed (0.02-0.03 m/s) when ``abs_threshold`` is given.
-  If the hand is already above threshold when the target appears, the onset is the last
-  sub-threshold sample before it, so the reaction time is negative (the patient moved early);
+- onset, speed-only rule (``pos`` not given): the speed first exceeds a threshold after the
+  target appears; the threshold is 10 % of the trial's peak speed, or an absolute speed
+  (0.02-0.03 m/s) when ``abs_threshold`` is given. If the hand is already above threshold when
+  the target appears, the onset is the last sub-threshold sample before it, so the reaction
+  time is negative (the patient moved early);
+- onset, start-zone rule (``pos`` given; what :func:`rehabdata.analysis.scores.trial_metrics`
+  uses): a tremor or a small oscillation about the start position crosses a speed threshold
+  but does not carry the hand anywhere, so the movement is first recognised by the hand
+  *leaving the start zone*: its displacement from ``start`` along the start -> target
+  direction exceeds ``start_zone`` (default :data:`START_ZONE_FRACTION` = 10 % of the
+  start-target distance, e.g. 1.4 cm for a 0.14 m reach). From that exit the onset is found by
+  searching *backwards* for the last sample at which the onset speed was at or below the
+  threshold (10 % of its peak, or ``abs_threshold``); the onset is the sample after it. This
+  is the two-step rule of the reaching literature: detect the movement with a criterion noise
+  cannot meet, then date it by the last threshold crossing before (Teasdale et al., J Mot
+  Behav 25(2) 1993 on onset detected after the fact; Coderre et al., Neurorehabil Neural
+  Repair 24(6) 2010, Kinarm VGR: onset searched back from the movement, reaction time from
+  target appearance). The onset speed is taken from positions low-passed at ``onset_fc``
+  (zero-phase Butterworth, :data:`ONSET_FC` = 5 Hz in ``trial_metrics``), for the onset only:
+  the metrics keep the 10 Hz filter. If the hand never leaves the start zone the speed-only
+  rule applies. The search may go back before the target appeared (negative reaction time);
 - primary offset: the first sample after onset from which the speed stays below the threshold
   for ``hold_s`` (100 ms);
 - final offset: the start of the last sub-threshold stretch that lasts ``hold_s`` (or the trial
@@ -21,9 +38,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from rehabdata.analysis.metrics import MetricError
+from rehabdata.analysis.metrics import MetricError, lowpass
 
 from rehabdata.schema import Phase
+
+#: Start zone of the start-zone onset rule, as a fraction of the start-target distance.
+START_ZONE_FRACTION = 0.10
+#: Low-pass cut-off [Hz] of the onset speed (onset detection only; metrics use 10 Hz).
+ONSET_FC = 5.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +60,8 @@ class Segments:
     final_offset: int | None  # end of the last correction
     threshold: float
     complete: bool
+    onset_threshold: float | None = None  # threshold of the onset speed (None: ``threshold``)
+    onset_rule: str = "speed"  # "speed" or "start_zone" (module doc)
 
     @property
     def moved(self) -> bool:
@@ -94,6 +118,39 @@ def _runs_below(below: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
+def _onset_speed(v, pos, fs, onset_fc) -> np.ndarray:
+    """Speed for onset detection: from ``pos`` low-passed at ``onset_fc`` (components, so a
+    tremor stays an oscillation through zero), else ``v`` itself low-passed."""
+    if onset_fc is None or onset_fc >= fs / 2 or v.size < 3:
+        if pos is None:
+            return v
+        return np.linalg.norm(np.gradient(pos, 1.0 / fs, axis=0), axis=1)
+    if pos is None:
+        return np.maximum(lowpass(v, fs, onset_fc), 0.0)
+    p = lowpass(pos, fs, onset_fc)
+    return np.linalg.norm(np.gradient(p, 1.0 / fs, axis=0), axis=1)
+
+
+def _zone_exit(pos, start, target, start_zone) -> int | None:
+    """First sample whose displacement from ``start`` along start -> target exceeds the zone
+    (the radial distance when there is no target direction); None if the hand stays inside."""
+    d = pos - start
+    dist = None
+    if target is not None:
+        u = np.asarray(target, float).reshape(2) - start
+        dist = float(np.linalg.norm(u))
+    if dist:
+        along = d @ (u / dist)
+    else:
+        along = np.linalg.norm(d, axis=1)
+    if start_zone is None:
+        if not dist:
+            return None
+        start_zone = START_ZONE_FRACTION * dist
+    out = np.flatnonzero(along > start_zone)
+    return int(out[0]) if out.size and out[0] > 0 else None
+
+
 def segment_reach(
     speed,
     fs: float,
@@ -102,11 +159,23 @@ def segment_reach(
     rel_threshold: float = 0.10,
     abs_threshold: float | None = None,
     hold_s: float = 0.100,
+    pos=None,
+    start=None,
+    target=None,
+    start_zone: float | None = None,
+    onset_fc: float | None = None,
 ) -> Segments:
     """Segment one trial's speed profile [m/s] sampled at ``fs`` [Hz] (rules in module doc).
 
     ``target_on`` is the sample at which the target appeared. NaN samples count as below
     threshold. Raises :class:`MetricError` for empty input or ``target_on`` out of range.
+
+    Robust onset (all optional; without them the speed-only rule, as before): ``pos`` (N, 2)
+    hand positions [m] enable the start-zone rule; ``start`` (default ``pos[0]``, the hand at
+    the trial start) and ``target`` give the start -> target direction; ``start_zone`` [m]
+    (default 10 % of the start-target distance; needed when ``target`` is None, then radial);
+    ``onset_fc`` [Hz] low-passes the onset speed (positions if given, else the speed). A hand
+    that never leaves the zone, or is outside it at the first sample, gets the speed-only rule.
     """
     v = np.asarray(speed, dtype=float).reshape(-1)
     n = v.size
@@ -117,29 +186,59 @@ def segment_reach(
     if not 0 <= target_on < n:
         raise MetricError(f"target_on = {target_on} outside the trial (0..{n - 1})")
     v = np.where(np.isfinite(v), v, 0.0)
+    if pos is not None:
+        pos = np.asarray(pos, dtype=float)
+        if pos.shape != (n, 2):
+            raise MetricError(f"pos must have shape ({n}, 2), got {pos.shape}")
+        if not np.all(np.isfinite(pos)):
+            pos = None  # the start-zone rule needs a whole path; fall back to speed
     peak = float(v[target_on:].max())
     th = float(abs_threshold) if abs_threshold is not None else rel_threshold * peak
     none = Segments(n, float(fs), target_on, None, None, None, th, False)
     if peak <= 0 or peak <= th:
         return none
     above = v > th
-    if above[target_on]:
-        before = np.flatnonzero(~above[: target_on + 1])
+    vo = _onset_speed(v, pos, float(fs), onset_fc)
+    th_on = th
+    if vo is not v:
+        th_on = (
+            float(abs_threshold)
+            if abs_threshold is not None
+            else rel_threshold * float(vo[target_on:].max())
+        )
+    exit_ = None
+    if pos is not None:
+        p0 = pos[0] if start is None else np.asarray(start, float).reshape(2)
+        exit_ = _zone_exit(pos, p0, target, start_zone)
+    if exit_ is not None:
+        # the last sample at or below threshold before the hand left the start zone
+        before = np.flatnonzero(vo[: exit_ + 1] <= th_on)
         onset = int(before[-1]) + 1 if before.size else 0
+        rule = "start_zone"
     else:
-        onset = target_on + int(np.argmax(above[target_on:]))
+        above_on = vo > th_on
+        if above_on[target_on]:
+            before = np.flatnonzero(~above_on[: target_on + 1])
+            onset = int(before[-1]) + 1 if before.size else 0
+        else:
+            onset = target_on + int(np.argmax(above_on[target_on:]))
+        rule = "speed"
+    extra = (th_on if vo is not v else None, rule)
     need = max(1, int(round(hold_s * fs)))
     starts, ends = _runs_below(~above)
+    # the onset speed may cross its threshold before the metric speed does: offsets are runs
+    # after the metric speed is above threshold
+    moving = onset + int(np.argmax(above[onset:])) if np.any(above[onset:]) else onset
     # sub-threshold runs after onset long enough (or reaching the trial end)
-    ok = (starts > onset) & (((ends - starts) >= need) | (ends == n))
+    ok = (starts > moving) & (((ends - starts) >= need) | (ends == n))
     # a run that reaches the end but is shorter than hold_s: the trial ended early
     long_enough = ok & ((ends - starts) >= need)
     if not np.any(ok):
-        return Segments(n, float(fs), target_on, onset, n, n, th, False)
+        return Segments(n, float(fs), target_on, onset, n, n, th, False, *extra)
     offset = int(starts[np.argmax(ok)])
     final = int(starts[ok][-1])
     complete = bool(long_enough[ok][-1])
     # corrections begin only with movement after the primary offset
     if not np.any(above[offset:final]):
         final = offset
-    return Segments(n, float(fs), target_on, onset, offset, final, th, complete)
+    return Segments(n, float(fs), target_on, onset, offset, final, th, complete, *extra)

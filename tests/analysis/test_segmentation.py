@@ -92,3 +92,139 @@ def test_no_movement_and_incomplete_and_errors():
     v = np.concatenate([np.zeros(100), mj(1.0), np.zeros(300)])
     v[500] = np.nan  # a NaN counts as below threshold, a 1-sample gap is no offset
     assert segment_reach(v, FS).correction_time == 0
+
+
+# ------------------------------------------------------------- onset robust to tremor (pos)
+
+FS_ROBOT = 250.0
+START = np.array([0.0, 0.35])
+TARGET = START + 0.14 * np.array([np.cos(0.6), np.sin(0.6)])
+
+
+def mj_reach(t, t0: float, dur: float, start=START, target=TARGET) -> np.ndarray:
+    """Minimum-jerk positions (N, 2) from ``start`` at ``t0`` to ``target`` at ``t0 + dur``."""
+    tau = np.clip((t - t0) / dur, 0.0, 1.0)[:, None]
+    return start + (target - start) * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
+
+
+def tremor(t, amp: float, freq: float, angle: float, phase: float) -> np.ndarray:
+    """A linear sinusoidal tremor of displacement amplitude ``amp`` [m], on from t = 0."""
+    return (
+        amp
+        * np.sin(2 * np.pi * freq * t + phase)[:, None]
+        * np.array([np.cos(angle), np.sin(angle)])
+    )
+
+
+def speed_of(pos, fs=FS_ROBOT) -> np.ndarray:
+    from rehabdata.analysis import metrics as m
+
+    return m.speed(m.velocity(pos, fs))
+
+
+def seg_pos(pos, target_on=0, fs=FS_ROBOT, **kw):
+    from rehabdata.analysis.segmentation import ONSET_FC
+
+    return segment_reach(
+        speed_of(pos, fs),
+        fs,
+        target_on=target_on,
+        pos=pos,
+        start=START,
+        target=TARGET,
+        onset_fc=ONSET_FC,
+        **kw,
+    )
+
+
+# 5 Hz pathological tremor of 0.9 mm displacement = 0.028 m/s peak speed (what the simulator's
+# moderate preset, 0.8 N at 5 Hz, shows before the reach), above the 10 % threshold (0.026 m/s
+# for 0.14 m in 1 s); and a 9 Hz physiological-like 0.3 mm tremor. Slower oscillations (2-3 Hz)
+# of the same speed pass the 5 Hz filter and shift the onset by up to ~60-130 ms
+# (docs/metrics.md): the filter cannot tell them from the reach's own acceleration.
+TREMORS = [(0.9e-3, 5.0), (3e-4, 9.0)]
+
+
+@pytest.mark.parametrize("amp,freq", TREMORS)
+@pytest.mark.parametrize("angle", [0.0, 0.6, np.pi / 2, 2.0])
+@pytest.mark.parametrize("phase", [0.0, 1.3, 2.9])
+def test_onset_with_tremor_within_30_ms(amp, freq, angle, phase):
+    t0, dur, on_s = 0.5, 1.0, 0.1
+    t = np.arange(int(2.5 * FS_ROBOT)) / FS_ROBOT
+    rng = np.random.default_rng(int(freq * 100 + angle * 10 + phase))
+    clean = mj_reach(t, t0, dur)
+    pos = clean + tremor(t, amp, freq, angle, phase) + rng.normal(0, 2e-5, clean.shape)
+    truth = t0 + tau10() * dur  # the 10 %-of-peak crossing of the tremor-free reach
+    s = seg_pos(pos, target_on=int(on_s * FS_ROBOT))
+    assert s.onset_rule == "start_zone"
+    assert s.reaction_time == pytest.approx(truth - on_s, abs=0.030)
+    # the tremor-free path reads the same onset within a sample or two
+    s0 = seg_pos(clean, target_on=int(on_s * FS_ROBOT))
+    assert s0.reaction_time == pytest.approx(truth - on_s, abs=0.012)
+    # and the movement's end is still found by the metric (10 Hz) speed
+    assert s.moved and s.offset / FS_ROBOT > t0 + 0.5 * dur
+
+
+def test_speed_only_rule_is_fooled_by_the_tremor_and_the_start_zone_is_not():
+    t = np.arange(int(2.5 * FS_ROBOT)) / FS_ROBOT
+    pos = mj_reach(t, 0.5, 1.0) + tremor(t, 1.2e-3, 5.0, np.pi / 2, 0.0)
+    v = speed_of(pos)
+    old = segment_reach(v, FS_ROBOT)
+    assert old.reaction_time < 0.1  # 0.035 m/s of tremor crosses the threshold at once
+    new = seg_pos(pos)
+    assert new.reaction_time == pytest.approx(0.5 + tau10(), abs=0.030)
+    assert new.onset_threshold == pytest.approx(0.1 * 0.14 * 1.875, rel=0.1)
+
+
+@pytest.mark.parametrize("amp,freq", [(0.0, 5.0), *TREMORS])
+def test_early_start_with_positions_still_reads_negative(amp, freq):
+    # the reach starts at 0.2 s, the target appears at 0.5 s (mid-acceleration)
+    t0, dur, on_s = 0.2, 1.0, 0.5
+    t = np.arange(int(2.2 * FS_ROBOT)) / FS_ROBOT
+    pos = mj_reach(t, t0, dur) + tremor(t, amp, freq, 1.0, 0.4)
+    s = seg_pos(pos, target_on=int(on_s * FS_ROBOT))
+    truth = t0 + tau10() * dur - on_s  # -0.173 s
+    assert s.reaction_time < 0
+    assert s.reaction_time == pytest.approx(truth, abs=0.030)
+
+
+def test_absolute_threshold_with_positions():
+    t = np.arange(int(2.5 * FS_ROBOT)) / FS_ROBOT
+    pos = mj_reach(t, 0.5, 1.0) + tremor(t, 0.9e-3, 5.0, 0.3, 0.0)
+    s = seg_pos(pos, abs_threshold=0.03)
+    tc = brentq(lambda x: 0.14 * (30 * x**4 - 60 * x**3 + 30 * x**2) - 0.03, 1e-6, 0.5)
+    assert s.onset_threshold == 0.03 and s.threshold == 0.03
+    assert s.reaction_time == pytest.approx(0.5 + tc, abs=0.030)
+
+
+def test_start_zone_fallbacks():
+    t = np.arange(int(2.0 * FS_ROBOT)) / FS_ROBOT
+    # tremor only: the hand never leaves the start zone, the speed-only rule applies
+    pos = START + tremor(t, 1e-3, 5.0, 0.0, 0.0)
+    s = seg_pos(pos)
+    assert s.onset_rule == "speed"
+    # an explicit zone, radial (no target): 5 mm
+    pos = mj_reach(t, 0.4, 1.0)
+    s = segment_reach(speed_of(pos), FS_ROBOT, pos=pos, start_zone=0.005)
+    assert s.onset_rule == "start_zone"
+    assert s.reaction_time == pytest.approx(0.4 + tau10(), abs=0.012)
+    # no target and no zone: no direction to measure, the speed-only rule
+    assert segment_reach(speed_of(pos), FS_ROBOT, pos=pos).onset_rule == "speed"
+    # positions holding NaN: the speed-only rule
+    bad = pos.copy()
+    bad[10] = np.nan
+    assert segment_reach(speed_of(pos), FS_ROBOT, pos=bad, target=TARGET).onset_rule == "speed"
+    with pytest.raises(MetricError):
+        segment_reach(speed_of(pos), FS_ROBOT, pos=pos[:-1])
+
+
+def test_trial_metrics_reaction_time_is_robust_to_tremor():
+    from rehabdata.analysis.scores import trial_metrics
+
+    t = np.arange(int(2.5 * FS_ROBOT)) / FS_ROBOT
+    clean = mj_reach(t, 0.5, 1.0)
+    pos = clean + tremor(t, 0.9e-3, 5.0, 2.0, 0.7)
+    rt = trial_metrics(t, pos, TARGET, start=START, fs=FS_ROBOT)["reaction_time"]
+    rt0 = trial_metrics(t, clean, TARGET, start=START, fs=FS_ROBOT)["reaction_time"]
+    assert rt == pytest.approx(0.5 + tau10(), abs=0.030)
+    assert rt0 == pytest.approx(0.5 + tau10(), abs=0.012)

@@ -81,13 +81,9 @@ def test_more_impaired_scores_worse_on_every_smoothness_and_accuracy_metric():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="the moderate preset's 0.8 N, 5 Hz tremor starts with the target and its speed "
-    "(~0.1 m/s) crosses the 10 %-of-peak onset threshold before the reach: reaction time reads "
-    "shorter than the mild patient's (docs/metrics.md)",
-)
 def test_more_impaired_has_longer_reaction_time():
+    """The moderate preset's 0.8 N, 5 Hz tremor used to cross the speed threshold before the
+    reach (reaction time ~0.05 s); the start-zone onset rule (segmentation.py) ignores it."""
     _, mild = _mean_metrics("mild", 1)
     _, mod = _mean_metrics("moderate", 2)
     assert mod["reaction_time"] > mild["reaction_time"]
