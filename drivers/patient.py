@@ -29,6 +29,7 @@ whatever the integration step.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import random
@@ -70,6 +71,7 @@ class PatientParams:
     fatigue_time: float = 1200.0  # s, time constant of fatigue (active time)
     emg_gain: float = 8.0  # uV per N of active muscle force
     passive: bool = False  # limp hand: only mass and passive damping (robot-led tests)
+    pursuit_lag: float = 0.3  # pursuit of a moving target: lag as a fraction of reaction_time
 
     def replace(self, **changes) -> PatientParams:
         return dataclasses.replace(self, **changes)
@@ -207,6 +209,9 @@ class VirtualPatient:
         self.last_force = (0.0, 0.0)
         self.last_active_force = (0.0, 0.0)
         self.in_spasm = False
+        self._pursuit: tuple[list[float], list[float], list[float]] | None = None
+        self._p_off = (0.0, 0.0)
+        self._p_t0 = 0.0
 
     # --- what the screen shows ---------------------------------------------------------------
     @property
@@ -217,6 +222,7 @@ class VirtualPatient:
         """Show a target (x, y) in metres, or hide it (None: the patient relaxes)."""
         if t is not None:
             self.t = float(t)
+        self._pursuit = None
         if xy is None:
             self.target = None
             self.target_shown_at = None
@@ -230,6 +236,69 @@ class VirtualPatient:
         self.target = xy
         self.target_shown_at = self.t
         self._plan_pending = True
+
+    def track_target(self, xy, t: float | None = None) -> None:
+        """The shown target moved continuously to (x, y): pursue it instead of re-planning.
+
+        In pursuit the intention follows the target delayed by ``pursuit_lag * reaction_time``
+        (smooth pursuit of a predictable target), and whatever separated the intention from
+        the delayed target when the pursuit began (a reach still in progress) decays with a
+        time constant of a quarter of ``movement_time``. :meth:`show_target` (a new target
+        that jumped) ends the pursuit."""
+        if t is not None:
+            self.t = float(t)
+        x, y = float(xy[0]), float(xy[1])
+        if self._pursuit is None:
+            if self._plan_pending:
+                self._plan()
+            if self._active and self._subs:
+                ix, iy = self.intention(self.t)[:2]
+            else:
+                ix, iy = self._x, self._y
+            if self.home is None:
+                self.home = (self._x, self._y)
+            self._pursuit = ([self.t], [x], [y])
+            self._p_off = (ix - x, iy - y)
+            self._p_t0 = self.t
+            self.target_shown_at = self.t if self.target_shown_at is None else self.target_shown_at
+            self._subs = []
+            self._plan_pending = False
+            self._active = True
+        else:
+            ts, xs, ys = self._pursuit
+            if self.t > ts[-1]:
+                ts.append(self.t)
+                xs.append(x)
+                ys.append(y)
+            lag = self.params.pursuit_lag * self.params.reaction_time
+            k = bisect.bisect_left(ts, self.t - lag - 1.0)
+            if k > 8:
+                del ts[:k], xs[:k], ys[:k]
+        self.target = (x, y)
+
+    def _pursuit_intention(self, t: float) -> tuple[float, float, float, float, float, float]:
+        ts, xs, ys = self._pursuit  # type: ignore[misc]
+        p = self.params
+        tq = t - p.pursuit_lag * p.reaction_time
+        i = bisect.bisect_right(ts, tq)
+        if i <= 0:
+            x, y, vx, vy = xs[0], ys[0], 0.0, 0.0
+        elif i >= len(ts):
+            x, y, vx, vy = xs[-1], ys[-1], 0.0, 0.0
+            if len(ts) >= 2 and tq - ts[-1] < 2 * (ts[-1] - ts[-2]):  # extrapolate one sample
+                h = ts[-1] - ts[-2]
+                vx, vy = (xs[-1] - xs[-2]) / h, (ys[-1] - ys[-2]) / h
+                x, y = x + vx * (tq - ts[-1]), y + vy * (tq - ts[-1])
+        else:
+            h = ts[i] - ts[i - 1]
+            vx, vy = (xs[i] - xs[i - 1]) / h, (ys[i] - ys[i - 1]) / h
+            u = tq - ts[i - 1]
+            x, y = xs[i - 1] + vx * u, ys[i - 1] + vy * u
+        tc = 0.25 * p.movement_time
+        e = math.exp(-max(0.0, t - self._p_t0) / tc)
+        ox, oy = self._p_off
+        return (x + ox * e, y + oy * e, vx - ox * e / tc, vy - oy * e / tc,
+                ox * e / tc**2, oy * e / tc**2)  # fmt: skip
 
     def _plan(self) -> None:
         """Plan the reach from the current intention to the target (one seeded draw set)."""
@@ -290,6 +359,8 @@ class VirtualPatient:
     # --- intention ---------------------------------------------------------------------------
     def intention(self, t: float) -> tuple[float, float, float, float, float, float]:
         """Intended hand position, velocity, acceleration (x, y, vx, vy, ax, ay) at time t."""
+        if self._pursuit is not None:
+            return self._pursuit_intention(t)
         x, y, vx, vy, ax, ay = self._x0, self._y0, 0.0, 0.0, 0.0, 0.0
         for s in self._subs:
             tau = (t - s.t0) / s.T

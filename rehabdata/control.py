@@ -208,14 +208,20 @@ class PerturbationGenerator:
 class SpasmDamper:
     """Detects involuntary bursts and adds damping until they subside (levels 1-3).
 
-    A burst is a handle speed above ``max(speed_threshold, 2 x the trial's peak reference
-    speed)`` or a (20 ms low-passed) jerk above ``jerk_threshold``. While it lasts, and for
-    ``hold`` s after, the controller adds ``-extra_damping (v - v_d)``. :meth:`update` returns
-    ``"start"``/``"end"`` when a spasm begins/ends so the plan can log SPASM events.
+    A burst is a hand motion the exercise does not need: an acceleration (10 ms low-passed)
+    above ``max(accel_threshold, 2 x the trial's peak reference acceleration)``, a speed above
+    ``max(speed_threshold, 2 x the trial's peak reference speed)`` or a (20 ms low-passed) jerk
+    above ``jerk_threshold``. The acceleration catches a spasm within a few ticks of its onset,
+    long before the speed builds up. While a trigger holds, and for ``hold`` s after, the
+    controller adds ``-extra_damping (v - v_d)``. :meth:`update` returns ``"start"``/``"end"``
+    when a spasm begins/ends so the plan can log SPASM events.
     """
 
-    def __init__(self, speed: float, jerk: float, extra: float, hold: float) -> None:
+    def __init__(
+        self, speed: float, jerk: float, extra: float, hold: float, accel: float = math.inf
+    ) -> None:
         self.speed_threshold, self.jerk_threshold = speed, jerk
+        self.accel_threshold = accel
         self.extra, self.hold = extra, hold
         self.active = False
         self.last_trigger = -math.inf
@@ -224,8 +230,17 @@ class SpasmDamper:
         self._acc: Array | None = None
         self._vel: Array | None = None
         self._jerk = 0.0
+        self._acc_lp = np.zeros(2)
 
-    def update(self, t: float, v: Array, a: Array | None, dt: float, v_ref_peak: float):
+    def update(
+        self,
+        t: float,
+        v: Array,
+        a: Array | None,
+        dt: float,
+        v_ref_peak: float,
+        a_ref_peak: float = 0.0,
+    ):
         speed = float(np.hypot(v[0], v[1]))
         if a is None and self._vel is not None and dt > 0:
             a = (v - self._vel) / dt
@@ -233,10 +248,15 @@ class SpasmDamper:
             j = float(np.hypot(*(a - self._acc))) / dt
             alpha = dt / (0.02 + dt)
             self._jerk += alpha * (j - self._jerk)
+        if a is not None and dt > 0:
+            self._acc_lp = self._acc_lp + dt / (0.01 + dt) * (np.asarray(a, float) - self._acc_lp)
         self._acc = None if a is None else np.array(a, float)
         self._vel = np.array(v, float)
-        trig = speed > max(self.speed_threshold, 2.0 * v_ref_peak) or (
-            self._jerk > self.jerk_threshold and speed > 0.5 * self.speed_threshold
+        acc = float(np.hypot(*self._acc_lp))
+        trig = (
+            speed > max(self.speed_threshold, 2.0 * v_ref_peak)
+            or acc > max(self.accel_threshold, 2.0 * a_ref_peak)
+            or (self._jerk > self.jerk_threshold and speed > 0.5 * self.speed_threshold)
         )
         if trig:
             self.last_trigger = t

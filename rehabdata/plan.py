@@ -274,7 +274,13 @@ class PlanRunner:
         )  # fmt: skip
         sd = b.spasm_damping if b.spasm_damping is not None else imp.spasm_damping
         self.spasm = (
-            SpasmDamper(imp.spasm_speed, imp.spasm_jerk, imp.spasm_extra_damping, imp.spasm_hold)
+            SpasmDamper(
+                imp.spasm_speed,
+                imp.spasm_jerk,
+                imp.spasm_extra_damping,
+                imp.spasm_hold,
+                imp.spasm_accel,
+            )  # fmt: skip
             if sd and b.level in (1, 2, 3)
             else None
         )
@@ -438,7 +444,9 @@ class PlanRunner:
             force = force * (k / max(lp.stiffness, 1e-9))
         v = np.asarray(state.hand_vel, float)
         if self.spasm is not None:
-            what = self.spasm.update(self.t, v, state.hand_acc, dt, tr.peak_speed)
+            what = self.spasm.update(
+                self.t, v, state.hand_acc, dt, tr.peak_speed, self._peak_acc(tr)
+            )
             if self.spasm.active:
                 force = force - self.spasm.extra * (v - (v_d if b.level in (1, 2) else 0.0))
                 bd = bd + self.spasm.extra
@@ -459,8 +467,14 @@ class PlanRunner:
                                      peak_speed=self.spasm.peak_speed,
                                      duration_s=self.t - self.spasm.started_at))  # fmt: skip
         if b.level == 4 and seg.kind == "trial":
-            fp, _ = self.pert.force(self.block_t)
+            fp, started = self.pert.force(self.block_t)
             force = force + fp
+            if started:
+                events.append(
+                    _event(state, EventKind.NOTE, self.trial_index, "perturbation pulse",
+                           perturbation=self.pert.count, amplitude_n=self.pert.amplitude,
+                           duration_s=self.pert.duration, direction=fp.tolist())
+                )  # fmt: skip
         tau = self.controller.joint_torques(state, force)
         scr = tr.screen[i]
         self._show(None if not np.all(np.isfinite(scr)) else scr)
@@ -470,6 +484,13 @@ class PlanRunner:
             exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
             phase=int(tr.phase[i]), flags=flags, events=events, screen=self.screen,
         )  # fmt: skip
+
+    def _peak_acc(self, tr: Trial) -> float:
+        """The trial's peak reference acceleration (cached per trial)."""
+        if getattr(self, "_acc_cache", (None,))[0] is not tr:
+            a = float(np.max(np.linalg.norm(tr.acc, axis=1))) if tr.n else 0.0
+            self._acc_cache = (tr, a)
+        return self._acc_cache[1]
 
     def _show(self, xy: Array | None) -> None:
         same = (xy is None and self.screen is None) or (

@@ -10,7 +10,7 @@ board.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -30,6 +30,7 @@ class SimRun:
     events: list[dict[str, Any]]
     runner: PlanRunner
     sim: Any
+    truth: dict[str, np.ndarray] = field(default_factory=dict)  # recorded sim truth per frame
 
     def summary(self) -> dict[str, Any]:
         return summary(self.frames, self.events)
@@ -46,11 +47,15 @@ def run_plan(
     limiter: SafetyLimiter | None = None,
     physics_dt: float = 1e-3,
     screen_step: float = 0.02,
+    pursuit_jump: float = 0.005,
+    record: tuple[str, ...] = (),
     **plan_kwargs,
 ) -> SimRun:
     """Run ``runner`` (or ``build_plan(cfg, **plan_kwargs)``) in closed loop until it is done
     (or ``seconds`` of virtual time). ``patient``: a VirtualPatient, a preset name or None (no
-    hand on the handle). ``start``: initial handle position (default: workspace centre)."""
+    hand on the handle). ``start``: initial handle position (default: workspace centre).
+    ``record``: keys of ``RobotSim.truth()`` to keep per frame in ``SimRun.truth`` (e.g.
+    ``"patient_in_spasm"``, ``"patient_force"``)."""
     from rehabdata.drivers.patient import VirtualPatient
     from rehabdata.drivers.physics import RobotSim
 
@@ -64,14 +69,23 @@ def run_plan(
     sim = RobotSim(cfg, patient=patient, seed=seed, dt=physics_dt, q0=q0)
     if patient is not None and hasattr(patient, "show_target"):
         shown: list = [None]
+        pursue = hasattr(patient, "track_target")
 
         def show(xy):
-            # the virtual patient re-plans a whole reach (with a reaction time) at every new
-            # target, so a dot moving every tick would freeze its intention: it sees the moving
-            # dot in steps of screen_step metres (pursuit by submovements)
+            # a dot that moves a little each tick is pursued (track_target: the intention
+            # follows it with a lag); a dot that appears or jumps is a new reach (show_target).
+            # A patient without pursuit sees a moving dot in steps of screen_step metres.
             last = shown[0]
-            if xy is None or last is None or np.linalg.norm(xy - last) >= screen_step:
+            if xy is None or last is None:
                 shown[0] = None if xy is None else np.array(xy)
+                patient.show_target(xy, t=sim.t)
+                return
+            d = float(np.linalg.norm(xy - last))
+            if pursue and d < pursuit_jump:
+                shown[0] = np.array(xy)
+                patient.track_target(xy, t=sim.t)
+            elif d >= (pursuit_jump if pursue else screen_step):
+                shown[0] = np.array(xy)
                 patient.show_target(xy, t=sim.t)
 
         runner.on_screen = show
@@ -82,8 +96,11 @@ def run_plan(
     frames = np.zeros(n_max, dtype=FRAME_DTYPE)
     events: list[dict[str, Any]] = []
     n = 0
+    rec: dict[str, list] = {k: [] for k in record}
     for tick in range(n_max):
         tr = sim.truth()
+        for k in record:
+            rec[k].append(tr.get(k))
         state = ControlState(
             t=sim.t, q=tr["q"], qd=tr["qd"], hand_pos=tr["hand_pos"], hand_vel=tr["hand_vel"],
             tick=tick, qdd=tr["qdd"], hand_acc=tr["hand_acc"],
@@ -111,4 +128,4 @@ def run_plan(
         if out.done:
             break
         sim.advance(period)
-    return SimRun(frames[:n], events, runner, sim)
+    return SimRun(frames[:n], events, runner, sim, {k: np.asarray(v) for k, v in rec.items()})

@@ -16,7 +16,7 @@ from rehabdata.control import (
     level_params,
 )
 from rehabdata.kinematics import robot_from_config
-from rehabdata.schema import Phase
+from rehabdata.schema import Phase, Safety
 
 CFGS = {
     "fivebar": Config(),
@@ -186,3 +186,83 @@ def test_level2_channel_holds_a_drifting_hand():
     dev, _, _ = polyline_distance(fr["hand_pos"][sel], path)
     w = cfg.impedance.channel_width
     assert dev.max() <= w / 2 + 0.005, (dev.max(), tr)
+
+
+def _spasm_run(spasm_damping: bool, params, seconds: float = 30.0):
+    from rehabdata.drivers.patient import VirtualPatient
+
+    from rehabdata.sim_session import run_plan
+
+    cfg = config_from_dict({"impedance": {"spasm_damping": spasm_damping}})
+    run = run_plan(cfg, patient=VirtualPatient(params, seed=4), exercise="centre_out", level=3,
+                   seconds=seconds, seed=4, record=("patient_in_spasm",))  # fmt: skip
+    sp = run.truth["patient_in_spasm"].astype(bool)
+    speed = np.hypot(*run.frames["hand_vel"].T)
+    edges = np.flatnonzero(np.diff(np.r_[0, sp.astype(int), 0]))
+    peaks = np.array([speed[a:b].max() for a, b in zip(edges[::2], edges[1::2], strict=True)])
+    return run, peaks
+
+
+@pytest.mark.slow
+def test_spasm_damping_halves_the_peak_speed_of_spasms():
+    """Level 3 centre-out, a moderate patient with frequent strong spasms (same seed, so the
+    same spasm events); the sim truth ``patient_in_spasm`` marks the spasm windows."""
+    from rehabdata.drivers.patient import preset
+
+    pat = preset("moderate").replace(spasm_rate=20.0, spasm_force=15.0)
+    off, p_off = _spasm_run(False, pat)
+    on, p_on = _spasm_run(True, pat)
+    assert len(p_off) == len(p_on) >= 6  # the same spasm windows
+    assert p_on.max() <= 0.5 * p_off.max(), (p_on, p_off)
+    assert p_on.mean() <= 0.5 * p_off.mean(), (p_on, p_off)
+    ev = [e for e in on.events if e["kind"] == "SPASM"]
+    assert len(ev) >= 2 * 5 and not [e for e in off.events if e["kind"] == "SPASM"]
+    assert np.any(on.frames["safety_flags"] & int(Safety.SPASM_DAMPING))
+
+
+def test_spasm_detector_stays_quiet_without_spasms():
+    from rehabdata.drivers.patient import preset
+
+    run, peaks = _spasm_run(True, preset("mild").replace(spasm_rate=0.0), seconds=12.0)
+    assert len(peaks) == 0
+    assert not [e for e in run.events if e["kind"] == "SPASM"]
+
+
+@pytest.mark.slow
+def test_level4_perturbations_in_a_simulated_run_match_the_configuration():
+    """Level 4 free movement with a healthy patient on the simulator: the pulses found in the
+    recorded frames (the controller's handle force, and the torque actually sent mapped back to
+    the handle) and the NOTE events have the configured rate, duration and amplitude."""
+    from rehabdata.sim_session import run_plan
+
+    amp, dur, rate, secs = 5.0, 0.1, 2.0, 60.0
+    cfg = config_from_dict({"impedance": {"perturbation_amplitude": amp,
+                                          "perturbation_duration": dur,
+                                          "perturbation_rate": rate}})  # fmt: skip
+    run = run_plan(cfg, patient="healthy", exercise="free", level=4, seconds=secs, seed=2)
+    fr, T = run.frames, 1.0 / cfg.control.rate_hz
+    mag = np.hypot(*fr["handle_force_cmd"].T)
+    on = mag > 0.5 * amp
+    assert np.allclose(mag[on], amp) and np.all(mag[~on] < 0.5)  # nothing else pushes
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    starts, lens = edges[::2], (edges[1::2] - edges[::2]) * T
+    ev = [e for e in run.events if e["kind"] == "NOTE" and "perturbation" in e["data"]]
+    n, t_run = len(starts), len(fr) * T
+    assert len(ev) == n and n > 0
+    assert [e["tick"] for e in ev] == fr["tick"][starts].tolist()
+    assert abs(n - rate * t_run) < 4 * math.sqrt(rate * t_run), (n, rate * t_run)
+    assert np.mean(lens) == pytest.approx(dur, abs=T) and np.all(np.abs(lens - dur) <= T)
+    assert np.mean(on) == pytest.approx(rate * dur, rel=0.2)
+    # the torque sent carries the pulse wherever the limiter did not intervene (the healthy
+    # hand, pushed around, sometimes meets the workspace wall)
+    robot = run.runner.robot
+    f_sent = np.array([robot.handle_force(q, t) for q, t in
+                       zip(fr["joint_angle"], fr["joint_torque_cmd"], strict=True)])  # fmt: skip
+    free = on & (fr["safety_flags"] == 0)
+    assert free.sum() > 0.9 * on.sum()
+    assert np.allclose(f_sent[free], fr["handle_force_cmd"][free], atol=1e-6 * amp)
+    gaps = np.diff(starts) * T
+    assert gaps.min() >= dur - T and np.mean(gaps) == pytest.approx(1 / rate, rel=0.25)
+    ev_dirs = np.array([e["data"]["direction"] for e in ev])
+    assert np.allclose(np.hypot(*ev_dirs.T), amp)
+    assert np.allclose(fr["handle_force_cmd"][starts], ev_dirs)

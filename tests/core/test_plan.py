@@ -121,40 +121,42 @@ def test_aan_lowers_for_improving_and_raises_for_worsening_patient():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="not yet tuned: spasticity alone barely moves the level-1 error at 2000 N/m, so the "
-    "worsening patient still sees K decay; needs a patient whose error grows (e.g. weakness "
-    "with an active counter-intention)",
-    strict=False,
-)
 def test_aan_in_closed_loop_on_the_simulator():
-    """Level 1 square blocks on the simulator with error-based AAN: a patient who resists
-    less block by block (improving) ends with less stiffness than one who resists more."""
-    from rehabdata.drivers.patient import VirtualPatient
+    """Level 2 square blocks on the simulator with error-based AAN. The error signal is the
+    mean deviation from the path inside the channel: the patient does the movement (pursuing
+    the moving dot) and the channel only acts beyond width/2, so the deviation is the
+    patient's own inaccuracy (weakness, tremor, spasticity, spasms). A patient whose
+    impairment falls across blocks (RecoveryModel "improving") gets less stiffness block by
+    block; one whose impairment grows ("worsening") gets more."""
+    from rehabdata.drivers.patient import VirtualPatient, preset
+    from rehabdata.drivers.recovery import RecoveryModel
 
     from rehabdata.config import config_from_dict
     from rehabdata.plan import PlanRunner
     from rehabdata.sim_session import run_plan
 
-    cfg = config_from_dict({"aan": {"mode": "error", "deadband": 0.0005, "gain": 40000.0}})
-    out = {}
-    for name, spas in (
-        ("improving", [120.0, 60.0, 20.0, 0.0]),
-        ("worsening", [0.0, 40.0, 80.0, 120.0]),
-    ):
-        ks = []
+    cfg = config_from_dict({
+        "aan": {"mode": "error", "deadband": 0.0008, "gain": 100000.0, "k_max": 1500.0},
+        "impedance": {"channel_stiffness": 800.0},
+    })  # fmt: skip
+    out, errs = {}, {}
+    for profile, kw in (("improving", dict(tau=1.5, plateau=0.0)),
+                        ("worsening", dict(rate=0.25, max_severity=2.5))):  # fmt: skip
+        rec = RecoveryModel(preset("moderate"), profile, seed=1, noise=0.0, **kw)
         runner = None
-        for b, sp in enumerate(spas):
-            plan = plan_from_dict({"block": [{"exercise": "square", "level": 1,
+        for b in range(6):
+            plan = plan_from_dict({"block": [{"exercise": "square", "level": 2,
                                               "repetitions": 1}]})  # fmt: skip
             new = PlanRunner(cfg, plan, seed=b)
             if runner is not None:
                 new.aan = runner.aan
             runner = new
-            pat = VirtualPatient(VirtualPatient("passive").params.replace(spasticity=sp,
-                                 spasticity_catch=0.0), seed=b)  # fmt: skip
-            run_plan(cfg, runner, pat)
-            ks.append(runner.aan.stiffness[("square", 1)])
-        out[name] = ks
-    assert out["improving"][-1] < out["improving"][0]
-    assert out["worsening"][-1] > out["worsening"][0]
+            run_plan(cfg, runner, VirtualPatient(rec.params(b), seed=b))
+        out[profile] = [h["k_next"] for h in runner.aan.history]
+        errs[profile] = [h["mean_error_m"] for h in runner.aan.history]
+        assert [h["k_used"] for h in runner.aan.history[1:]] == out[profile][:-1]
+    imp, wor = np.array(out["improving"]), np.array(out["worsening"])
+    assert np.all(np.diff(imp) < 0) and imp[-1] < 0.6 * 800, (imp, errs)
+    assert wor[-1] > 800 and np.all(wor[1:] > imp[1:]), (wor, errs)
+    # the error signal reflects the patient: it falls with recovery and grows with worsening
+    assert errs["improving"][-1] < errs["improving"][0] < errs["worsening"][-1]
