@@ -35,6 +35,10 @@ from rehabdata.config import Config
 from rehabdata.schema import Fault
 
 BoardState = P.State
+_DISCONNECTED = int(Fault.DISCONNECTED)
+_STALE = int(Fault.STALE_STATE)
+_BAD_FRAMES = int(Fault.BAD_FRAMES)
+_BOARD_FAULT = int(Fault.BOARD_FAULT)
 
 _ROBOT_NAMES = {P.RobotType.FIVEBAR: "fivebar", P.RobotType.SERIAL2R: "serial2r"}
 #: Board-reported fault bits that block torque.
@@ -233,14 +237,14 @@ class BoardDriver:
     def _update_faults(self, now: int) -> int:
         f = self._latched
         if not self.link.connected:
-            f |= Fault.DISCONNECTED
+            f |= _DISCONNECTED
         elif now - self._last_rx > self.stale_ns:
-            f |= Fault.STALE_STATE
+            f |= _STALE
         if self.link.decoder.bad_streak >= self.bad_frame_burst:
-            f |= Fault.BAD_FRAMES
+            f |= _BAD_FRAMES
         bf = self._board_faults
         if bf & _BLOCKING_BOARD:
-            f |= Fault.BOARD_FAULT | (bf & _BLOCKING_BOARD)
+            f |= _BOARD_FAULT | (bf & _BLOCKING_BOARD)
         f = int(f)
         if f != self.faults:
             self.faults = f

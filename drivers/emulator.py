@@ -52,6 +52,16 @@ from rehabdata.errors import UserError
 from rehabdata.schema import Fault
 
 FIRMWARE_VERSION = (1, 0, 0)
+# plain ints for the per-tick status word (IntFlag arithmetic is slow)
+_S_ENABLED = int(P.Status.ENABLED)
+_S_ZEROED = int(P.Status.ZEROED)
+_S_WATCHDOG = int(P.Status.WATCHDOG)
+_S_BOOTED = int(P.Status.BOOTED)
+_S_TORQUE_SAT = int(P.Status.TORQUE_SATURATED)
+_S_HARD_STOP = int(P.Status.AT_HARD_STOP)
+_SIM_TORQUE_SAT = int(SimStatus.TORQUE_SATURATED)
+_SIM_HARD_STOP = int(SimStatus.AT_HARD_STOP)
+_F_IMU_SAT = int(Fault.IMU_SATURATED)
 _EVENT_DEFAULT_S = {"disconnect": 0.3, "reset": 0.0, "stuck_encoder": 1.0, "imu_saturation": 0.5}
 _RATES = ("bitflip", "drop", "delay", "delay_ms")
 
@@ -669,21 +679,21 @@ class FirmwareEmulator:
         if t < self._sat_until:
             rng = self.cfg.sensors.accel_range
             accel = [rng if a >= 0 else -rng for a in accel]
-            faults |= int(Fault.IMU_SATURATED)
+            faults |= _F_IMU_SAT
         sim_status = int(s.status)  # SimStatus bits, mapped to the board's own
         status = 0
-        if sim_status & SimStatus.TORQUE_SATURATED:
-            status |= P.Status.TORQUE_SATURATED
-        if sim_status & SimStatus.AT_HARD_STOP:
-            status |= P.Status.AT_HARD_STOP
+        if sim_status & _SIM_TORQUE_SAT:
+            status |= _S_TORQUE_SAT
+        if sim_status & _SIM_HARD_STOP:
+            status |= _S_HARD_STOP
         if self.enable and not self.tripped:
-            status |= P.Status.ENABLED
+            status |= _S_ENABLED
         if self.zeroed:
-            status |= P.Status.ZEROED
+            status |= _S_ZEROED
         if self.tripped:
-            status |= P.Status.WATCHDOG
+            status |= _S_WATCHDOG
         if self.board_s < 0.1:
-            status |= P.Status.BOOTED
+            status |= _S_BOOTED
         extra = []
         if self._has_force:
             extra += s.force_sensor[:2].tolist()
