@@ -105,12 +105,43 @@ class FiveBar:
         e2 = self.l1 * np.stack([np.cos(q[:, 1]), np.sin(q[:, 1])], axis=-1)
         return e1, e2
 
+    # --- one configuration in plain floats (the control loop's per-tick calls) ------------------
+    def _fk1(self, t1: float, t2: float) -> tuple[float, float, float, float, float, float]:
+        """(px, py, e1x, e1y, e2x, e2y) of one configuration: the same maths as
+        :meth:`forward_kinematics` without NumPy's per-call overhead."""
+        l1, l2 = self.l1, self.l2
+        e1x, e1y = l1 * math.cos(t1), l1 * math.sin(t1)
+        e2x, e2y = l1 * math.cos(t2), l1 * math.sin(t2)
+        cx, cy = e1x - e2x, e1y - e2y
+        d = math.sqrt(cx * cx + cy * cy)
+        h2 = l2**2 - (d / 2) ** 2
+        if h2 < 0 and h2 > -1e-12 * l2**2:
+            h2 = 0.0
+        if h2 < 0 or d == 0 or not math.isfinite(d):
+            return (math.nan, math.nan, e1x, e1y, e2x, e2y)
+        h = math.sqrt(h2)
+        return ((e1x + e2x) / 2 + h * (cy / d), (e1y + e2y) / 2 + h * (-cx / d), e1x, e1y, e2x, e2y)
+
+    def _single(self, q: Array) -> tuple[float, float] | None:
+        """(theta1, theta2) when ``q`` is one configuration of shape (2,), else None."""
+        if isinstance(q, np.ndarray):
+            if q.shape != (2,):
+                return None
+            return float(q[0]), float(q[1])
+        if isinstance(q, (list, tuple)) and len(q) == 2 and not hasattr(q[0], "__len__"):
+            return float(q[0]), float(q[1])
+        return None
+
     def forward_kinematics(self, q: Array) -> Array:
         """Handle position P (N, 2) from joint angles (N, 2); NaN where the legs cannot close.
 
         Follows ROBOTS.md: D = |E1 - E2|, beta = acos(D / 2 l2); the handle lies at
         height l2 sin(beta) above the midpoint of the elbow chord, on the side away from O.
         """
+        one = self._single(q)
+        if one is not None:
+            px, py, *_ = self._fk1(*one)
+            return np.array([px, py])
         q, single = _as2(q)
         e1, e2 = self.elbows(q)
         chord = e1 - e2
@@ -190,6 +221,19 @@ class FiveBar:
 
     def jacobian(self, q: Array) -> Array:
         """J' = J^-1 K (N, 2, 2): P_dot = J' theta_dot. NaN where det J = 0 (type II)."""
+        one = self._single(q)
+        if one is not None:
+            t1, t2 = one
+            x, y, e1x, e1y, e2x, e2y = self._fk1(t1, t2)
+            l1 = self.l1
+            a, b, c, d = x - e1x, y - e1y, x - e2x, y - e2y  # rows of J
+            k1 = l1 * b * math.cos(t1) - l1 * a * math.sin(t1)
+            k2 = l1 * d * math.cos(t2) - l1 * c * math.sin(t2)
+            det = a * d - b * c
+            if det == 0 or not math.isfinite(det):
+                return np.full((2, 2), math.nan)
+            # (J^-1 K): J^-1 = [[d, -b], [-c, a]] / det, K = diag(k1, k2)
+            return np.array([[d / det * k1, -b / det * k2], [-c / det * k1, a / det * k2]])
         q, single = _as2(q)
         J, K = self.jk(q)
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
@@ -232,6 +276,16 @@ class FiveBar:
 
         Interior and exterior angles map [30, 150] deg onto itself, so the stops read the same.
         """
+        one = self._single(q)
+        if one is not None:
+            px, py, *elb = self._fk1(*one)
+            out = []
+            for ex, ey in ((elb[0], elb[1]), (elb[2], elb[3])):
+                bx, by = px - ex, py - ey  # elbow -> P; elbow -> O is (-ex, -ey)
+                den = math.hypot(ex, ey) * math.hypot(bx, by)
+                cos = (-ex * bx - ey * by) / den if den > 0 else math.nan
+                out.append(math.acos(min(1.0, max(-1.0, cos))) if math.isfinite(cos) else math.nan)
+            return np.array(out)
         q, single = _as2(q)
         p = np.atleast_2d(self.forward_kinematics(q))
         e1, e2 = self.elbows(q)
