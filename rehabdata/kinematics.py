@@ -122,14 +122,17 @@ class FiveBar:
         h = math.sqrt(h2)
         return ((e1x + e2x) / 2 + h * (cy / d), (e1y + e2y) / 2 + h * (-cx / d), e1x, e1y, e2x, e2y)
 
-    def _single(self, q: Array) -> tuple[float, float] | None:
-        """(theta1, theta2) when ``q`` is one configuration of shape (2,), else None."""
+    def _single(self, q: Array) -> tuple[float, float, bool] | None:
+        """(theta1, theta2, batch) when ``q`` is one configuration, of shape (2,) or a batch of
+        one (1, 2) (``batch`` True: the result gets the batch axis back), else None."""
         if isinstance(q, np.ndarray):
-            if q.shape != (2,):
-                return None
-            return float(q[0]), float(q[1])
+            if q.shape == (2,):
+                return float(q[0]), float(q[1]), False
+            if q.shape == (1, 2):
+                return float(q[0, 0]), float(q[0, 1]), True
+            return None
         if isinstance(q, (list, tuple)) and len(q) == 2 and not hasattr(q[0], "__len__"):
-            return float(q[0]), float(q[1])
+            return float(q[0]), float(q[1]), False
         return None
 
     def forward_kinematics(self, q: Array) -> Array:
@@ -140,8 +143,8 @@ class FiveBar:
         """
         one = self._single(q)
         if one is not None:
-            px, py, *_ = self._fk1(*one)
-            return np.array([px, py])
+            px, py, *_ = self._fk1(one[0], one[1])
+            return np.array([[px, py]]) if one[2] else np.array([px, py])
         q, single = _as2(q)
         e1, e2 = self.elbows(q)
         chord = e1 - e2
@@ -223,7 +226,7 @@ class FiveBar:
         """J' = J^-1 K (N, 2, 2): P_dot = J' theta_dot. NaN where det J = 0 (type II)."""
         one = self._single(q)
         if one is not None:
-            t1, t2 = one
+            t1, t2, batch = one
             x, y, e1x, e1y, e2x, e2y = self._fk1(t1, t2)
             l1 = self.l1
             a, b, c, d = x - e1x, y - e1y, x - e2x, y - e2y  # rows of J
@@ -231,9 +234,10 @@ class FiveBar:
             k2 = l1 * d * math.cos(t2) - l1 * c * math.sin(t2)
             det = a * d - b * c
             if det == 0 or not math.isfinite(det):
-                return np.full((2, 2), math.nan)
-            # (J^-1 K): J^-1 = [[d, -b], [-c, a]] / det, K = diag(k1, k2)
-            return np.array([[d / det * k1, -b / det * k2], [-c / det * k1, a / det * k2]])
+                jx = np.full((2, 2), math.nan)
+            else:  # J^-1 K with J^-1 = [[d, -b], [-c, a]] / det and K = diag(k1, k2)
+                jx = np.array([[d / det * k1, -b / det * k2], [-c / det * k1, a / det * k2]])
+            return jx[None] if batch else jx
         q, single = _as2(q)
         J, K = self.jk(q)
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
@@ -278,14 +282,14 @@ class FiveBar:
         """
         one = self._single(q)
         if one is not None:
-            px, py, *elb = self._fk1(*one)
+            px, py, *elb = self._fk1(one[0], one[1])
             out = []
             for ex, ey in ((elb[0], elb[1]), (elb[2], elb[3])):
                 bx, by = px - ex, py - ey  # elbow -> P; elbow -> O is (-ex, -ey)
                 den = math.hypot(ex, ey) * math.hypot(bx, by)
                 cos = (-ex * bx - ey * by) / den if den > 0 else math.nan
                 out.append(math.acos(min(1.0, max(-1.0, cos))) if math.isfinite(cos) else math.nan)
-            return np.array(out)
+            return np.array([out]) if one[2] else np.array(out)
         q, single = _as2(q)
         p = np.atleast_2d(self.forward_kinematics(q))
         e1, e2 = self.elbows(q)

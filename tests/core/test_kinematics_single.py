@@ -20,6 +20,9 @@ def test_single_configuration_matches_the_batch():
             (r.jacobian(qi), jx[i], 1e-9),
             (r.distal_angles(qi), da[i], 1e-6),
             (r.forward_kinematics(list(qi)), fk[i], 1e-12),
+            (r.forward_kinematics(qi[None]), fk[i : i + 1], 1e-12),
+            (r.jacobian(qi[None]), jx[i : i + 1], 1e-9),
+            (r.distal_angles(qi[None]), da[i : i + 1], 1e-6),
         ):
             assert one.shape == batch.shape
             np.testing.assert_array_equal(np.isnan(one), np.isnan(batch))
