@@ -36,11 +36,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
-from scipy.linalg import solve_discrete_are
-from scipy.stats import chi2
 
+# filterpy and scipy are imported where a filter is built, not at module import: the CLI loads
+# this module for argument parsing and must start fast.
 from rehabdata.config import Config
 
 #: the fast path takes over again once every element of the full filter's gain is within this
@@ -101,6 +99,8 @@ def measurement_matrix(imu_radius: float) -> np.ndarray:
 def process_noise(dt: float, noise: JointNoise) -> np.ndarray:
     """Q(dt): continuous white jerk on (theta, omega, alpha), random-walk bias."""
     q = np.zeros((4, 4))
+    from filterpy.common import Q_continuous_white_noise
+
     q[:3, :3] = Q_continuous_white_noise(dim=3, dt=dt, spectral_density=noise.jerk_psd)
     q[3, 3] = noise.accel_bias_walk**2 * dt
     return q
@@ -126,6 +126,8 @@ def steady_state(dt: float, noise: JointNoise) -> SteadyState:
     """Solve the filtering DARE for the prior covariance and derive gain and posterior."""
     F, H = transition(dt), measurement_matrix(noise.imu_radius)
     Q, R = process_noise(dt, noise), measurement_noise(noise)
+    from scipy.linalg import solve_discrete_are
+
     P = solve_discrete_are(F.T, H.T, Q, R)
     P = 0.5 * (P + P.T)
     S = H @ P @ H.T + R
@@ -197,6 +199,9 @@ class JointKalman:
         self.nominal_dt = float(nominal_dt)
         self.dt_tolerance = float(dt_tolerance)
         self.use_steady_state = use_steady_state
+        from filterpy.kalman import KalmanFilter
+        from scipy.stats import chi2
+
         self.gate2 = float(chi2.ppf(gate_probability, 2))
         self.gate1 = float(chi2.ppf(gate_probability, 1))
         self.stats = InnovationStats()
