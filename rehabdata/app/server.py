@@ -175,7 +175,7 @@ class AppServer:
                 ok, text = b.select(
                     str(msg["exercise"]), int(msg["level"]), float(msg.get("seconds", 60))
                 )
-                return {"type": "result", "target": "imp-msg", "ok": ok, "message": text}
+                return {"type": "result", "target": "choose-msg", "ok": ok, "message": text}
             if cmd == "set_plan":
                 ok, text = b.set_plan(str(msg["text"]))
                 return {"type": "result", "target": "plan-msg", "ok": ok, "message": text}

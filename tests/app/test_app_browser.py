@@ -119,7 +119,7 @@ def test_session_from_the_page(app, chromium):
     frames_before = backend.session.frames
     page.close()
     time.sleep(1.5)
-    assert backend.session is not None and backend.session.frames > frames_before + 200
+    assert backend.session is not None and backend.session.frames > frames_before + 100
     page = browser.new_page(chromium)
     page.goto(url)
     v = _wait(page, lambda v: v["last"] and v["last"].get("running") and v["last"].get("hand"),

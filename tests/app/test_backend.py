@@ -9,6 +9,7 @@ import math
 import tomllib
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,3 +195,28 @@ def test_cli_user_errors(capsys):
     assert main(["app", "--sim", "--patient", "../x", "--data", "/tmp/x"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err and all("Traceback" not in line for line in err)
+
+
+def test_rehab_app_serves_and_exits_on_sigint(tmp_path):
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("rehab")
+    p = subprocess.Popen(
+        [str(exe), "app", "--sim", "--port", "0", "--data", str(tmp_path), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = p.stderr.readline()
+        m = re.search(r"open (http://127\.0\.0\.1:\d+/)", line)
+        assert m, line
+        page = urllib.request.urlopen(m.group(1)).read().decode()
+        assert "Start today's session" in page and "STOP" in page
+    finally:
+        os.kill(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert json.loads(out)["sessions"] == []

@@ -52,9 +52,12 @@ function handle(msg) {
     if (!p || moved(p.hand, msg.hand) || moved(p.target, msg.target) || p.paused !== msg.paused) {
       touch(Math.max(40, view.lastAt - view.prevAt));
     }
-    if (msg.hand) {
-      view.track.push(msg.hand);
-      if (view.track.length > 3000) view.track.shift();
+    // the track keeps a point per 1.5 mm of movement (at most 1500): cheap to draw
+    const tk = view.track;
+    if (msg.hand && (!tk.length || Math.hypot(msg.hand[0] - tk[tk.length - 1][0],
+                                              msg.hand[1] - tk[tk.length - 1][1]) > 1.5e-3)) {
+      tk.push(msg.hand);
+      if (tk.length > 1500) tk.splice(0, tk.length - 1500);
     }
     updatePanel(msg);
   } else if (msg.type === "event") {
@@ -75,25 +78,30 @@ function handle(msg) {
   }
 }
 
+// touch the DOM only when a value changes: 50 state messages a second, few changes
+function setText(id, v) { const el = $(id); v = String(v); if (el.textContent !== v) el.textContent = v; }
+function setProp(id, k, v) { const el = $(id); if (el[k] !== v) el[k] = v; }
+
 function setStatus(level, text, help) {
-  $("status-dot").className = "dot " + level;
-  $("status-text").textContent = text;
-  $("status-help").textContent = help || "";
+  setProp("status-dot", "className", "dot " + level);
+  setText("status-text", text);
+  setText("status-help", help || "");
 }
 
 function updatePanel(s) {
   const st = s.status || {};
   setStatus(st.level || "warn", st.text || "", st.action || "");
-  $("exercise").textContent = s.exercise_label || "–";
-  $("task").textContent = s.running ? (s.task || "") : "";
-  $("reps").textContent = s.reps ?? 0;
-  $("reps-total").textContent = s.reps_total ?? "–";
-  $("time-left").textContent = s.time_left_s == null ? "–" : fmtTime(s.time_left_s);
+  setText("exercise", s.exercise_label || "–");
+  setText("task", s.running ? (s.task || "") : "");
+  setText("reps", s.reps ?? 0);
+  setText("reps-total", s.reps_total ?? "–");
+  setText("time-left", s.time_left_s == null ? "–" : fmtTime(s.time_left_s));
   const frac = s.progress ?? 0;
-  $("bar-fill").style.width = `${Math.round(100 * Math.min(1, Math.max(0, frac)))}%`;
-  $("start").disabled = !!s.running;
-  $("pause").disabled = !s.running;
-  $("pause").textContent = s.paused ? "Continue" : "Pause";
+  const w = `${Math.round(100 * Math.min(1, Math.max(0, frac)))}%`;
+  if ($("bar-fill").style.width !== w) $("bar-fill").style.width = w;
+  setProp("start", "disabled", !!s.running);
+  setProp("pause", "disabled", !s.running);
+  setText("pause", s.paused ? "Continue" : "Pause");
 }
 
 function fmtTime(sec) {
