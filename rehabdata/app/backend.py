@@ -678,7 +678,8 @@ class SessionBackend:
             "reps_total": self._reps_total(s.runner),
         }
         if f is not None:
-            elapsed = (f["t_ns"] - (s.first_t_ns or f["t_ns"])) * 1e-9
+            paused = s.paused_s + (time.monotonic() - s.pause_from if s.pause_from else 0.0)
+            elapsed = max(0.0, (f["t_ns"] - (s.first_t_ns or f["t_ns"])) * 1e-9 - paused)
             total = s.runner.expected_duration
             q = np.asarray(f["q"])
             out.update({

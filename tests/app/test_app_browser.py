@@ -111,7 +111,11 @@ def test_session_from_the_page(app, chromium):
     assert v["showLinks"] and not v["showTrack"]
     assert len(v["last"]["links"]) == 5  # five-bar: E1, O, E2, P, E1
     page.click("#show-track")
-    time.sleep(0.6)
+    # for the picture: the hand on its way, a few centimetres from the target
+    try:
+        _wait(page, lambda v: v["last"].get("target") and 0.04 < _dist(v["last"]) < 0.1, 8)
+    except AssertionError:
+        pass
     IMAGES.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(IMAGES / "app-patient.png"))
 
