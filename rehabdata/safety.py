@@ -16,7 +16,14 @@ order:
 4. joint-space soft walls ``joint_margin_deg`` inside the joint limits (JOINT_WALL) and, for the
    five-bar, inside the 30-150 deg proximal-distal stops (STOP_WALL): the controller's torque
    into the wall is removed and a spring-damper wall pushes back; the walls come after the
-   scaling so they keep full authority, and the sum is clipped per joint to the limit.
+   scaling so they keep full authority, and the sum is clipped per joint to the limit. Before
+   each wall a braking curve v_max(d) = sqrt(2 a d) limits the speed towards the hard limit to
+   what the torque limit can stop against the patient envelope (see :meth:`_brake`), so the
+   joint limits and stops hold, not just the soft walls' start.
+
+One state ((2,) torques, the loop's per-tick call) takes a scalar path in plain floats
+(:meth:`SafetyLimiter.apply_one`, ~15 us); batches the NumPy path (:meth:`apply_batch`); both
+give the same torques and flags (tests/core/test_safety.py).
 
 Passivity bound (FIELD-NOTES "Virtual walls at 250 Hz"). The classic passivity condition of a
 sampled wall (Colgate & Schenkel 1997) is ``b > K T / 2 + |B|``; it assumes a backward-difference
@@ -121,6 +128,19 @@ def _dexterity(m: Array) -> Array:
     return np.nan_to_num(d)
 
 
+def _pair(a) -> tuple[float, float]:
+    """The two floats of a (2,) or (1, 2) array (or a pair)."""
+    if isinstance(a, np.ndarray):
+        if a.ndim != 1:
+            a = a.reshape(-1)
+        return float(a[0]), float(a[1])
+    return float(a[0]), float(a[1])
+
+
+def _finite(*xs: float) -> bool:
+    return all(x - x == 0.0 for x in xs)
+
+
 class SafetyLimiter:
     """Torque, force, speed, joint, stop, workspace and singularity limits, e-stop."""
 
@@ -148,6 +168,26 @@ class SafetyLimiter:
         base = r.rotor_inertia * r.gear_ratio**2 + r.link_mass * r.l1**2 / 3
         self.inertia_min = base + (r.link_mass + r.handle_mass) * r.l1**2  # no arm: damping
         self.inertia = base + (r.link_mass + r.handle_mass + 2.0) * r.l1**2  # with arm: speed
+        # braking envelope: the patient may push with up to tau_hold per joint (what the soft
+        # wall holds at the hard limit); the rest of the torque limit brakes the worst inertia
+        self.tau_hold = self.k_joint * self.margin
+        self.reserve = 0.5 * self.margin  # the braking curve ends this far inside the limit
+        self.b_stop = 0.8 * self.inertia_min / self.period  # B T / I_min = 0.8: never reverses
+        # constants of the scalar path
+        rb = self.robot
+        self._fivebar = rb.name == "fivebar"
+        self._l1, self._l2 = float(rb.l1), float(rb.l2)
+        self._det_eps = 1e-9 * max(rb.l1, rb.l2) ** 2
+        lo = np.broadcast_to(np.asarray(rb.joint_min, float), (2,))
+        hi = np.broadcast_to(np.asarray(rb.joint_max, float), (2,))
+        self._lo, self._hi = (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
+        self._stops = (float(getattr(rb, "stop_min", 0.0)), float(getattr(rb, "stop_max", 0.0)))
+        self._ws_c = (float(self.ws.c[0]), float(self.ws.c[1]))
+        a, b = self.ws.semi_axes
+        self._ws_ab = (float(a) + s.workspace_margin, float(b) + s.workspace_margin)
+        self._centre_q = tuple(
+            float(v) for v in np.ravel(self.robot.inverse_kinematics(self.ws.c, check=False))
+        )
         self.estopped = False
         self.count = 0
 
@@ -160,7 +200,16 @@ class SafetyLimiter:
 
     # --- the limiter -----------------------------------------------------------------------
     def apply(self, tau: Array, state) -> tuple[Array, int | Array]:
-        """Limited torques and Safety flags (int for one state, (N,) uint32 for a batch)."""
+        """Limited torques and Safety flags (int for one state, (N,) uint32 for a batch).
+
+        One state ((2,) torques) takes :meth:`apply_one`, plain floats; a batch the NumPy path
+        :meth:`apply_batch`. Both give the same result (tests/core/test_safety.py)."""
+        if np.ndim(tau) == 1:
+            return self.apply_one(tau, state)
+        return self.apply_batch(tau, state)
+
+    def apply_batch(self, tau: Array, state) -> tuple[Array, int | Array]:
+        """The vectorised limiter (also takes one state; see :meth:`apply`)."""
         tau_in = np.asarray(tau, float)
         single = tau_in.ndim == 1
         t = np.atleast_2d(tau_in).copy()
@@ -179,7 +228,7 @@ class SafetyLimiter:
             flags[bad] |= np.uint32(Safety.ZERO_TORQUE)
             t[bad] = 0.0
             q, qd, x, v = (np.where(bad[:, None], 0.0, a) for a in (q, qd, x, v))
-            q[bad] = self.robot.inverse_kinematics(self.ws.c, check=False)
+            q[bad] = self._centre_q
         if self.estopped:
             out = np.zeros_like(t)
             flags |= np.uint32(Safety.ESTOP)
@@ -190,21 +239,22 @@ class SafetyLimiter:
         jx = np.atleast_3d(self.robot.jacobian(q)).reshape(-1, 2, 2)
         jx = np.where(np.isfinite(jx), jx, 0.0)
         det = jx[:, 0, 0] * jx[:, 1, 1] - jx[:, 0, 1] * jx[:, 1, 0]
-        scale = max(self.robot.l1, self.robot.l2) ** 2
-        ok = np.abs(det) > 1e-9 * scale
-        # handle force of the controller's torques: F = Jx^-T tau
+        ok = np.abs(det) > self._det_eps
+        # handle force of the controller's torques: F = Jx^-T tau (2x2 inverse in closed form)
         f = np.zeros_like(t)
         if ok.any():
-            jt = np.transpose(jx[ok], (0, 2, 1))
-            f[ok] = np.linalg.solve(jt, t[ok][..., None])[..., 0]
+            dd = det[ok]
+            j, tt = jx[ok], t[ok]
+            f[ok, 0] = (j[:, 1, 1] * tt[:, 0] - j[:, 1, 0] * tt[:, 1]) / dd
+            f[ok, 1] = (j[:, 0, 0] * tt[:, 1] - j[:, 0, 1] * tt[:, 0]) / dd
         # 2a. force limit
-        fn = np.linalg.norm(f, axis=1)
+        fn = np.sqrt(f[:, 0] * f[:, 0] + f[:, 1] * f[:, 1])
         over = fn > s.max_handle_force
         if over.any():
             f[over] *= (s.max_handle_force / fn[over])[:, None]
             flags[over] |= np.uint32(Safety.FORCE_LIMIT)
         extra = np.zeros_like(f)  # limiter's own handle forces
-        speed = np.linalg.norm(v, axis=1)
+        speed = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
         vhat = v / np.where(speed > 0, speed, 1.0)[:, None]
         # 2b. speed limit
         fast = speed > s.max_speed
@@ -244,7 +294,7 @@ class SafetyLimiter:
             t[big] *= (self.tau_max / m[big])[:, None]
             flags[big] |= np.uint32(Safety.TORQUE_LIMIT)
         # 4. joint soft walls and stop walls (they take priority), then a per-joint clip
-        t, flags = self._joint_walls(t, q, qd, flags)
+        t, flags = self._joint_walls(t, q, qd, jx, flags)
         over = np.abs(t) > self.tau_max
         if over.any():
             t = np.clip(t, -self.tau_max, self.tau_max)
@@ -254,23 +304,31 @@ class SafetyLimiter:
         return (t[0], int(flags[0])) if single else (t, flags)
 
     def _brake(self, t, flags, bit, depth, grad, rate):
-        """Braking zone before a soft wall: moving towards the hard limit faster than the
-        wall and the torque limit could stop (w_allow = sqrt(a d), a = tau_max / (2 I_max)) is
-        damped with B = 0.8 I_min / T (passive: damping only, B T / I < 1 for any I >= I_min)."""
-        dist = self.margin - depth  # to the hard limit
-        zone = (depth > -2.0 * self.margin) & (rate < 0)
-        if not zone.any():
+        """Braking before a limit: a coordinate c moving towards its hard limit faster than
+        ``v_max(d) = sqrt(2 a d)`` (d to the hard limit less ``reserve``) is damped with
+        B = 0.8 I_min / (T |g|^2) on its whole speed (passive: damping only, and it never
+        reverses the motion within a tick for any inertia >= I_min); above 0.8 v_max the
+        controller may no longer push towards the limit. ``a`` is the deceleration the torque
+        limit guarantees against the patient envelope ``tau_hold`` per joint for the worst-case
+        inertia: a = (tau_max |g|^2 / |g|_inf - tau_hold |g|_1) / I_max (|g| = 1 for a joint)."""
+        g2 = _dot(grad, grad)
+        ginf = np.maximum(np.max(np.abs(grad), axis=1), 1e-12)
+        g1 = np.sum(np.abs(grad), axis=1)
+        cap = self.tau_max * g2 / ginf
+        acc = np.maximum(cap - self.tau_hold * g1, 0.1 * cap) / self.inertia
+        avail = np.maximum(self.margin - depth - self.reserve, 0.0)
+        v_max = np.sqrt(2.0 * acc * avail)
+        sp = -rate
+        guard = (sp > 0) & (sp > 0.8 * v_max) & (g2 > 1e-12)
+        if not guard.any():
             return t, flags
-        w_allow = np.sqrt(np.maximum(dist, 0.0) * self.tau_max / (2.0 * self.inertia))
-        excess = np.maximum(-rate - w_allow, 0.0)
-        act = zone & (excess > 0)
-        if act.any():
-            into = _dot(t, grad)
-            g2 = np.maximum(_dot(grad, grad), 1e-12)
-            rem = act & (into < 0)
-            t[rem] -= (into[rem] / g2[rem])[:, None] * grad[rem]
-            t[act] += (0.8 * self.inertia_min / self.period * excess[act])[:, None] * grad[act]
-            flags[act] |= np.uint32(bit)
+        into = _dot(t, grad)
+        g2s = np.maximum(g2, 1e-12)
+        rem = guard & (into < 0)
+        t[rem] -= (into[rem] / g2s[rem])[:, None] * grad[rem]
+        act = guard & (sp > v_max)
+        t[act] += (self.b_stop / g2s[act] * sp[act])[:, None] * grad[act]
+        flags[rem | act] |= np.uint32(bit)
         return t, flags
 
     def _wall(self, t, flags, bit, depth, grad, rate):
@@ -291,10 +349,41 @@ class SafetyLimiter:
         flags[inside] |= np.uint32(bit)
         return t, flags
 
-    def _joint_walls(self, t, q, qd, flags):
+    def _stop_coords(self, q, jx):
+        """Five-bar proximal-distal angles gamma (N, 2) and their gradients (N, elbow, joint),
+        analytic: d gamma_k / d theta_j = (delta_kj E_k' . (P - E_k) + E_k . Jx[:, j])
+        / (|E_k| |P - E_k| sin gamma_k), with E_k' = d E_k / d theta_k; 0 where undefined."""
         r = self.robot
-        lo = np.broadcast_to(np.asarray(r.joint_min, float), (2,))
-        hi = np.broadcast_to(np.asarray(r.joint_max, float), (2,))
+        l1 = self._l1
+        c, s_ = np.cos(q), np.sin(q)
+        ex, ey = l1 * c, l1 * s_  # (N, 2): elbow k coordinates
+        cx, cy = ex[:, 0] - ex[:, 1], ey[:, 0] - ey[:, 1]
+        d = np.sqrt(cx * cx + cy * cy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            h2 = self._l2**2 - (d / 2) ** 2
+            h2 = np.where((h2 < 0) & (h2 > -1e-12 * self._l2**2), 0.0, h2)
+            h = np.sqrt(h2)
+            px = (ex[:, 0] + ex[:, 1]) / 2 + h * (cy / d)
+            py = (ey[:, 0] + ey[:, 1]) / 2 + h * (-cx / d)
+            bx, by = px[:, None] - ex, py[:, None] - ey
+            den = np.sqrt(ex * ex + ey * ey) * np.sqrt(bx * bx + by * by)
+            cos = (-ex * bx - ey * by) / den
+            gam = np.arccos(np.clip(cos, -1.0, 1.0))
+            sn = np.sqrt(np.maximum(1.0 - cos * cos, 0.0)) * den
+            grad = np.empty((len(q), 2, 2))
+            for k in range(2):
+                for j in range(2):
+                    num = ex[:, k] * jx[:, 0, j] + ey[:, k] * jx[:, 1, j]
+                    if j == k:
+                        num = num + (-ey[:, k] * bx[:, k] + ex[:, k] * by[:, k])
+                    grad[:, k, j] = num / sn[:, k]
+        fine = np.isfinite(grad) & (sn[:, :, None] > 1e-12)
+        grad = np.where(fine, grad, 0.0)
+        del r
+        return gam, grad
+
+    def _joint_walls(self, t, q, qd, jx, flags):
+        lo, hi = self._lo, self._hi
         for i in range(2):
             e = np.zeros((len(q), 2))
             e[:, i] = 1.0
@@ -303,30 +392,210 @@ class SafetyLimiter:
             d_hi = q[:, i] - (hi[i] - self.margin)
             t, flags = self._wall(t, flags, Safety.JOINT_WALL, d_lo, e, qd[:, i])
             t, flags = self._wall(t, flags, Safety.JOINT_WALL, d_hi, -e, -qd[:, i])
-        if r.name == "fivebar":
-            gam = np.atleast_2d(r.distal_angles(q))
-            near = np.any(
-                (gam < r.stop_min + 3 * self.margin) | (gam > r.stop_max - 3 * self.margin), axis=1
-            )
-            if not near.any():
-                return t, flags
-            idx = np.flatnonzero(near)
-            qn = q[idx]
-            h = 1e-6
-            grads = []
-            for i in range(2):
-                dq = np.zeros(2)
-                dq[i] = h
-                gp = np.atleast_2d(r.distal_angles(qn + dq))
-                gm = np.atleast_2d(r.distal_angles(qn - dq))
-                grads.append((gp - gm) / (2 * h))
-            grad = np.zeros((len(q), 2, 2))  # (N, elbow, joint)
-            grad[idx] = np.where(np.isfinite(g := np.stack(grads, -1)), g, 0.0)
+        if self._fivebar:
+            smin, smax = self._stops
+            gam, grad = self._stop_coords(q, jx)
+            good = np.isfinite(gam)
             for k in range(2):
                 g = grad[:, k, :]
                 rate = _dot(g, qd)
-                d_lo = np.where(near, r.stop_min + self.margin - gam[:, k], -9.0)
-                d_hi = np.where(near, gam[:, k] - (r.stop_max - self.margin), -9.0)
+                d_lo = np.where(good[:, k], smin + self.margin - gam[:, k], -9.0)
+                d_hi = np.where(good[:, k], gam[:, k] - (smax - self.margin), -9.0)
                 t, flags = self._wall(t, flags, Safety.STOP_WALL, d_lo, g, rate)
                 t, flags = self._wall(t, flags, Safety.STOP_WALL, d_hi, -g, -rate)
         return t, flags
+
+    # --- one state in plain floats (the loop's per-tick call) ------------------------------
+    def _jac1(self, t1: float, t2: float):
+        """Jx (four floats, row-major) of one configuration, NaN where undefined, and for the
+        five-bar the handle and elbow coordinates (the same maths as the kinematics)."""
+        l1, l2 = self._l1, self._l2
+        c1, s1, c2, s2 = math.cos(t1), math.sin(t1), math.cos(t2), math.sin(t2)
+        if not self._fivebar:
+            c12, s12 = math.cos(t1 + t2), math.sin(t1 + t2)
+            return (-l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12), None
+        e1x, e1y, e2x, e2y = l1 * c1, l1 * s1, l1 * c2, l1 * s2
+        cx, cy = e1x - e2x, e1y - e2y
+        d = math.sqrt(cx * cx + cy * cy)
+        h2 = l2**2 - (d / 2) ** 2
+        if h2 < 0 and h2 > -1e-12 * l2**2:
+            h2 = 0.0
+        if h2 < 0 or d == 0:
+            nan = math.nan
+            return (nan, nan, nan, nan), (nan, nan, e1x, e1y, e2x, e2y)
+        h = math.sqrt(h2)
+        x = (e1x + e2x) / 2 + h * (cy / d)
+        y = (e1y + e2y) / 2 + h * (-cx / d)
+        a, b, c, dd = x - l1 * c1, y - l1 * s1, x - l1 * c2, y - l1 * s2  # rows of J
+        k1 = l1 * b * c1 - l1 * a * s1
+        k2 = l1 * dd * c2 - l1 * c * s2
+        det = a * dd - b * c
+        if det == 0:
+            nan = math.nan
+            return (nan, nan, nan, nan), (x, y, e1x, e1y, e2x, e2y)
+        # J^-1 K with J^-1 = [[d, -b], [-c, a]] / det, K = diag(k1, k2)
+        jx = ((dd / det) * k1, (-b / det) * k2, (-c / det) * k1, (a / det) * k2)
+        return jx, (x, y, e1x, e1y, e2x, e2y)
+
+    def _brake1(self, t0, t1, fl, bit, depth, g0, g1, rate):
+        g2 = g0 * g0 + g1 * g1
+        ginf = max(abs(g0), abs(g1), 1e-12)
+        cap = self.tau_max * g2 / ginf
+        acc = max(cap - self.tau_hold * (abs(g0) + abs(g1)), 0.1 * cap) / self.inertia
+        v_max = math.sqrt(2.0 * acc * max(self.margin - depth - self.reserve, 0.0))
+        sp = -rate
+        if not (sp > 0 and sp > 0.8 * v_max and g2 > 1e-12):
+            return t0, t1, fl
+        g2s = max(g2, 1e-12)
+        into = t0 * g0 + t1 * g1
+        hit = False
+        if into < 0:
+            t0, t1 = t0 - into / g2s * g0, t1 - into / g2s * g1
+            hit = True
+        if sp > v_max:
+            w = self.b_stop / g2s * sp
+            t0, t1 = t0 + w * g0, t1 + w * g1
+            hit = True
+        return t0, t1, (fl | bit) if hit else fl
+
+    def _wall1(self, t0, t1, fl, bit, depth, g0, g1, rate):
+        t0, t1, fl = self._brake1(t0, t1, fl, bit, depth, g0, g1, rate)
+        if not depth > 0:
+            return t0, t1, fl
+        g2 = max(g0 * g0 + g1 * g1, 1e-12)
+        into = t0 * g0 + t1 * g1
+        if into < 0:
+            t0, t1 = t0 - into / g2 * g0, t1 - into / g2 * g1
+        w = max(self.k_joint * depth - self.b_joint * rate, 0.0)
+        return t0 + w * g0, t1 + w * g1, fl | bit
+
+    def apply_one(self, tau, state) -> tuple[Array, int]:
+        """:meth:`apply_batch` for one state in plain floats (no per-call NumPy algebra)."""
+        t0, t1 = _pair(tau)
+        q0, q1 = _pair(state.q)
+        w0, w1 = _pair(state.qd)
+        x0, x1 = _pair(state.hand_pos)
+        v0, v1 = _pair(state.hand_vel)
+        fl = 0
+        bad = not _finite(t0, t1, q0, q1, w0, w1, x0, x1, v0, v1)
+        if bad:
+            fl = int(Safety.ZERO_TORQUE)
+            t0 = t1 = w0 = w1 = x0 = x1 = v0 = v1 = 0.0
+            q0, q1 = self._centre_q
+        if self.estopped:
+            self.count += 1
+            return np.zeros(2), fl | int(Safety.ESTOP)
+        s = self.cfg.safety
+        (j00, j01, j10, j11), fk = self._jac1(q0, q1)
+        j00, j01 = (j00 if math.isfinite(j00) else 0.0), (j01 if math.isfinite(j01) else 0.0)
+        j10, j11 = (j10 if math.isfinite(j10) else 0.0), (j11 if math.isfinite(j11) else 0.0)
+        det = j00 * j11 - j01 * j10
+        ok = abs(det) > self._det_eps
+        f0 = f1 = 0.0
+        if ok:
+            f0 = (j11 * t0 - j10 * t1) / det
+            f1 = (j00 * t1 - j01 * t0) / det
+        # 2a. force limit
+        fn = math.sqrt(f0 * f0 + f1 * f1)
+        if fn > s.max_handle_force:
+            k = s.max_handle_force / fn
+            f0, f1 = f0 * k, f1 * k
+            fl |= int(Safety.FORCE_LIMIT)
+        e0 = e1 = 0.0
+        speed = math.sqrt(v0 * v0 + v1 * v1)
+        sd = speed if speed > 0 else 1.0
+        h0, h1 = v0 / sd, v1 / sd
+        # 2b. speed limit
+        if speed > s.max_speed:
+            along = f0 * h0 + f1 * h1
+            if along > 0:
+                f0, f1 = f0 - along * h0, f1 - along * h1
+            bb = self.b_brake * (speed - s.max_speed)
+            e0, e1 = e0 - bb * h0, e1 - bb * h1
+            fl |= int(Safety.SPEED_LIMIT)
+        # 2c. singularity guard
+        fro2 = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11
+        adet = abs(det)
+        if adet > 0:
+            tt = fro2 / (2 * adet)
+            dex = tt - math.sqrt(max(tt * tt - 1, 0.0))
+            if not math.isfinite(dex):
+                dex = 0.0
+        else:
+            dex = 0.0
+        if dex < s.min_dexterity:
+            ratio = min(max(dex / max(s.min_dexterity, 1e-9), 0.0), 1.0)
+            f0, f1 = f0 * ratio, f1 * ratio
+            b = self.b_brake * (1.0 - ratio) * (1.0 if speed > self.SLOW_SPEED else 0.25)
+            e0, e1 = e0 - b * v0, e1 - b * v1
+            fl |= int(Safety.SINGULARITY_GUARD)
+        # 2d. workspace wall (Workspace.outside for one point)
+        a, b = self._ws_ab
+        dx, dy = x0 - self._ws_c[0], x1 - self._ws_c[1]
+        rho = math.sqrt((dx / a) ** 2 + (dy / b) ** 2)
+        g0, g1 = dx / a**2, dy / b**2
+        gn = math.sqrt(g0 * g0 + g1 * g1)
+        gn = gn if gn > 0 else 1.0
+        depth = max(rho - 1.0, 0.0) * rho / gn
+        if depth > 0:
+            n0, n1 = g0 / gn, g1 / gn
+            out_push = f0 * n0 + f1 * n1
+            if out_push > 0:
+                f0, f1 = f0 - out_push * n0, f1 - out_push * n1
+            fw = max(self.k_ws * depth + self.b_ws * (v0 * n0 + v1 * n1), 0.0)
+            e0, e1 = e0 - fw * n0, e1 - fw * n1
+            fl |= int(Safety.WORKSPACE_WALL)
+        if ok:
+            F0, F1 = f0 + e0, f1 + e1
+            t0, t1 = j00 * F0 + j10 * F1, j01 * F0 + j11 * F1
+        # 3. torque limit keeping the direction
+        tm = self.tau_max
+        m = max(abs(t0), abs(t1))
+        if m > tm:
+            t0, t1 = t0 * (tm / m), t1 * (tm / m)
+            fl |= int(Safety.TORQUE_LIMIT)
+        # 4. joint walls, stop walls, per-joint clip
+        mg, lo, hi = self.margin, self._lo, self._hi
+        jw = int(Safety.JOINT_WALL)
+        t0, t1, fl = self._wall1(t0, t1, fl, jw, lo[0] + mg - q0, 1.0, 0.0, w0)
+        t0, t1, fl = self._wall1(t0, t1, fl, jw, q0 - (hi[0] - mg), -1.0, -0.0, -w0)
+        t0, t1, fl = self._wall1(t0, t1, fl, jw, lo[1] + mg - q1, 0.0, 1.0, w1)
+        t0, t1, fl = self._wall1(t0, t1, fl, jw, q1 - (hi[1] - mg), -0.0, -1.0, -w1)
+        if self._fivebar:
+            t0, t1, fl = self._stop_walls1(t0, t1, fl, fk, (j00, j01, j10, j11), w0, w1)
+        if t0 > tm or t0 < -tm or t1 > tm or t1 < -tm:
+            t0, t1 = min(max(t0, -tm), tm), min(max(t1, -tm), tm)
+            fl |= int(Safety.TORQUE_LIMIT)
+        if bad:
+            t0 = t1 = 0.0
+        if fl:
+            self.count += 1
+        return np.array([t0, t1]), fl
+
+    def _stop_walls1(self, t0, t1, fl, fk, jx, w0, w1):
+        px, py, e1x, e1y, e2x, e2y = fk
+        if not (math.isfinite(px) and math.isfinite(py)):
+            return t0, t1, fl
+        smin, smax = self._stops
+        mg, sw = self.margin, int(Safety.STOP_WALL)
+        j00, j01, j10, j11 = jx
+        for k, (ex, ey) in enumerate(((e1x, e1y), (e2x, e2y))):
+            bx, by = px - ex, py - ey
+            den = math.sqrt(ex * ex + ey * ey) * math.sqrt(bx * bx + by * by)
+            if not den > 0:
+                continue
+            cos = (-ex * bx - ey * by) / den
+            gam = math.acos(min(1.0, max(-1.0, cos)))
+            sn = math.sqrt(max(1.0 - cos * cos, 0.0)) * den
+            if sn > 1e-12:
+                own = -ey * bx + ex * by
+                g0 = (ex * j00 + ey * j10 + (own if k == 0 else 0.0)) / sn
+                g1 = (ex * j01 + ey * j11 + (own if k == 1 else 0.0)) / sn
+                g0 = g0 if math.isfinite(g0) else 0.0
+                g1 = g1 if math.isfinite(g1) else 0.0
+            else:
+                g0 = g1 = 0.0
+            rate = g0 * w0 + g1 * w1
+            t0, t1, fl = self._wall1(t0, t1, fl, sw, smin + mg - gam, g0, g1, rate)
+            t0, t1, fl = self._wall1(t0, t1, fl, sw, gam - (smax - mg), -g0, -g1, -rate)
+        return t0, t1, fl

@@ -132,12 +132,13 @@ def _rollouts(k: int, n: int, seconds: float, seed: int):
     push *= (rng.uniform(0, 6, n) / np.maximum(np.linalg.norm(push, axis=1), 1e-9))[:, None]
     spasm_t = rng.uniform(0, seconds, n)
     spasm_f = rng.normal(0, 1, (n, 2)) * rng.uniform(0, 4, (n, 1))
-    # patient torque stays below what a soft wall can hold at the hard limit
-    tau_p_max = 0.8 * cfg.safety.soft_wall_stiffness * math.radians(cfg.safety.joint_margin_deg)
+    # the braking envelope (docs/control.md): patient torque per joint below what the soft wall
+    # holds at the hard limit (lim.tau_hold), joint inertia within [inertia_min, inertia]
+    tau_p_max = 0.8 * lim.tau_hold
     max_tau = 0.0
     qmin = np.broadcast_to(np.asarray(r.joint_min, float), (2,))
     qmax = np.broadcast_to(np.asarray(r.joint_max, float), (2,))
-    worst = 0.0
+    worst = -math.inf
     for i in range(int(seconds / T)):
         s = _state(q, qd, r)
         kx = gain * 3000.0
@@ -159,24 +160,16 @@ def _rollouts(k: int, n: int, seconds: float, seed: int):
     return max_tau, lim.tau_max, worst
 
 
-XFAIL_JOINTS = pytest.mark.xfail(
-    reason="known gap: with the arm's inertia on the joint (I up to ~0.1 kg m^2) the braking "
-    "zone and 5 deg soft walls let a fast joint pass its limit by up to ~20 deg in the cheap "
-    "model; the torque limit itself always holds (asserted first)",
-    strict=False,
-)
-
-
-@XFAIL_JOINTS
 @pytest.mark.parametrize("k", [0, 1, 2])
 def test_random_scenarios_respect_torque_and_joint_limits(k):
     max_tau, tau_max, worst = _rollouts(k, 300, 1.0, seed=k)
     assert max_tau <= tau_max + 1e-9
     assert worst <= 0.0, f"a joint passed its limit by {math.degrees(worst):.3f} deg"
+    # the limits hold with room to spare (measured: >= 1.3 deg on every robot)
+    assert worst < -math.radians(0.5)
 
 
 @pytest.mark.slow
-@XFAIL_JOINTS
 @pytest.mark.parametrize("k", [0, 1, 2])
 def test_random_scenarios_10000(k):
     max_tau, tau_max, worst = _rollouts(k, 3334, 2.0, seed=100 + k)
@@ -247,3 +240,59 @@ def test_out_of_workspace_target_is_refused():
 def test_robot_models_available():
     for c in CFGS:
         assert robot_from_config(c.robot).name == c.robot.model
+
+
+def _random_states(lim, n, rng):
+    """n random single states: handle points in and beyond the user workspace, plus joint
+    configurations near the joint limits and stops, fast joints, big torques."""
+    r = lim.robot
+    a, b = lim.ws.semi_axes
+    p = lim.ws.c + rng.uniform(-1.6, 1.6, (n, 2)) * [a, b]
+    q = r.inverse_kinematics(p, check=False)
+    lo = np.broadcast_to(np.asarray(r.joint_min, float), (2,))
+    hi = np.broadcast_to(np.asarray(r.joint_max, float), (2,))
+    near = rng.uniform(0, 1, n) < 0.3
+    q_edge = np.where(rng.uniform(0, 1, (n, 2)) < 0.5, lo, hi) + rng.normal(0, 0.15, (n, 2))
+    q = np.where(near[:, None] & np.isfinite(q), q_edge, q)
+    q = np.where(np.isfinite(q), q, r.inverse_kinematics(lim.ws.c))
+    if r.name == "fivebar":  # keep theta1 > theta2 and the legs able to close
+        q = np.where((q[:, :1] > q[:, 1:]) & np.isfinite(r.forward_kinematics(q)), q, q[::-1])
+    qd = rng.normal(0, 3, (n, 2))
+    tau = rng.normal(0, 4, (n, 2))
+    return q, qd, tau
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_single_state_fast_path_equals_batch_path(k):
+    lim = LIMITERS[k]
+    r = lim.robot
+    rng = np.random.default_rng(42 + k)
+    q, qd, tau = _random_states(lim, 3000, rng)
+    batch = _state(q, qd, r)
+    tb, fb = lim.apply_batch(tau, batch)
+    seen = 0
+    for i in range(len(q)):
+        one = types.SimpleNamespace(
+            q=q[i].copy(), qd=qd[i].copy(), hand_pos=batch.hand_pos[i], hand_vel=batch.hand_vel[i]
+        )
+        t1, f1 = lim.apply(tau[i], one)
+        assert isinstance(f1, int) and t1.shape == (2,)
+        assert f1 == int(fb[i]), (i, Safety(f1), Safety(int(fb[i])))
+        np.testing.assert_allclose(t1, tb[i], rtol=0, atol=1e-12)
+        seen |= f1
+    # the random states exercise every limiter branch of the robot
+    want = Safety.FORCE_LIMIT | Safety.SPEED_LIMIT | Safety.WORKSPACE_WALL | Safety.TORQUE_LIMIT
+    want |= Safety.JOINT_WALL | Safety.SINGULARITY_GUARD
+    if r.name == "fivebar":
+        want |= Safety.STOP_WALL
+    assert seen & want == want, Safety(want & ~seen)
+    # non-finite input and e-stop on the fast path
+    one = types.SimpleNamespace(q=q[0], qd=np.array([np.nan, 0.0]), hand_pos=q[0], hand_vel=q[0])
+    t1, f1 = lim.apply(tau[0], one)
+    assert np.all(t1 == 0) and f1 & Safety.ZERO_TORQUE
+    lim.estop()
+    try:
+        t1, f1 = lim.apply(tau[0], _state(q[0], qd[0], r))
+        assert np.all(t1 == 0) and f1 & Safety.ESTOP
+    finally:
+        lim.release()
