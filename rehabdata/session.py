@@ -7,6 +7,7 @@ process (a simulator run or synthetic data) through the real writers; :func:`run
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -127,7 +128,9 @@ def frames_for_plan(
 def _feeder_main(
     shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, hold: Any = None
 ) -> None:
-    """Stand-in producer: pushes a simulated session into the ring like the control loop.
+    """Test producer: pushes precomputed frames (:func:`frames_for_plan`) into the ring like the
+    control loop, so crash tests can compare what was recovered with what was produced, bit for
+    bit. Sessions themselves are produced by :func:`_sim_control_main`.
 
     Virtual time waits when the ring is full (it has no deadline); ``realtime`` paces frames at
     the control rate with absolute deadlines and drops (counts) on a full ring, as the loop does.
@@ -176,6 +179,109 @@ def _feeder_main(
         shm.close()
 
 
+def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
+    """A ``rehabdata.plan`` plan dict from a ``rehab record`` plan: a plan file's table (with
+    ``[[block]]``) as it is, or one block from ``exercise``/``level``/``seconds``."""
+    if "block" in plan:
+        return {k: v for k, v in plan.items() if k != "file"}
+    block = {"exercise": plan.get("exercise", "centre_out"), "level": int(plan.get("level", 3))}
+    if plan.get("seconds") is not None:
+        block["seconds"] = float(plan["seconds"])
+    if plan.get("repetitions") is not None:
+        block["repetitions"] = int(plan["repetitions"])
+    return {"name": f"{block['exercise']} level {block['level']}", "block": [block]}
+
+
+class _SimSessionController:
+    """The plan runner as the loop's controller, plus the patient's eyes: what the screen shows
+    goes to the virtual patient at once (same process, so virtual time stays exact). In virtual
+    time it also waits while the ring is nearly full, so the recorder never loses a frame (a
+    simulated session has no deadline to keep)."""
+
+    def __init__(self, runner: Any, patient: Any, sim: Any, shm: Any, virtual: bool) -> None:
+        self.runner, self.patient, self.sim, self.shm = runner, patient, sim, shm
+        self.virtual = virtual
+        self._last: np.ndarray | None = None
+        runner.on_screen = self._show
+
+    def _show(self, xy: Any) -> None:
+        if xy is None:
+            self._last = None
+            self.patient.show_target(None, t=self.sim.t)
+            return
+        xy = np.asarray(xy, dtype=float)
+        track = getattr(self.patient, "track_target", None)
+        if self._last is not None and track is not None and np.hypot(*(xy - self._last)) < 5e-3:
+            track(xy, t=self.sim.t)  # a moving dot: pursue it
+        elif self._last is None or np.hypot(*(xy - self._last)) > 1e-9:
+            self.patient.show_target(xy, t=self.sim.t)
+        self._last = xy
+
+    def __getattr__(self, name: str) -> Any:  # set_params etc. go to the runner
+        return getattr(self.runner, name)
+
+    def step(self, state: Any, dt: float) -> Any:
+        if self.virtual:
+            ring = self.shm.frames
+            while ring.available() > ring.n - 256 and not self.shm.stop_requested:
+                time.sleep(0.002)
+        return self.runner.step(state, dt)
+
+
+def _sim_control_main(
+    shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, patient: Any = None
+) -> None:
+    """The control process of a simulated session: the firmware emulator (physics + virtual
+    patient) behind the real wire protocol and board driver, the real control loop with the
+    plan runner and the safety limiter, frames into the shared-memory ring.
+
+    Virtual time (default): the emulator steps in lock-step with the loop, as fast as the
+    machine allows. ``realtime``: the emulator runs its own 1 kHz clock and the loop keeps
+    absolute deadlines.
+    """
+    from rehabdata.config import config_from_dict
+    from rehabdata.drivers.board import BoardDriver
+    from rehabdata.drivers.emulator import FirmwareEmulator
+    from rehabdata.drivers.patient import VirtualPatient
+    from rehabdata.drivers.physics import RobotSim
+    from rehabdata.loop import ControlLoop
+    from rehabdata.plan import PlanRunner, plan_from_dict
+    from rehabdata.ring import LoopPhase, LoopShm
+    from rehabdata.safety import SafetyLimiter
+
+    cfg = config_from_dict(cfg_dict)
+    shm = LoopShm.attach(shm_name)
+    emu = None
+    try:
+        runner = PlanRunner(cfg, plan_from_dict(plan_dict(plan), "plan"), seed=seed)
+        vp = VirtualPatient(patient, seed=seed)
+        sim = RobotSim(cfg, patient=vp, seed=seed, q0=runner.robot.inverse_kinematics(runner.ws.c))
+        mode = "wall" if realtime else "lockstep"
+        emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode=mode, seed=seed)
+        url = emu.start()
+        board = BoardDriver(url, cfg) if realtime else BoardDriver(url, cfg, clock=emu)
+        loop = ControlLoop(
+            cfg,
+            board,
+            shm=shm,
+            controller=_SimSessionController(runner, vp, sim, shm, virtual=not realtime),
+            limiter=SafetyLimiter(cfg, runner.robot, runner.ws),
+            virtual_time=not realtime,
+            seconds=runner.expected_duration * 1.5 + 10.0,
+        )
+        res = loop.run(realtime=realtime)
+        if res.error:
+            shm.set_error(str(res.error))
+    except BaseException as e:
+        shm.set_error(f"{type(e).__name__}: {e}")
+        shm.status["phase"] = int(LoopPhase.FAILED)
+        raise
+    finally:
+        if emu is not None:
+            emu.stop()
+        shm.close()
+
+
 def run_session(
     data_dir: str | Path,
     patient_id: str,
@@ -187,9 +293,12 @@ def run_session(
     seed: int = 0,
     options: dict[str, Any] | None = None,
     progress: Any = None,
+    patient: Any = None,
 ) -> dict[str, Any]:
-    """Record one session: a producer process (the control loop, or the simulated stand-in)
-    writes frames into the shared-memory ring and the recorder process writes the folder.
+    """Record one simulated session: the control process (:func:`_sim_control_main`: emulator,
+    board driver, control loop, plan runner, limiter) writes frames into the shared-memory ring
+    and the recorder process writes the folder. ``patient``: a VirtualPatient preset name or
+    parameters (default healthy).
 
     Returns the final manifest. If the recorder dies, the manifest is marked ``interrupted``.
     """
@@ -218,8 +327,8 @@ def run_session(
         while not (folder / "manifest.json").exists() and rec.is_alive():
             time.sleep(0.01)
         feeder = ctx.Process(
-            target=_feeder_main,
-            args=(shm.name, cfg.to_dict(), plan, seed, realtime),
+            target=_sim_control_main,
+            args=(shm.name, cfg.to_dict(), plan, seed, realtime, patient),
             name="rehab-control",
         )
         feeder.start()

@@ -33,6 +33,24 @@ def _plan(args: argparse.Namespace) -> dict:
     return {"exercise": args.exercise, "level": args.level, "seconds": args.seconds}
 
 
+def _check_plan(cfg, plan: dict, patient_model: str) -> float:
+    """Refuse a bad plan, exercise, gain or patient model before anything starts; returns the
+    plan's expected duration in seconds."""
+    from rehabdata.drivers.patient import preset
+    from rehabdata.plan import PlanRunner, plan_from_dict
+    from rehabdata.session import plan_dict
+
+    runner = PlanRunner(cfg, plan_from_dict(plan_dict(plan), plan.get("file", "plan")))
+    try:
+        preset(patient_model)
+    except (KeyError, ValueError):
+        raise UserError(
+            f"--patient-model {patient_model!r}: not a preset (healthy, mild, moderate, severe, "
+            "passive)"
+        ) from None
+    return float(plan.get("seconds") or runner.expected_duration)
+
+
 def _record(args: argparse.Namespace) -> dict:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -45,9 +63,10 @@ def _record(args: argparse.Namespace) -> dict:
     validate_patient_id(args.patient)
     cfg = load_config(args.config)
     plan = _plan(args)
+    expected_s = _check_plan(cfg, plan, args.patient_model)
     if args.session_id:
         session_folder(args.data, args.patient, args.session_id)  # refuse early
-    total = int(float(plan.get("seconds", 60)) * cfg.control.rate_hz)
+    total = int(expected_s * cfg.control.rate_hz)
     with Progress(
         TextColumn("recording"),
         BarColumn(),
@@ -67,6 +86,7 @@ def _record(args: argparse.Namespace) -> dict:
             seed=args.seed,
             options={"live": args.live, "lerobot": not args.no_lerobot},
             progress=lambda tick: bar.update(task, completed=min(tick + 1, total)),
+            patient=args.patient_model,
         )
     folder = Path(args.data) / args.patient / m["session_id"]
     return {
@@ -88,8 +108,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="record one session (simulated with --sim)")
     p.add_argument("--sim", action="store_true", help="simulated robot and virtual patient")
     p.add_argument("--patient", required=True, help="pseudonymous patient id, e.g. P001")
-    p.add_argument("--plan", metavar="FILE", help="TOML plan: exercise, level, seconds")
-    p.add_argument("--exercise", help="exercise name, e.g. reach")
+    p.add_argument("--plan", metavar="FILE", help="TOML session plan (e.g. plans/home-week1.toml)")
+    p.add_argument("--exercise", help="exercise name, e.g. centre_out, square, circle")
     p.add_argument("--level", type=int, default=2, help="assistance level 0..4 (default 2)")
     p.add_argument("--seconds", type=float, help="session length in seconds")
     p.add_argument("--data", required=True, metavar="DIR", help="data folder (DATA)")
@@ -98,6 +118,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live", action="store_true", help="open a live Rerun view")
     p.add_argument("--no-lerobot", action="store_true", help="write only the MCAP")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--patient-model",
+        default="healthy",
+        help="virtual patient preset for --sim: healthy, mild, moderate, severe, passive",
+    )
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
     add_json(p)
     p.set_defaults(func=_record)

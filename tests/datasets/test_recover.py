@@ -21,7 +21,7 @@ from rehabdata.recorders.synthetic import synthetic_frames
 from rehabdata.config import Config
 from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
 
-PLAN = {"exercise": "reach", "level": 1, "seconds": 12}
+PLAN = {"exercise": "centre_out", "level": 1, "seconds": 12}
 
 
 def _trials(fr):
@@ -42,6 +42,29 @@ def _check_recovered(folder, expected):
         tab = pq.read_table(folder / f"lerobot/data/chunk-000/file-{k:03d}.parquet")
         np.testing.assert_array_equal(tab.column("rehab.tick").to_numpy(), trials[k]["tick"])
     ended = [k for k, t in trials.items() if n and t["tick"][-1] < s.frames["tick"][-1]]
+    assert info["total_episodes"] >= len(ended) - 1
+    assert read_manifest(folder)["status"] == "recovered"
+    return s
+
+
+def _check_recovered_self(folder):
+    """For a session from the real control loop (not reproducible bit for bit): the recovered
+    MCAP is complete with contiguous ticks from 0, and every LeRobot episode is, bit for bit, a
+    whole trial of the recovered frames, except possibly the last one in progress."""
+    s = read_mcap(folder / "session.mcap")
+    assert s.complete
+    n = len(s.frames)
+    np.testing.assert_array_equal(s.frames["tick"], np.arange(n))
+    info_path = folder / "lerobot/meta/info.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {"total_episodes": 0}
+    trials = _trials(s.frames)
+    for k in range(info["total_episodes"]):
+        tab = pq.read_table(folder / f"lerobot/data/chunk-000/file-{k:03d}.parquet")
+        ticks = tab.column("rehab.tick").to_numpy()
+        if k in trials and k < max(trials):
+            np.testing.assert_array_equal(ticks, trials[k]["tick"])
+        np.testing.assert_array_equal(tab.column("rehab.t_ns").to_numpy(), s.frames["t_ns"][ticks])
+    ended = [k for k in trials if k < max(trials, default=-1)]
     assert info["total_episodes"] >= len(ended) - 1
     assert read_manifest(folder)["status"] == "recovered"
     return s
@@ -140,7 +163,7 @@ def test_crash_kill_whole_session(tmp_path):
                 "--patient",
                 "P001",
                 "--exercise",
-                "reach",
+                "centre_out",
                 "--level",
                 "1",
                 "--seconds",
@@ -172,5 +195,4 @@ def test_crash_kill_whole_session(tmp_path):
         )
         assert json.loads(info.stdout)["status"] == "interrupted"
         recover_session(folder)
-        exp, _ = frames_for_plan(Config(), PLAN, seed=run)
-        _check_recovered(folder, exp)
+        _check_recovered_self(folder)
