@@ -78,7 +78,7 @@ def session_plan(index: int, *, tiny: bool = False, sessions_per_week: int = 3) 
             {
                 "exercise": "centre_out",
                 "level": 3,
-                "repetitions": 6,
+                "repetitions": 8,
                 "assessment": True,
                 "params": REACH,
             },
@@ -364,8 +364,33 @@ def patient_summary(prog: dict[str, Any], profile: str) -> dict[str, Any]:
         "score_slope_per_session": tr.get("slope_per_session"),
         "score_mdc95": tr.get("mdc95"),
         "significant_changes": prog.get("significant_changes", []),
-        "alerts": [{"kind": a["kind"], "message": a["message"]} for a in prog.get("alerts", [])],
+        "alerts": [
+            {"kind": a["kind"], "message": a["message"], "session_id": a.get("session_id")}
+            for a in prog.get("alerts", [])
+        ],
+        "alerts_by_kind": alerts_by_kind(prog.get("alerts", []), prog["n_sessions"]),
     }
+
+
+def alerts_by_kind(alerts: list[dict[str, Any]], n_sessions: int) -> dict[str, str]:
+    """One line per kind of alert (a safety alert comes per session: they are counted)."""
+    out: dict[str, str] = {}
+    for kind in dict.fromkeys(a["kind"] for a in alerts):
+        these = [a for a in alerts if a["kind"] == kind]
+        if kind == "safety_events":
+            n_ev = 0
+            for a in these:
+                words = a["message"].split()
+                n_ev += int(words[0]) if words and words[0].isdigit() else 1
+            out[kind] = (
+                f"{n_ev} safety event(s) (spasm, fault, e-stop, limiter) in {len(these)} of "
+                f"{n_sessions} sessions"
+            )
+        elif len(these) == 1:
+            out[kind] = these[0]["message"]
+        else:
+            out[kind] = f"{len(these)} times; last: {these[-1]['message']}"
+    return out
 
 
 def run_demo(

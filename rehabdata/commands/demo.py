@@ -99,8 +99,8 @@ def _render(r: dict[str, Any], args: argparse.Namespace) -> None:
             f"(slope {_fmt(p['score_slope_per_session'], '+.3g')}/session, MDC95 "
             f"{_fmt(p['score_mdc95'])}): {p['trend']}"
         )
-        for a in p["alerts"]:
-            print(f"      alert {a['kind']}: {a['message']}")
+        for kind, text in p["alerts_by_kind"].items():
+            print(f"      alert {kind}: {text}")
         if not p["alerts"]:
             print("      no alerts")
 
