@@ -23,6 +23,7 @@ from rehabdata.analysis import metrics as m
 from rehabdata.analysis.segmentation import ONSET_FC, segment_reach
 
 from rehabdata.config import PatientConfig
+from rehabdata.schema import Phase
 
 #: Metrics that enter the quality score: name -> (unit, +1 if larger is worse else -1).
 SCORED: dict[str, tuple[str, int]] = {
@@ -57,7 +58,41 @@ UNITS: dict[str, str] = {
     "active_movement_index": "",
     "assist_level": "",
     "success": "",
+    # shape, tracking and free-exploration trials (not scored)
+    "tracking_error_rms": "m",
+    "tracking_error_mean": "m",
+    "path_deviation_mean": "m",
+    "path_deviation_max": "m",
+    "circle_axis_ratio": "",
+    "radius_error": "m",
+    "path_length": "m",
+    "reach_distance": "m",
 }
+
+#: How each exercise (``exercise_id``, :data:`rehabdata.exercises.EXERCISES`) is analysed:
+#: "reach" (point to point, reach metrics, scored against the cohort), "game" (reach metrics
+#: to random targets at random distances, reported but not scored), "shape" (circle, square,
+#: figure eight), "tracking" and "free" (shape metrics, not scored). Code 0 ("none": synthetic
+#: or legacy sessions) is a reach.
+EXERCISE_KINDS: dict[str, str] = {
+    "none": "reach",
+    "centre_out": "reach",
+    "game": "game",
+    "circle": "shape",
+    "square": "shape",
+    "figure_eight": "shape",
+    "tracking": "tracking",
+    "free": "free",
+}
+#: Phases outside the analysis window of a trial: the way back to the centre and the rest.
+EXCLUDED_PHASES = (int(Phase.RETURN), int(Phase.REST))
+
+#: Smallest SD a z-score divides by, per metric. The path length ratio of the virtual healthy
+#: cohort is 1.0014 +- 0.0018 (its reaches are straight: only curvature enters the ratio), so
+#: z-scores against it would be ~50 for a mildly curved reach and swamp every other metric;
+#: 0.02 is the spread of the healthy ratio before it was made curvature-only (endpoint scatter
+#: of 2-4 mm on 0.14 m), keeping the task score on its previous scale.
+MIN_SD: dict[str, float] = {"path_length_ratio": 0.02}
 
 #: Handle force above which the robot counts as "taking over" for the active movement index.
 ROBOT_ACTIVE_FORCE_N = 1.0
@@ -133,7 +168,9 @@ def trial_metrics(
         time_to_peak=m.time_to_peak(vs),
         peak_speed=m.peak_speed(vs),
         mean_speed=m.mean_speed(vs),
-        path_length_ratio=m.path_length(ps) / max(float(np.linalg.norm(target - start)), 1e-9),
+        # Kinarm VGR: hand path from onset to final offset over the straight distance between
+        # the hand at those two samples (>= 1; a reach that stops short shows in endpoint_error)
+        path_length_ratio=m.path_length(ps) / max(float(np.linalg.norm(ps[-1] - ps[0])), 1e-9),
         max_perpendicular_deviation=dev["max"],
         mean_perpendicular_deviation=dev["mean"],
         rmse_perpendicular_deviation=dev["rmse"],
@@ -182,7 +219,8 @@ class ReferenceCohort:
         st = self.stats.get(name)
         if st is None or not math.isfinite(value) or st["sd"] <= 0:
             return float("nan")
-        return SCORED[name][1] * (value - st["mean"]) / st["sd"]
+        sd = max(st["sd"], MIN_SD.get(name, 0.0))
+        return SCORED[name][1] * (value - st["mean"]) / sd
 
 
 _DEFAULT: ReferenceCohort | None = None
@@ -224,6 +262,22 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def summarise_exercises(trials: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per exercise and assistance class (``"<exercise> unassisted"`` / ``"... assisted"``):
+    number of trials, kind and the median of each metric (all trials, scored or not)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for t in trials:
+        key = f"{t.get('exercise', 'none')} {'assisted' if t['assisted'] else 'unassisted'}"
+        groups.setdefault(key, []).append(t)
+    out = {}
+    for key, ts in groups.items():
+        s = summarise(ts)
+        s["kind"] = ts[0].get("kind", "reach")
+        s["assist_levels"] = sorted({int(t["assist_level"]) for t in ts})
+        out[key] = s
+    return out
+
+
 def dose(trials: list[dict[str, Any]], prescription: PatientConfig | None = None) -> dict:
     """Active minutes (time in trials) and repetitions, against the prescribed minutes."""
     p = prescription or PatientConfig()
@@ -234,6 +288,79 @@ def dose(trials: list[dict[str, Any]], prescription: PatientConfig | None = None
         "prescribed_minutes": p.minutes_per_session,
         "fraction_of_prescription": active_s / 60.0 / p.minutes_per_session,
     }
+
+
+def shape_metrics(
+    pos: np.ndarray,
+    ref: np.ndarray,
+    *,
+    exercise: str = "",
+    fs: float,
+    fc: float = m.FILTER_FC,
+) -> dict[str, float]:
+    """Metrics of a trial that is not point to point: hand positions ``pos`` (N, 2) [m] against
+    the reference the screen showed at each sample ``ref`` (N, 2) (the moving dot,
+    ``target_pos``), over the trial's moving part.
+
+    ``tracking_error_rms``/``_mean``: time-aligned |hand - reference|; ``path_deviation_mean``/
+    ``_max``: distance of the hand to the reference's path (polyline, timing ignored);
+    ``path_length``; ``workspace_area`` (convex hull of the hand path); for a circle also
+    ``circle_axis_ratio`` and ``radius_error`` (centre and radius of the reference). Free
+    exploration has no reference: only ``workspace_area`` and ``path_length``.
+    """
+    nan = float("nan")
+    pos = np.asarray(pos, float)
+    out: dict[str, float] = {"workspace_area": nan, "path_length": nan}
+    if pos.shape[0] < 8 or not np.all(np.isfinite(pos)):
+        return out
+    p = m.lowpass(pos, fs, fc) if fc < fs / 2 else pos
+    out["workspace_area"] = m.workspace_area(p)
+    out["path_length"] = m.path_length(p)
+    if exercise == "free" or ref is None:
+        return out
+    ref = np.asarray(ref, float)
+    ok = np.all(np.isfinite(ref), axis=1)
+    if ok.sum() < 2:
+        return out
+    e = np.linalg.norm(p[ok] - ref[ok], axis=1)
+    out["tracking_error_rms"] = float(np.sqrt(np.mean(e**2)))
+    out["tracking_error_mean"] = float(np.mean(e))
+    curve = ref[ok]
+    if curve.shape[0] > 2000:
+        curve = curve[:: int(np.ceil(curve.shape[0] / 2000))]
+    d = m.tracking_error(p, curve)
+    out["path_deviation_mean"], out["path_deviation_max"] = d["mean"], d["max"]
+    if exercise == "circle":
+        # resampled uniformly along the path: the dot moves with minimum-jerk timing (slow at
+        # the start point), and a time-uniform sample would bias the centre and the covariance
+        pu, ru = _by_arc_length(p), _by_arc_length(ref[ok])
+        c = ru.mean(axis=0)
+        r = float(np.mean(np.linalg.norm(ru - c, axis=1)))
+        out["circle_axis_ratio"] = m.circle_axis_ratio(pu)
+        out["radius_error"] = m.radius_error(pu, c, r)
+    return out
+
+
+def _by_arc_length(p: np.ndarray, n: int = 360) -> np.ndarray:
+    """``n`` points evenly spaced along the polyline ``p`` (by arc length)."""
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+    if s[-1] <= 0:
+        return p
+    u = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.column_stack([np.interp(u, s, p[:, 0]), np.interp(u, s, p[:, 1])])
+
+
+def _trial_window(phase: np.ndarray) -> int:
+    """End (exclusive) of a trial's analysis window: the first RETURN or REST sample, so the
+    window runs from the target's appearance (the trial's first sample) to the end of the hold."""
+    out = np.flatnonzero(np.isin(phase, EXCLUDED_PHASES))
+    return int(out[0]) if out.size else int(phase.size)
+
+
+def _exercise_name(code: int) -> str:
+    from rehabdata.exercises import EXERCISE_NAMES
+
+    return EXERCISE_NAMES.get(int(code), "none")
 
 
 def analyze_trials(
@@ -249,8 +376,16 @@ def analyze_trials(
 
     ``frames`` is a :data:`rehabdata.schema.FRAME_DTYPE` array or a DataFrame with
     :func:`rehabdata.schema.column_names` columns. Trials are the contiguous runs of one
-    ``trial_index >= 0``. ``targets``/``starts`` (from TRIAL_START events) override the target
-    as the trial's last ``target_pos`` and the start as its first hand position.
+    ``trial_index >= 0``; the exercise (``exercise_id``) decides how a trial is analysed
+    (:data:`EXERCISE_KINDS`).
+
+    Point-to-point trials (centre-out, game): the window runs from the target's appearance
+    (the trial's first sample: the plan runner shows the target from the REACTION phase on) to
+    the end of the hold; the way back (RETURN) and the rest (REST) are left out. The target is
+    the one shown in the trial (``targets``, from the TRIAL_START event's ``goal``/``target``;
+    else ``target_pos`` at the window's last sample, where the reference holds on the goal) and
+    the start is ``starts`` (TRIAL_START ``start``) or the hand at the target's appearance.
+    Only "reach" trials get a task score; the others have score nan and ``z`` empty.
     """
     cols = _columns(frames)
     cohort = cohort or default_cohort()
@@ -262,29 +397,55 @@ def analyze_trials(
         k = int(ti[a])
         if k < 0 or b - a < 2:
             continue
-        pos = cols["hand_pos"][a:b]
-        tgt = (targets or {}).get(k)
-        tgt = cols["target_pos"][b - 1] if tgt is None else np.asarray(tgt, float)
-        start = (starts or {}).get(k)
+        name = _exercise_name(int(np.median(cols["exercise_id"][a:b])))
+        kind = EXERCISE_KINDS.get(name, "reach")
         level = int(np.median(cols["assist_level"][a:b]))
-        met = trial_metrics(
-            None,
-            pos,
-            tgt,
-            start=start,
-            fs=fs,
-            robot_force=cols["handle_force_cmd"][a:b],
-            patient_force=cols["interaction_force"][a:b],
-        )
+        phase = cols["phase"][a:b]
+        if kind in ("reach", "game"):
+            s0, e = a, a + max(_trial_window(phase), 2)
+            pos = cols["hand_pos"][a:e]
+            tgt = (targets or {}).get(k)
+            tgt = cols["target_pos"][e - 1] if tgt is None else np.asarray(tgt, float)
+            start = (starts or {}).get(k)
+            start = pos[0] if start is None else np.asarray(start, float)
+            met = trial_metrics(
+                None,
+                pos,
+                tgt,
+                start=start,
+                fs=fs,
+                robot_force=cols["handle_force_cmd"][a:e],
+                patient_force=cols["interaction_force"][a:e],
+            )
+            met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
+        else:
+            mv = np.flatnonzero(phase == int(Phase.MOVEMENT))
+            s0, e = (a + int(mv[0]), a + int(mv[-1]) + 1) if mv.size >= 8 else (a, b)
+            met = shape_metrics(
+                cols["hand_pos"][s0:e], cols["target_pos"][s0:e], exercise=name, fs=fs
+            )
+            f = m.interaction_force(cols["interaction_force"][s0:e])
+            met["interaction_force_mean"], met["interaction_force_peak"] = f["mean"], f["peak"]
+            if e - s0 >= 3:
+                vel = m.velocity(cols["hand_pos"][s0:e], fs, None)
+                w = m.robot_work(cols["handle_force_cmd"][s0:e], vel, fs)
+                met["robot_work_assisting"] = w["assisting"]
+                met["robot_work_resisting"] = w["resisting"]
         met["assist_level"] = float(level)
         if successes is not None:
             met["success"] = float(k in successes)
-        z, score = score_trial(met, cohort)
+        if kind == "reach":
+            z, score = score_trial(met, cohort)
+        else:
+            z, score = {}, float("nan")
         out.append(
             {
                 "trial_index": k,
+                "exercise": name,
+                "kind": kind,
                 "t_start_s": float((cols["t_ns"][a] - cols["t_ns"][0]) / 1e9),
                 "duration_s": float((b - a) / fs),
+                "analysed_s": float((e - s0) / fs),
                 "assisted": level not in UNASSISTED_LEVELS,
                 "assist_level": level,
                 "metrics": met,
@@ -315,6 +476,8 @@ def _columns(frames) -> dict[str, np.ndarray]:
 _FIELDS = (
     "t_ns",
     "trial_index",
+    "exercise_id",
+    "phase",
     "hand_pos",
     "target_pos",
     "assist_level",
@@ -341,8 +504,9 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
             except ValueError:
                 data = {}
         if e.get("kind") == "TRIAL_START":
-            if "target" in data:
-                targets[int(e["trial_index"])] = data["target"]
+            goal = data.get("target", data.get("goal"))  # synthetic: target; plan runner: goal
+            if goal is not None:
+                targets[int(e["trial_index"])] = goal
             if "start" in data:
                 starts[int(e["trial_index"])] = data["start"]
         elif e.get("kind") == "SUCCESS":
@@ -350,8 +514,9 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
     trials = analyze_trials(
         frames, fs, targets=targets, starts=starts, successes=succ, cohort=cohort
     )
-    un = [t for t in trials if not t["assisted"]]
-    asd = [t for t in trials if t["assisted"]]
+    reach = [t for t in trials if t.get("kind", "reach") == "reach"]
+    un = [t for t in reach if not t["assisted"]]
+    asd = [t for t in reach if t["assisted"]]
     return {
         "session_id": meta.get("session_id", ""),
         "patient_id": meta.get("patient_id", ""),
@@ -362,6 +527,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
             "dose": dose(trials, prescription),
             "unassisted": summarise(un),
             "assisted": summarise(asd),
+            "exercises": summarise_exercises(trials),
             "split_half": split_half(un),
             "bootstrap_se": bootstrap_se(un),
         },
