@@ -284,13 +284,22 @@ class LeRobotFastWriter:
         row["meta/episodes/file_index"] = 0
         rows = [*self._episode_rows, row]
         all_stats = [*self._episode_stats, stats]
-        self._commit(rows, all_stats, total_frames=start + n)
+        # pooled statistics are count-weighted, so the running aggregate merges with one more
+        # episode exactly as a fresh aggregate over all of them (no O(episodes) work per commit)
+        prev = getattr(self, "_agg", None)
+        agg = aggregate_stats([prev, stats] if prev else all_stats)
+        self._commit(rows, all_stats, total_frames=start + n, agg=agg)
         return ep
 
-    def _commit(self, rows: list[dict], all_stats: list[dict], total_frames: int) -> None:
+    def _commit(
+        self, rows: list[dict], all_stats: list[dict], total_frames: int, agg: dict | None = None
+    ) -> None:
         atomic_write_parquet(self.root / EPISODES_PATH, pa.Table.from_pylist(rows), self.fsync)
-        write_tasks(self.root, self.tasks, self.fsync)
-        stats = aggregate_stats(all_stats)
+        if len(self.tasks) != getattr(self, "_tasks_written", -1):
+            write_tasks(self.root, self.tasks, self.fsync)
+            self._tasks_written = len(self.tasks)
+        stats = agg if agg is not None else aggregate_stats(all_stats)
+        self._agg = stats
         atomic_write_bytes(
             self.root / "meta" / "stats.json",
             json.dumps(_stats_to_json(stats), indent=1).encode(),

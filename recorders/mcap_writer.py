@@ -67,8 +67,27 @@ _LE_DTYPE = schema.FRAME_DTYPE.newbyteorder("<")
 _SCALARS = [f.name for f in schema.FRAME_FIELDS]
 
 
-def frames_to_json(frames: np.ndarray) -> list[bytes]:
-    """One compact JSON object per frame (non-finite numbers become ``null`` for viewers)."""
+def _json_template() -> tuple[str, list[tuple[str, int | None]], list[str]]:
+    """A %-format template of one frame's JSON object, the element columns that fill it, and
+    the float fields (checked for non-finite values)."""
+    parts, cols, floats = [], [], []
+    for f in schema.FRAME_FIELDS:
+        conv = "%d" if f.dtype.startswith(("int", "uint")) else "%r"
+        if not f.dtype.startswith(("int", "uint")):
+            floats.append(f.name)
+        if f.shape == (1,):
+            parts.append(f'"{f.name}":{conv}')
+            cols.append((f.name, None))
+        else:
+            parts.append(f'"{f.name}":[' + ",".join([conv] * f.size) + "]")
+            cols += [(f.name, i) for i in range(f.size)]
+    return "{" + ",".join(parts) + "}", cols, floats
+
+
+_TEMPLATE, _COLUMNS, _FLOATS = _json_template()
+
+
+def _frames_to_json_slow(frames: np.ndarray) -> list[bytes]:
     cols = [frames[n].tolist() for n in _SCALARS]
     out = []
     dumps = json.JSONEncoder(separators=(",", ":")).encode
@@ -77,6 +96,27 @@ def frames_to_json(frames: np.ndarray) -> list[bytes]:
         if "N" in s or "I" in s:  # NaN / Infinity are not JSON
             s = s.replace("-Infinity", "null").replace("Infinity", "null").replace("NaN", "null")
         out.append(s.encode())
+    return out
+
+
+def frames_to_json(frames: np.ndarray) -> list[bytes]:
+    """One compact JSON object per frame (non-finite numbers become ``null`` for viewers).
+
+    Byte-identical to ``json.dumps`` of the frame as a dict, but filled into a precompiled
+    %-template column by column (about 5x faster): the recorder encodes every tick."""
+    if len(frames) == 0:
+        return []
+    finite = np.ones(len(frames), dtype=bool)
+    for name in _FLOATS:
+        a = frames[name]
+        finite &= np.isfinite(a) if a.ndim == 1 else np.isfinite(a).all(axis=1)
+    cols = [frames[n].tolist() if i is None else frames[n][:, i].tolist() for n, i in _COLUMNS]
+    tmpl = _TEMPLATE
+    out = [(tmpl % row).encode() for row in zip(*cols, strict=True)]
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        for k, msg in zip(bad, _frames_to_json_slow(frames[bad]), strict=True):
+            out[k] = msg
     return out
 
 
