@@ -348,7 +348,11 @@ def _trend_word(tr: dict[str, Any] | None) -> str:
         return "not enough sessions"
     if tr.get("significant"):
         return "improving" if tr.get("better") else "worsening"
-    return "no significant change"
+    slope = tr["slope_per_session"]
+    if slope == 0:
+        return "no significant change"
+    # the score is lower-is-better
+    return f"no significant change (trending {'better' if slope < 0 else 'worse'}, within MDC95)"
 
 
 def patient_summary(prog: dict[str, Any], profile: str) -> dict[str, Any]:
