@@ -23,7 +23,8 @@ The convention (write the README to match it):
   exit 0. That folder holds ``plans/`` (a link to the repository's plans) and ``demo-data/``,
   a small ``rehab demo`` run (1 patient, 1 week, short sessions), so README commands may use
   ``demo-data``, e.g. ``rehab replay $(ls -d demo-data/P001/* | tail -1) --save replay.rrd``.
-- With no such block in README.md (or no README.md), the test is skipped.
+- With no such block in README.md (or no README.md), the test is skipped. ``REHAB_README=FILE``
+  checks another file (a draft) the same way.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+README = Path(os.environ.get("REHAB_README") or ROOT / "README.md")
 LANGS = ("sh", "bash", "shell", "console")
 SKIP_WORDS = (
     "make ",
