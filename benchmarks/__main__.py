@@ -1,4 +1,5 @@
-"""Run every benchmark (``make bench``), or those named: ``python -m benchmarks NAME...``."""
+"""Run every benchmark (``make bench``), or those named: ``python -m benchmarks NAME...
+[--option ...]`` (options after the names go to each benchmark's ``main``)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ def main(argv: list[str]) -> int:
     names = sorted(
         m.name for m in pkgutil.iter_modules(benchmarks.__path__) if m.name.startswith("bench_")
     )
-    wanted = [a for a in argv if not a.startswith("-")]
+    # names first, then options passed on to each benchmark (``loop --seconds 20``)
+    first_opt = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
+    wanted, options = argv[:first_opt], argv[first_opt:]
     if wanted:
         names = [n for n in names if any(w in n for w in wanted)]
     results = {}
@@ -24,7 +27,7 @@ def main(argv: list[str]) -> int:
         print(f"\n=== {name} ===", flush=True)
         t0 = time.perf_counter()
         mod = importlib.import_module(f"benchmarks.{name}")
-        results[name] = mod.main([])
+        results[name] = mod.main(list(options))
         print(f"--- {name}: {time.perf_counter() - t0:.1f} s", flush=True)
     out = Path("build") / "bench.json"
     out.parent.mkdir(exist_ok=True)

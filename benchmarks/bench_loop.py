@@ -1,6 +1,11 @@
 """Control-loop timing over the pty on the simulator: absolute deadlines against the relative
 sleep(period - work) loop (lerobot's), at 250 Hz and 1 kHz, in the same process.
 
+The whole tick by default (``--scenario plan``): the plan runner on ``centre_out`` level 2 (the
+channel, the costliest law) and the real :class:`rehabdata.safety.SafetyLimiter`;
+``--scenario hold`` runs the zero-torque controller with ``--limiter`` (pass-through by default).
+``--exercise``/``--level`` pick another plan block.
+
 Noisy on a shared machine: run it when nothing else is busy. ``--seconds S`` runs it short.
 """
 
@@ -62,10 +67,10 @@ def _board_work(url_cfg):
     return work
 
 
-def run_rate(rate: float, seconds: float, limiter: str) -> dict:
+def run_rate(rate: float, seconds: float, limiter: str, controller=None) -> dict:
     cfg = Config()
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=rate))
-    frames, _, info = run_sim(cfg, seconds, limiter=limiter)
+    frames, _, info = run_sim(cfg, seconds, controller=controller, limiter=limiter)
     res = info["result"]
     s = timing_summary(frames, rate, res.get("skipped_deadlines", 0))
     s["ring_overflows"] = info["status"].get("ring_overflows", 0)
@@ -96,18 +101,32 @@ def main(argv: list[str]) -> dict:
     ap = argparse.ArgumentParser(prog="bench_loop")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rates", default="250,1000")
+    ap.add_argument("--scenario", choices=("plan", "hold"), default="plan")
+    ap.add_argument("--exercise", default="centre_out")
+    ap.add_argument("--level", type=int, default=2)
     ap.add_argument(
         "--limiter",
-        default="rehabdata.loop:PassThroughLimiter",
-        help="limiter plug-in (rehabdata.safety:SafetyLimiter for the whole tick with safety)",
+        default=None,
+        help="limiter plug-in (default: SafetyLimiter for plan, PassThroughLimiter for hold)",
     )
     args, _ = ap.parse_known_args(argv)
-    out: dict = {}
+    if args.scenario == "plan":
+        limiter = args.limiter or "rehabdata.safety:SafetyLimiter"
+        # the plan outlasts the run (the loop ends at --seconds)
+        plan = {"exercise": args.exercise, "level": args.level, "seconds": args.seconds + 30}
+        controller = ("rehabdata.plan:build_plan", plan)
+        label = f"plan {args.exercise} level {args.level} + {limiter.split(':')[-1]}"
+    else:
+        limiter = args.limiter or "rehabdata.loop:PassThroughLimiter"
+        controller, label = None, f"zero torque + {limiter.split(':')[-1]}"
+    out: dict = {"scenario": label}
     for rate in (float(r) for r in args.rates.split(",")):
-        loop = run_rate(rate, args.seconds, args.limiter)
+        loop = run_rate(rate, args.seconds, limiter, controller)
         base = run_baseline(rate, args.seconds)
         out[f"{rate:g}Hz"] = {"absolute_deadline": loop, "relative_sleep": base}
-        print(f"{rate:g} Hz, {args.seconds:g} s over the pty ({args.limiter.split(':')[-1]})")
+        print(f"{rate:g} Hz, {args.seconds:g} s over the pty ({label})")
+        if loop.get("error"):
+            print(f"  loop error: {loop['error']}")
         print(f"  {'figure':26s} {'absolute':>12s} {'relative':>12s} {'ratio':>8s}")
         for k in KEYS:
             a, b = loop.get(k, float("nan")), base.get(k, float("nan"))

@@ -3,6 +3,13 @@ the same crash applied to both LeRobot writers.
 
 Baselines run in the same process: stock ``LeRobotDataset.add_frame`` + ``save_episode`` +
 ``finalize`` on the same 60 s, 250 Hz frames. Timing is noisy on a shared 2-core machine.
+
+Recording on vs off (:func:`recording_on_off`): the real control process of a session
+(``rehabdata.session._sim_control_main``: wall-clock emulator, board driver, control loop, plan
+runner, safety limiter) for ``--seconds`` (20), once with the recorder process writing MCAP +
+LeRobot (``run_session(..., realtime=True)``), once with the ring drained by a bare reader; the
+control loop's ``period_error_p99_ms`` of both and their ratio (target <= 1.2).
+``--rt-only`` runs only this part.
 """
 
 from __future__ import annotations
@@ -61,7 +68,96 @@ def _crash_case(kind: str, tmp: Path) -> str:
         return f"unreadable ({type(e).__name__}: local files incomplete, falls back to the Hub)"
 
 
+_PLAN = {"exercise": "centre_out", "level": 2}
+
+
+def _control_only(cfg, plan: dict, seconds: float):
+    """The session's control process with no recorder: the ring drained here, frames kept."""
+    import multiprocessing as mp
+
+    import numpy as np
+
+    from rehabdata.ring import LoopShm
+    from rehabdata.session import _sim_control_main
+
+    shm = LoopShm.create(int(cfg.control.ring_frames))
+    chunks = []
+    try:
+        ctx = mp.get_context("spawn")
+        p = ctx.Process(
+            target=_sim_control_main,
+            args=(shm.name, cfg.to_dict(), dict(plan, seconds=seconds), 0, True, None),
+            name="rehab-control",
+        )
+        p.start()
+        while p.is_alive():
+            chunks.append(shm.frames.read())
+            shm.events.pop_json()
+            time.sleep(0.02)
+        p.join()
+        chunks.append(shm.frames.read())
+        overflows = int(shm.status["ring_overflows"])
+    finally:
+        shm.close()
+        shm.unlink()
+    return np.concatenate(chunks), overflows
+
+
+def recording_on_off(seconds: float = 20.0) -> dict:
+    """period_error_p99_ms of the control loop with the recorder process on and off."""
+    from rehabdata.recorders.mcap_reader import read_mcap
+
+    from rehabdata.config import Config
+    from rehabdata.loop import timing_summary
+    from rehabdata.session import run_session
+
+    cfg = Config()
+    rate = float(cfg.control.rate_hz)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-rec-rt-"))
+    try:
+        t = time.perf_counter()
+        man = run_session(tmp, "P001", cfg, dict(_PLAN, seconds=seconds), realtime=True)
+        on_s = time.perf_counter() - t
+        folder = tmp / "P001" / man["session_id"]
+        fr_on = read_mcap(folder / "session.mcap").frames
+        fr_off, off_overflows = _control_only(cfg, _PLAN, seconds)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    on, off = timing_summary(fr_on, rate), timing_summary(fr_off, rate)
+    out = {
+        "seconds": seconds,
+        "status_on": man.get("status"),
+        "wall_s_on": on_s,
+        "recording_on": on,
+        "recording_off": off,
+        "ring_overflows_off": off_overflows,
+        "period_error_p99_ratio": on["period_error_p99_ms"] / off["period_error_p99_ms"],
+    }
+    print(f"control loop {seconds:g} s at {rate:g} Hz, wall clock (plan centre_out level 2)")
+    print(f"  {'figure':26s} {'rec. on':>10s} {'rec. off':>10s} {'ratio':>7s}")
+    for k in (
+        "ticks",
+        "rate_error_pct",
+        "period_error_p99_ms",
+        "missed_deadline_pct",
+        "tick_compute_median_us",
+        "tick_compute_p99_us",
+    ):
+        a, b = float(on.get(k, float("nan"))), float(off.get(k, float("nan")))
+        print(f"  {k:26s} {a:10.4f} {b:10.4f} {a / b if b else float('nan'):7.2f}")
+    print(f"  period_error_p99 ratio on/off {out['period_error_p99_ratio']:.2f} (target <= 1.2)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="bench_recorders")
+    ap.add_argument("--seconds", type=float, default=20.0, help="recording on/off run time")
+    ap.add_argument("--rt-only", action="store_true", help="only the recording on/off figures")
+    args, _ = ap.parse_known_args(argv or [])
+    if args.rt_only:
+        return {"recording_on_off": recording_on_off(args.seconds)}
     from rehabdata.recorders.lerobot_stock import StockLeRobotWriter
     from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
     from rehabdata.recorders.mcap_reader import read_mcap
@@ -125,6 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"crash after 2 trials: stock lerobot {out['crash_stock']}")
     print(f"crash after 2 trials: fast writer   {out['crash_fast']}")
     shutil.rmtree(tmp, ignore_errors=True)
+    # 4. the control loop's timing with the recorder process on and off
+    out["recording_on_off"] = recording_on_off(args.seconds)
     return out
 
 

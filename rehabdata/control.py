@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from rehabdata.config import IMPEDANCE_OVERRIDE_KEYS, Config
-from rehabdata.exercises.trajectory import polyline_distance
+from rehabdata.exercises.trajectory import nearest_on_polyline
 from rehabdata.schema import Safety
 
 Array = np.ndarray
@@ -136,15 +136,25 @@ def channel_force(
         F = -K max(0, d - width/2) n - B (v . n) n,
 
     stiff and damped normal to the path, free along it. Returns (F, d)."""
-    x = np.asarray(x, float)
-    d, near, tan = polyline_distance(x, path)
-    d = float(d[0])
+    f0, f1, d = channel_force_xy(
+        float(x[0]), float(x[1]), float(v[0]), float(v[1]), path, width, K, B
+    )
+    return np.array([f0, f1]), d
+
+
+def channel_force_xy(
+    x0: float, x1: float, v0: float, v1: float, path: Array, width: float, K: float, B: float
+) -> tuple[float, float, float]:
+    """:func:`channel_force` in plain floats (the control tick): ``(F_x, F_y, d)``."""
+    d, nx, ny, tx, ty = nearest_on_polyline(x0, x1, path)
     if d > 1e-9:
-        n = (x - near[0]) / d
+        n0, n1 = (x0 - nx) / d, (x1 - ny) / d
     else:  # on the path: the normal is the tangent turned by 90 degrees
-        n = np.array([-tan[0, 1], tan[0, 0]])
+        n0, n1 = -ty, tx
     pen = max(0.0, d - width / 2)
-    return -K * pen * n - B * float(np.dot(v, n)) * n, d
+    kp = -K * pen
+    bv = B * (v0 * n0 + v1 * n1)
+    return kp * n0 - bv * n0, kp * n1 - bv * n1, d
 
 
 def gravity_torque(robot, q: Array, link_mass: float, handle_mass: float) -> Array:
@@ -294,6 +304,62 @@ class ImpedanceController:
             f, _ = channel_force(x, v, path, p.channel_width, p.stiffness, p.damping)
             return f, p.stiffness, p.damping
         return -p.damping * v, 0.0, p.damping
+
+    def handle_force_xy(
+        self,
+        p: LevelParams,
+        x0: float,
+        x1: float,
+        v0: float,
+        v1: float,
+        xd0: float,
+        xd1: float,
+        vd0: float,
+        vd1: float,
+        path: Array | None,
+    ) -> tuple[float, float, float, float]:
+        """:meth:`handle_force` in plain floats (the control tick): ``(F_x, F_y, K, B)``."""
+        if p.level == 1:
+            k, b = p.stiffness, p.damping
+            return k * (xd0 - x0) + b * (vd0 - v0), k * (xd1 - x1) + b * (vd1 - v1), k, b
+        if p.level == 2 and path is not None and len(path) >= 2:
+            f0, f1, _ = channel_force_xy(
+                x0, x1, v0, v1, path, p.channel_width, p.stiffness, p.damping
+            )
+            return f0, f1, p.stiffness, p.damping
+        b = p.damping
+        return -b * v0, -b * v1, 0.0, b
+
+    def joint_torques_xy(self, state: Any, f0: float, f1: float) -> tuple[float, float]:
+        """:meth:`joint_torques` in plain floats. Uses ``state.jacobian`` (``p_dot = J q_dot``,
+        computed by the loop's handle kinematics at the same ``q``) when the state has one, so
+        the tick does not evaluate the kinematics twice; otherwise the robot model's."""
+        jac = getattr(state, "jacobian", None)
+        if jac is None:
+            t = self.joint_torques(state, np.array([f0, f1]))
+            return float(t[0]), float(t[1])
+        j00, j01, j10, j11 = float(jac[0, 0]), float(jac[0, 1]), float(jac[1, 0]), float(jac[1, 1])
+        t0 = j00 * f0 + j10 * f1
+        t1 = j01 * f0 + j11 * f1
+        imp, r = self.cfg.impedance, self.cfg.robot
+        if imp.gravity_compensation and getattr(self.robot, "mount", "tabletop") == "vertical":
+            g = gravity_torque(
+                self.robot, state.q, r.link_mass, r.handle_mass + imp.arm_support_mass
+            )
+            t0, t1 = t0 + float(g[0]), t1 + float(g[1])
+        if imp.friction_compensation > 0:
+            c, vis, cou = imp.friction_compensation, r.viscous_friction, r.coulomb_friction
+            w0, w1 = float(state.qd[0]), float(state.qd[1])
+            t0 = t0 + c * (vis * w0 + cou * math.tanh(w0 / 0.01))
+            t1 = t1 + c * (vis * w1 + cou * math.tanh(w1 / 0.01))
+        if imp.inertia_compensation > 0 and state.qdd is not None:
+            m = imp.inertia_compensation * self.reflected_inertia
+            t0, t1 = t0 + m * float(state.qdd[0]), t1 + m * float(state.qdd[1])
+        if not math.isfinite(t0):
+            t0 = 0.0
+        if not math.isfinite(t1):
+            t1 = 0.0
+        return t0, t1
 
     def joint_torques(self, state: ControlState, force: Array) -> Array:
         """tau = Jx^T F + gravity + (fraction of) friction and inertia compensation."""

@@ -220,6 +220,8 @@ class PlanRunner:
         self.started = False
         self.pending: list[dict] = []
         self.results: list[dict] = []
+        self._screen_xy: tuple[float, float] | None = None  # self.screen as floats
+        self._k_lim_cache = [math.nan, math.nan]  # damping, stiffness_limit(damping)
 
     # --- validation (before any torque) --------------------------------------------------------
     def _validate(self, i: int, b: Block) -> dict[str, float]:
@@ -434,22 +436,34 @@ class PlanRunner:
         tr = seg.trial
         i = tr.index_at(self.seg_t)
         x_d, v_d = tr.pos[i], tr.vel[i]
+        # the impedance law in plain floats: no per-tick NumPy algebra (docs/realtime.md)
+        x0, x1 = float(x[0]), float(x[1])
+        hv = state.hand_vel
+        v0, v1 = float(hv[0]), float(hv[1])
+        xd0, xd1, vd0, vd1 = float(x_d[0]), float(x_d[1]), float(v_d[0]), float(v_d[1])
         if seg.score is not None:
             seg.score.update(i, x)
-        force, k, bd = self.controller.handle_force(lp, state, x_d, v_d, tr.path)
+        f0, f1, k, bd = self.controller.handle_force_xy(
+            lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, tr.path
+        )
         flags = 0
-        k_lim = stiffness_limit(self.cfg, bd)
+        k_lim = self._stiffness_limit(bd)
         if k > k_lim:  # adaptation or overrides never exceed the passivity bound
             k, flags = clamp_gain(k, bd, k_lim)
-            force = force * (k / max(lp.stiffness, 1e-9))
-        v = np.asarray(state.hand_vel, float)
+            g = k / max(lp.stiffness, 1e-9)
+            f0, f1 = f0 * g, f1 * g
         if self.spasm is not None:
+            v = np.array([v0, v1])
             what = self.spasm.update(
                 self.t, v, state.hand_acc, dt, tr.peak_speed, self._peak_acc(tr)
             )
             if self.spasm.active:
-                force = force - self.spasm.extra * (v - (v_d if b.level in (1, 2) else 0.0))
-                bd = bd + self.spasm.extra
+                ex = self.spasm.extra
+                if b.level in (1, 2):
+                    f0, f1 = f0 - ex * (v0 - vd0), f1 - ex * (v1 - vd1)
+                else:
+                    f0, f1 = f0 - ex * (v0 - 0.0), f1 - ex * (v1 - 0.0)
+                bd = bd + ex
                 flags |= int(Safety.SPASM_DAMPING)
             if what == "start":
                 events.append(
@@ -468,22 +482,35 @@ class PlanRunner:
                                      duration_s=self.t - self.spasm.started_at))  # fmt: skip
         if b.level == 4 and seg.kind == "trial":
             fp, started = self.pert.force(self.block_t)
-            force = force + fp
+            f0, f1 = f0 + float(fp[0]), f1 + float(fp[1])
             if started:
                 events.append(
                     _event(state, EventKind.NOTE, self.trial_index, "perturbation pulse",
                            perturbation=self.pert.count, amplitude_n=self.pert.amplitude,
                            duration_s=self.pert.duration, direction=fp.tolist())
                 )  # fmt: skip
-        tau = self.controller.joint_torques(state, force)
+        t0, t1 = self.controller.joint_torques_xy(state, f0, f1)
         scr = tr.screen[i]
-        self._show(None if not np.all(np.isfinite(scr)) else scr)
+        s0, s1 = float(scr[0]), float(scr[1])
+        if math.isfinite(s0) and math.isfinite(s1):
+            if self._screen_xy != (s0, s1):
+                self._show(scr)
+                self._screen_xy = (s0, s1)
+        elif self.screen is not None:
+            self._show(None)
         return ControlOutput(
-            tau=tau, force=force, target_pos=np.array(x_d), target_vel=np.array(v_d),
-            assist_level=b.level, stiffness=float(k), damping=float(bd),
-            exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
+            tau=np.array([t0, t1]), force=np.array([f0, f1]), target_pos=np.array([xd0, xd1]),
+            target_vel=np.array([vd0, vd1]), assist_level=b.level, stiffness=float(k),
+            damping=float(bd), exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
             phase=int(tr.phase[i]), flags=flags, events=events, screen=self.screen,
         )  # fmt: skip
+
+    def _stiffness_limit(self, damping: float) -> float:
+        """:func:`rehabdata.safety.stiffness_limit` for this config, cached per damping."""
+        c = self._k_lim_cache
+        if c[0] != damping:
+            c[0], c[1] = damping, stiffness_limit(self.cfg, damping)
+        return c[1]
 
     def _peak_acc(self, tr: Trial) -> float:
         """The trial's peak reference acceleration (cached per trial)."""
@@ -499,6 +526,7 @@ class PlanRunner:
         if same:
             return
         self.screen = None if xy is None else np.array(xy, float)
+        self._screen_xy = None if xy is None else (float(xy[0]), float(xy[1]))
         if self.on_screen is not None:
             self.on_screen(self.screen)
 

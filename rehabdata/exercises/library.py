@@ -18,7 +18,11 @@ from typing import Any
 import numpy as np
 
 from rehabdata.errors import UserError
-from rehabdata.exercises.trajectory import minimum_jerk, minimum_jerk_scalar, polyline_distance
+from rehabdata.exercises.trajectory import (
+    minimum_jerk,
+    minimum_jerk_scalar,
+    nearest_on_polyline,
+)
 from rehabdata.exercises.workspace import Workspace
 from rehabdata.schema import Phase
 
@@ -143,15 +147,19 @@ class TrialScore:
             if i % 5 == 0:
                 self.hand.append(np.array(hand, float))
             return
+        h0, h1 = float(hand[0]), float(hand[1])  # plain floats: called every control tick
         if ph == Phase.MOVEMENT or tr.kind == "track":
-            e = hand - tr.pos[i]
-            self.sq_err += float(e @ e)
-            dev = float(polyline_distance(hand, tr.path)[0][0])
+            p = tr.pos[i]
+            e0, e1 = h0 - float(p[0]), h1 - float(p[1])
+            self.sq_err += e0 * e0 + e1 * e1
+            dev = nearest_on_polyline(h0, h1, tr.path)[0]
             self.path_dev_sum += dev
             self.path_dev_max = max(self.path_dev_max, dev)
             self.n += 1
         if tr.goal is not None and ph in (Phase.MOVEMENT, Phase.HOLD, Phase.CORRECTION):
-            self.min_goal = min(self.min_goal, float(np.linalg.norm(hand - tr.goal)))
+            g = tr.goal
+            d0, d1 = h0 - float(g[0]), h1 - float(g[1])
+            self.min_goal = min(self.min_goal, math.sqrt(d0 * d0 + d1 * d1))
 
     @property
     def rms_error(self) -> float:

@@ -8,9 +8,14 @@ Peak speed 1.875 |x1 - x0| / T at tau = 1/2; peak jerk 60 |x1 - x0| / T^3 at tau
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 Array = np.ndarray
+
+#: paths up to this many points take the plain-float path of :func:`nearest_on_polyline`
+SCALAR_PATH_POINTS = 16
 
 
 def minimum_jerk_scalar(tau: Array) -> tuple[Array, Array, Array]:
@@ -58,3 +63,38 @@ def polyline_distance(points: Array, path: Array) -> tuple[Array, Array, Array]:
     idx = np.arange(len(p))
     tan = ab[k] / np.sqrt(L2[k])[:, None]
     return np.sqrt(d2[idx, k]), near[idx, k], tan
+
+
+def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, float, float]:
+    """:func:`polyline_distance` for one point in plain floats (the control tick's form):
+    ``(d, near_x, near_y, tan_x, tan_y)``. Same arithmetic and tie-breaking (first nearest
+    segment; NaN propagates like ``np.argmin``); paths longer than :data:`SCALAR_PATH_POINTS`
+    go through the NumPy version."""
+    n = len(path)
+    if n > SCALAR_PATH_POINTS:
+        d, near, tan = polyline_distance((x, y), path)
+        return float(d[0]), float(near[0, 0]), float(near[0, 1]), float(tan[0, 0]), float(tan[0, 1])
+    pts = path.tolist() if isinstance(path, np.ndarray) else path
+    ax, ay = pts[0]
+    best = bnx = bny = btx = bty = math.nan
+    first = True
+    for bx, by in pts[1:]:
+        abx, aby = bx - ax, by - ay
+        L2 = abx * abx + aby * aby
+        if not L2 > 0:
+            L2 = 1.0
+        u = ((x - ax) * abx + (y - ay) * aby) / L2
+        if u < 0.0:
+            u = 0.0
+        elif u > 1.0:
+            u = 1.0
+        nx, ny = ax + u * abx, ay + u * aby
+        dx, dy = x - nx, y - ny
+        d2 = dx * dx + dy * dy
+        if first or d2 < best or (d2 != d2 and best == best):
+            first = False
+            best, bnx, bny = d2, nx, ny
+            s = math.sqrt(L2)
+            btx, bty = abx / s, aby / s
+        ax, ay = bx, by
+    return math.sqrt(best), bnx, bny, btx, bty
