@@ -35,6 +35,7 @@ from rehabdata.config import Config
 from rehabdata.schema import Fault
 
 BoardState = P.State
+_T_STATE = P.T_STATE
 _DISCONNECTED = int(Fault.DISCONNECTED)
 _STALE = int(Fault.STALE_STATE)
 _BAD_FRAMES = int(Fault.BAD_FRAMES)
@@ -199,7 +200,7 @@ class BoardDriver:
         now = self.clock.now_ns()
         for m in msgs:
             t = m.TYPE
-            if t == P.MsgType.STATE:
+            if t == _T_STATE:
                 if m.board_time_us < self._last_board_us:
                     self._board_reset("board clock went backwards")
                 self._last_board_us = m.board_time_us
@@ -292,7 +293,7 @@ class BoardDriver:
         ``cmd_seq``), as a lock-step emulator sends; otherwise for any state newer than the
         current one. Returns the newest state (possibly old) when the time runs out.
         """
-        deadline = time.monotonic() + timeout_s
+        deadline = None  # read the wall clock only if the state is not there yet (lock-step)
         old = self._state
         resets = self.board_resets
         while True:
@@ -303,6 +304,8 @@ class BoardDriver:
                 or self.board_resets != resets  # a reset board never answers that command
             ):
                 return s
+            if deadline is None:
+                deadline = time.monotonic() + timeout_s
             left = deadline - time.monotonic()
             if left <= 0:
                 return s

@@ -62,6 +62,7 @@ _S_HARD_STOP = int(P.Status.AT_HARD_STOP)
 _SIM_TORQUE_SAT = int(SimStatus.TORQUE_SATURATED)
 _SIM_HARD_STOP = int(SimStatus.AT_HARD_STOP)
 _F_IMU_SAT = int(Fault.IMU_SATURATED)
+_T_TORQUE = P.T_TORQUE
 _EVENT_DEFAULT_S = {"disconnect": 0.3, "reset": 0.0, "stuck_encoder": 1.0, "imu_saturation": 0.5}
 _RATES = ("bitflip", "drop", "delay", "delay_ms")
 
@@ -290,7 +291,7 @@ class DirectPort:
 
     def write(self, data: bytes) -> int:
         self._check()
-        self._emu._on_bytes(bytes(data))
+        self._emu._on_bytes(data if type(data) is bytes else bytes(data))
         return len(data)
 
     def wait_readable(self, timeout_s: float) -> bool:
@@ -406,6 +407,14 @@ class FirmwareEmulator:
         self._has_force = bool(r.has_force_sensor)
         self._has_emg = bool(r.has_emg)
         self._scale = 2 * np.pi / (r.encoder_cpr * r.gear_ratio)
+        # the state report: one precompiled Struct for the head and this robot's extra channels
+        n_extra = 2 * self._has_force + 2 * self._has_emg
+        self._state_struct = struct.Struct(P.STATE_HEAD.format + "f" * n_extra)
+        self._state_buf = bytearray(1 + self._state_struct.size)
+        self._state_buf[0] = P.MsgType.STATE
+        self._state_tail = (2 if self._has_force else 0, 2 if self._has_emg else 0)
+        fast = getattr(sim, "sensor_values", None)
+        self._sensor_values = fast if callable(fast) else None
         self._direct_port: DirectPort | None = None
         if transport == "pty":
             self.transport: Any = _PtyTransport(link_path)
@@ -444,7 +453,7 @@ class FirmwareEmulator:
         self.streaming = False
         self.zeroed = False
         self.enable = False
-        self.tau = np.zeros(2)
+        self._tau = (0.0, 0.0)  # last commanded torques (plain floats; .tau as an array)
         self.cmd_seq = 0
         self.last_cmd_s = float(self.sim.t)
         self.tripped = True  # no torque until the first valid command
@@ -484,14 +493,17 @@ class FirmwareEmulator:
 
     def _on_bytes(self, data: bytes) -> None:
         with self.lock:
-            data = self._flip(data)
-            bad0 = self.decoder.stats.bad
-            msgs = self.decoder.feed(data)
-            ticks = self.decoder.stats.bad - bad0
+            faults = self.faults
+            if faults.bitflip > 0:
+                data = self._flip(data)
+            dec = self.decoder
+            bad0 = dec.n_bad
+            msgs = dec.feed(data)
+            ticks = dec.n_bad - bad0
             for m in msgs:
-                if self.faults.drop and self.rng.random() < self.faults.drop:
+                if faults.drop and self.rng.random() < faults.drop:
                     self.frames_dropped_in += 1
-                    ticks += m.TYPE == P.MsgType.TORQUE
+                    ticks += m.TYPE == _T_TORQUE
                     continue
                 ticks += self._handle(m)
             if self.time_mode == "lockstep":
@@ -502,7 +514,7 @@ class FirmwareEmulator:
 
     def _handle(self, m: Any) -> int:
         t = m.TYPE
-        if t == P.MsgType.TORQUE:
+        if t == _T_TORQUE:
             self.commands += 1
             now = float(self.sim.t)
             if self.tripped:
@@ -511,8 +523,7 @@ class FirmwareEmulator:
             self.last_cmd_s = now
             self.cmd_seq = m.seq
             self.enable = bool(m.enable)
-            self.tau[0] = m.tau1
-            self.tau[1] = m.tau2
+            self._tau = (m.tau1, m.tau2)
             self._apply()
             return 1
         if t == P.MsgType.HELLO:
@@ -556,8 +567,14 @@ class FirmwareEmulator:
     # -- physics and watchdog ------------------------------------------------------------------
     def _apply(self) -> None:
         on = not self.tripped and self.enable
-        self.sim.command(self.tau if on else np.zeros(2), on)
-        self.applied_on = on and bool(self.tau[0] or self.tau[1])
+        tau = self._tau
+        self.sim.command(tau if on else (0.0, 0.0), on)
+        self.applied_on = on and bool(tau[0] or tau[1])
+
+    @property
+    def tau(self) -> np.ndarray:
+        """The last commanded torques (N m) as the board holds them."""
+        return np.array(self._tau)
 
     def _advance(self, duration: float) -> None:
         """Integrate ``duration`` in whole substeps of dt, enforcing the watchdog per substep.
@@ -665,62 +682,82 @@ class FirmwareEmulator:
     def _send_state(self) -> None:
         if not self.streaming:
             return
-        s = self.sim.sensors()
-        t = float(self.sim.t)
-        faults = int(s.faults)
-        raw = s.encoder_counts
+        sim = self.sim
+        fast = self._sensor_values
+        if fast is not None:
+            (c1, c2, a0, a1, a2, a3, a4, a5, g0, g1, g2, g3, g4, g5, i1, i2, f1, f2, e1, e2,
+             sim_status) = fast()  # fmt: skip
+            faults = 0
+            accel = (a0, a1, a2, a3, a4, a5)
+            gyro = (g0, g1, g2, g3, g4, g5)
+        else:  # any simulator with sensors() -> SensorSample
+            s = sim.sensors()
+            c1, c2 = int(s.encoder_counts[0]), int(s.encoder_counts[1])
+            accel = s.imu_accel.tolist()
+            gyro = s.imu_gyro.tolist()
+            i1, i2 = s.motor_current.tolist()[:2]
+            f1, f2 = s.force_sensor[:2].tolist() if self._has_force else (0.0, 0.0)
+            e1, e2 = s.emg[:2].tolist() if self._has_emg else (0.0, 0.0)
+            faults = int(s.faults)
+            sim_status = int(s.status)
+        t = sim.t
         if self.stuck_counts is not None:
             if t < self._stuck_until:
-                raw = self.stuck_counts
+                c1, c2 = self.stuck_counts
             else:
                 self.stuck_counts = None
         off = self.count_offset
-        accel = s.imu_accel.tolist()
         if t < self._sat_until:
             rng = self.cfg.sensors.accel_range
             accel = [rng if a >= 0 else -rng for a in accel]
             faults |= _F_IMU_SAT
-        sim_status = int(s.status)  # SimStatus bits, mapped to the board's own
-        status = 0
+        status = 0  # SimStatus bits, mapped to the board's own
         if sim_status & _SIM_TORQUE_SAT:
             status |= _S_TORQUE_SAT
         if sim_status & _SIM_HARD_STOP:
             status |= _S_HARD_STOP
-        if self.enable and not self.tripped:
+        tripped = self.tripped
+        if self.enable and not tripped:
             status |= _S_ENABLED
         if self.zeroed:
             status |= _S_ZEROED
-        if self.tripped:
+        if tripped:
             status |= _S_WATCHDOG
-        if self.board_s < 0.1:
+        board_s = t - self.boot_s
+        if board_s < 0.1:
             status |= _S_BOOTED
-        extra = []
-        if self._has_force:
-            extra += s.force_sensor[:2].tolist()
-        if self._has_emg:
-            extra += s.emg[:2].tolist()
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
-        head = P.STATE_HEAD.pack(
-            self.seq,
-            self._board_us(),
-            int(raw[0]) - int(off[0]),
-            int(raw[1]) - int(off[1]),
+        us = round(board_s * 1e6)
+        self.seq = seq = (self.seq + 1) & 0xFFFFFFFF
+        buf = self._state_buf
+        self._state_struct.pack_into(
+            buf,
+            1,
+            seq,
+            us if us > 0 else 0,
+            int(c1) - int(off[0]),
+            int(c2) - int(off[1]),
             *accel,
-            *s.imu_gyro.tolist(),
-            *s.motor_current.tolist(),
+            *gyro,
+            i1,
+            i2,
             status & 0xFFFF,
             faults & 0xFFFFFFFF,
             self.cmd_seq,
-            2 if self._has_force else 0,
-            2 if self._has_emg else 0,
+            *self._state_tail,
+            *((f1, f2) if self._has_force else ()),
+            *((e1, e2) if self._has_emg else ()),
         )
-        if extra:
-            head += struct.pack(f"<{len(extra)}f", *extra)
         self.states_sent += 1
-        self._out(P.frame(P.MsgType.STATE, head))
+        self._out(P.wrap_body(buf))
 
     def _out(self, frame: bytes) -> None:
         f = self.faults
+        if not (f.drop or f.delay or f.bitflip > 0):  # a clean link: straight out
+            if self.transport.write(frame):
+                self.frames_out += 1
+            else:
+                self.write_failures += 1
+            return
         if f.drop and self.rng.random() < f.drop:
             self.frames_dropped_out += 1
             return

@@ -27,6 +27,8 @@ from rehabdata.drivers.errors import LinkError, NoDeviceError, PortBusyError
 from rehabdata.errors import UserError
 
 _REGISTRY: dict[str, Callable[[], Any]] = {}
+_T_STATE = P.T_STATE
+_T_HEARTBEAT_ECHO = P.T_HEARTBEAT_ECHO
 
 
 class PortPermissionError(LinkError, UserError):
@@ -232,16 +234,16 @@ class SerialLink:
         st = self.stats
         st.bytes_in += len(data)
         dec = self.decoder
-        bad0 = dec.stats.bad
+        bad0 = dec.n_bad
         msgs = dec.feed(data)
-        st.bad_frames += dec.stats.bad - bad0
+        st.bad_frames += dec.n_bad - bad0
         st.crc_errors = dec.stats.crc_errors
         st.frames_in += len(msgs)
         for m in msgs:
             t = m.TYPE
-            if t == P.MsgType.STATE:
+            if t == _T_STATE:
                 self._count_seq(m.seq)
-            elif t == P.MsgType.HEARTBEAT_ECHO:
+            elif t == _T_HEARTBEAT_ECHO:
                 rtt = (self.clock.now_ns() // 1000 - m.host_time_us) / 1000.0
                 if 0 <= rtt < 60_000:
                     st.rtt_ms = rtt

@@ -209,6 +209,8 @@ class VirtualPatient:
         self.last_force = (0.0, 0.0)
         self.last_active_force = (0.0, 0.0)
         self.in_spasm = False
+        self._hot_for: PatientParams | None = None  # force()'s cached parameter tuple
+        self._hot: tuple = ()
         self._pursuit: tuple[list[float], list[float], list[float]] | None = None
         self._p_off = (0.0, 0.0)
         self._p_t0 = 0.0
@@ -363,21 +365,28 @@ class VirtualPatient:
             return self._pursuit_intention(t)
         x, y, vx, vy, ax, ay = self._x0, self._y0, 0.0, 0.0, 0.0, 0.0
         for s in self._subs:
-            tau = (t - s.t0) / s.T
+            T = s.T
+            tau = (t - s.t0) / T
             if tau <= 0.0:
-                continue
+                break  # the pieces start in order (t0 increasing): none of the rest has begun
             if tau >= 1.0:
                 x += s.dx
                 y += s.dy
                 continue
-            p0, p1, p2 = min_jerk(tau)
-            iT = 1.0 / s.T
-            x += s.dx * p0
-            y += s.dy * p0
-            vx += s.dx * p1 * iT
-            vy += s.dy * p1 * iT
-            ax += s.dx * p2 * iT * iT
-            ay += s.dy * p2 * iT * iT
+            # min_jerk(tau), inlined (the hot path)
+            t2 = tau * tau
+            t3 = t2 * tau
+            p0 = t3 * (10.0 - 15.0 * tau + 6.0 * t2)
+            p1 = 30.0 * t2 * (1.0 - 2.0 * tau + t2)
+            p2 = 60.0 * tau - 180.0 * t2 + 120.0 * t3
+            iT = 1.0 / T
+            dx, dy = s.dx, s.dy
+            x += dx * p0
+            y += dy * p0
+            vx += dx * p1 * iT
+            vy += dy * p1 * iT
+            ax += dx * p2 * iT * iT
+            ay += dy * p2 * iT * iT
         return x, y, vx, vy, ax, ay
 
     @property
@@ -410,10 +419,17 @@ class VirtualPatient:
             if self.home is None:
                 self.home = (x, y)
         p = self.params
-        bp = p.passive_damping
+        if p is not self._hot_for:  # the parameters as one tuple (rebuilt if replaced)
+            self._hot = (p.passive_damping, p.passive, p.weakness, p.fatigue, p.fatigue_time,
+                         p.mass, p.stiffness, p.damping, p.max_force, p.tremor_amplitude,
+                         2 * math.pi * p.tremor_freq, p.spasticity, p.spasticity_catch,
+                         p.spasm_rate)  # fmt: skip
+            self._hot_for = p
+        (bp, passive, weak, fat, fat_t, m, k, b, fmax, trem, trem_w, spast, catch,
+         spasm_rate) = self._hot  # fmt: skip
         fx = -bp * vx
         fy = -bp * vy
-        if p.passive:
+        if passive:
             self.last_force = (fx, fy)
             self.last_active_force = (0.0, 0.0)
             self._emg(dt, 0.0, 0.0, 0.0)
@@ -423,42 +439,45 @@ class VirtualPatient:
         ax_ = ay_ = 0.0
         if self._active:
             self._active_time += dt
-            s = 1.0 - p.weakness
-            if p.fatigue > 0.0:
-                s *= 1.0 - p.fatigue * (1.0 - math.exp(-self._active_time / p.fatigue_time))
+            s = 1.0 - weak
+            if fat > 0.0:
+                s *= 1.0 - fat * (1.0 - math.exp(-self._active_time / fat_t))
             xd, yd, vxd, vyd, axd, ayd = self.intention(t)
-            m = p.mass
-            k = p.stiffness
-            b = p.damping
             ax_ = s * (m * axd + bp * vxd + k * (xd - x) + b * (vxd - vx))
             ay_ = s * (m * ayd + bp * vyd + k * (yd - y) + b * (vyd - vy))
-            lim = s * p.max_force
+            lim = s * fmax
             mag = math.hypot(ax_, ay_)
             if mag > lim > 0.0:
                 ax_ *= lim / mag
                 ay_ *= lim / mag
-            if p.tremor_amplitude > 0.0:
-                tr = p.tremor_amplitude * math.sin(
-                    2 * math.pi * p.tremor_freq * t + self._tremor_phase
-                )
+            if trem > 0.0:
+                tr = trem * math.sin(trem_w * t + self._tremor_phase)
                 ax_ += tr * self._tremor_dir[0]
                 ay_ += tr * self._tremor_dir[1]
         fx += ax_
         fy += ay_
-        if p.spasticity > 0.0:
+        if spast > 0.0:
             sp = math.hypot(vx, vy)
-            if sp > p.spasticity_catch:
-                r = p.spasticity * (sp - p.spasticity_catch) / sp
+            if sp > catch:
+                r = spast * (sp - catch) / sp
                 fx -= r * vx
                 fy -= r * vy
         sx = sy = 0.0
-        if p.spasm_rate > 0.0:
-            sx, sy = self._spasm_force(t)
-            fx += sx
-            fy += sy
+        if spasm_rate > 0.0:
+            if self._spasms or t >= self._next_spasm:
+                sx, sy = self._spasm_force(t)
+                fx += sx
+                fy += sy
+            else:
+                self.in_spasm = False
         self.last_force = (fx, fy)
         self.last_active_force = (ax_, ay_)
-        self._emg(dt, ax_, ay_, math.hypot(sx, sy))
+        if dt > 0.0:  # self._emg(dt, ax_, ay_, |spasm|), inlined
+            g = p.emg_gain
+            co = 0.3 * abs(ax_) + 0.5 * (math.hypot(sx, sy) if sx or sy else 0.0)
+            al = dt / (0.05 + dt)
+            self._emg1 += al * (g * ((ay_ if ay_ > 0.0 else 0.0) + co) - self._emg1)
+            self._emg2 += al * (g * ((-ay_ if ay_ < 0.0 else 0.0) + co) - self._emg2)
         return fx, fy
 
     def _spasm_force(self, t: float) -> tuple[float, float]:

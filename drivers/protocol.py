@@ -228,6 +228,11 @@ STRUCTS: dict[MsgType, struct.Struct] = {
     MsgType.ZERO_REPLY: struct.Struct("<IBff"),
     MsgType.FAULT_REPORT: struct.Struct("<IQIH"),
 }
+#: The type bytes as plain ints (an IntEnum member lookup costs ~0.25 us on the per-tick path).
+T_STATE = int(MsgType.STATE)
+T_TORQUE = int(MsgType.TORQUE)
+T_HEARTBEAT_ECHO = int(MsgType.HEARTBEAT_ECHO)
+_TORQUE_STRUCT = STRUCTS[MsgType.TORQUE]
 #: Fixed head of a STATE payload; ``n_force`` then ``n_emg`` float32 follow.
 STATE_HEAD = struct.Struct("<IQ2i6f6f2fHIIBB")
 _F32 = struct.Struct("<f")
@@ -252,6 +257,11 @@ _FIELDS = {t: tuple(f.name for f in fields(c)) for t, c in CLASSES.items()}
 def _wrap(body: bytes | bytearray) -> bytes:
     crc = _crc(body, 0xFFFF)
     return _cobs_encode(bytes(body) + bytes((crc & 0xFF, crc >> 8))) + DELIMITER
+
+
+def wrap_body(body: bytes | bytearray) -> bytes:
+    """Frame an already assembled ``type ‖ payload``: ``COBS(body ‖ crc16 LE) ‖ 0x00``."""
+    return _wrap(body)
 
 
 def frame(msg_type: int, payload: bytes) -> bytes:
@@ -302,16 +312,14 @@ class TorqueEncoder:
         self._buf[0] = MsgType.TORQUE
 
     def encode(self, seq: int, enable: bool, tau1: float, tau2: float) -> bytes:
-        STRUCTS[MsgType.TORQUE].pack_into(
-            self._buf, 1, seq & 0xFFFFFFFF, 1 if enable else 0, tau1, tau2
-        )
+        _TORQUE_STRUCT.pack_into(self._buf, 1, seq & 0xFFFFFFFF, 1 if enable else 0, tau1, tau2)
         return _wrap(self._buf)
 
 
 def parse_body(body: bytes) -> Any:
     """``type ‖ payload`` (CRC already checked) → message; ValueError if malformed."""
     t = body[0]
-    if t == MsgType.STATE:
+    if t == T_STATE:
         n = STATE_HEAD.size + 1
         if len(body) < n:
             raise ValueError("short state")
@@ -399,7 +407,7 @@ class FrameDecoder:
     ``bad_streak`` counts rejected frames since the last good one.
     """
 
-    __slots__ = ("_buf", "_skipping", "stats", "bad_streak", "last_bad")
+    __slots__ = ("_buf", "_skipping", "stats", "bad_streak", "last_bad", "n_bad")
 
     def __init__(self) -> None:
         self._buf = bytearray()
@@ -407,6 +415,7 @@ class FrameDecoder:
         self.stats = DecoderStats()
         self.bad_streak = 0
         self.last_bad = ""
+        self.n_bad = 0  # = stats.bad, kept as one counter for the per-tick callers
 
     def reset(self) -> None:
         """Forget a partial frame (after a reconnect)."""
@@ -416,6 +425,7 @@ class FrameDecoder:
     def _bad(self, kind: str) -> None:
         st = self.stats
         setattr(st, kind, getattr(st, kind) + 1)
+        self.n_bad += 1
         self.bad_streak += 1
         self.last_bad = kind
 
@@ -424,8 +434,21 @@ class FrameDecoder:
         if not chunk:
             return out
         st = self.stats
-        st.bytes += len(chunk)
+        n = len(chunk)
+        st.bytes += n
         buf = self._buf
+        if (
+            type(chunk) is bytes
+            and not buf
+            and not self._skipping
+            and chunk[-1] == 0
+            and chunk.find(0) == n - 1
+            and 1 < n <= MAX_FRAME + 1
+        ):  # the common case: exactly one whole frame (one per tick in lock-step)
+            self._one(bytes(chunk[:-1]), out)
+            if out:
+                st.frames += 1
+            return out
         buf += chunk
         start = 0
         n = len(buf)

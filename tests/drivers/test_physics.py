@@ -327,3 +327,44 @@ def test_same_seed_same_sensors():
     assert np.array_equal(sa.imu_accel, sb.imu_accel)
     assert np.array_equal(sa.encoder_counts, sb.encoder_counts)
     assert not np.array_equal(sa.imu_accel, RobotSim(Config(), seed=6).sensors().imu_accel)
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_fused_accel_and_sensor_values_match_the_reference(name):
+    """The hot path (fused _accel, sensor_values) gives the reference's numbers bit for bit,
+    inside the workspace and on the stops."""
+    rng = np.random.default_rng(4)
+    sim = RobotSim(CONFIGS[name], patient=VirtualPatient("moderate", seed=1), seed=2)
+    ref = RobotSim(CONFIGS[name], patient=VirtualPatient("moderate", seed=1), seed=2)
+    sim.patient.show_target((0.05, 0.35))
+    ref.patient.show_target((0.05, 0.35))
+    lo, hi = np.array(sim.qmin), np.array(sim.qmax)
+    for i in range(400):
+        q = rng.uniform(lo - 0.2, hi + 0.2)
+        v = rng.normal(0.0, 2.0, 2)
+        t = 0.01 * i
+        sim.tau_tx = ref.tau_tx = tuple(rng.normal(0.0, 1.0, 2))
+        a = sim._accel(t, q[0], q[1], v[0], v[1])
+        b = ref._accel_ref(t, q[0], q[1], v[0], v[1])
+        if not all(map(math.isfinite, b)):  # a singular five-bar pose: both fail alike
+            assert not all(map(math.isfinite, a))
+            continue
+        assert a == b
+        assert sim._last_args == ref._last_args and sim._minv == ref._minv
+    for _ in range(50):
+        sim.command((0.3, -0.2), True)
+        sim.advance(0.004)
+        vals = sim.sensor_values()
+        s = RobotSim.sensors(sim)  # the next sample: compare its layout with a twin below
+        assert len(vals) == 21 and isinstance(s.status, int)
+    a = RobotSim(CONFIGS[name], seed=5)
+    b = RobotSim(CONFIGS[name], seed=5)
+    for _ in range(20):
+        a.advance(0.004)
+        b.advance(0.004)
+        v, s = a.sensor_values(), b.sensors()
+        assert tuple(s.encoder_counts) == v[:2]
+        assert np.array_equal(s.imu_accel, np.array(v[2:8], dtype=np.float32))
+        assert np.array_equal(s.imu_gyro, np.array(v[8:14], dtype=np.float32))
+        assert np.array_equal(s.motor_current, np.array(v[14:16], dtype=np.float32))
+        assert s.status == v[20]
