@@ -124,6 +124,13 @@ def recording_on_off(seconds: float = 20.0) -> dict:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     on, off = timing_summary(fr_on, rate), timing_summary(fr_off, rate)
+    if "period_error_p99_ms" not in on or "period_error_p99_ms" not in off:
+        msg = (
+            f"recording on/off: too few frames (on {len(fr_on)}, status {man.get('status')}; "
+            f"off {len(fr_off)}): the control process failed (its traceback is above)"
+        )
+        print(msg)
+        return {"error": msg}
     out = {
         "seconds": seconds,
         "status_on": man.get("status"),
