@@ -256,8 +256,12 @@ def _sim_control_main(
         runner = PlanRunner(cfg, plan_from_dict(plan_dict(plan), "plan"), seed=seed)
         vp = VirtualPatient(patient, seed=seed)
         sim = RobotSim(cfg, patient=vp, seed=seed, q0=runner.robot.inverse_kinematics(runner.ws.c))
-        mode = "wall" if realtime else "lockstep"
-        emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode=mode, seed=seed)
+        # lock-step: the in-process direct transport; wall clock: a pseudo-terminal, which the
+        # driver opens like /dev/ttyACM0 while the emulator's own 1 kHz thread runs the physics
+        if realtime:
+            emu = FirmwareEmulator(sim, cfg, transport="pty", time_mode="wall", seed=seed)
+        else:
+            emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode="lockstep", seed=seed)
         url = emu.start()
         board = BoardDriver(url, cfg) if realtime else BoardDriver(url, cfg, clock=emu)
         loop = ControlLoop(
