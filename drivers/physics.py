@@ -580,12 +580,17 @@ class RobotSim:
                 continue
             self.bl_v[i] += h * tau / self.j_rotor
             self.bl[i] += h * self.bl_v[i]
-            if tau > 0.0 and self.bl[i] >= half:
-                self.bl[i], self.bl_v[i], self.bl_side[i] = half, 0.0, 1
-                out[i] = tau
-            elif tau < 0.0 and self.bl[i] <= -half:
-                self.bl[i], self.bl_v[i], self.bl_side[i] = -half, 0.0, -1
-                out[i] = tau
+            # the motor cannot leave the gap: reaching a flank it stops there (inelastic), and
+            # engages if the torque pushes into it. A motor still coasting outwards while the
+            # torque already pulls back stops on the flank too (it used to pass through it).
+            if self.bl[i] >= half:
+                self.bl[i], self.bl_v[i] = half, 0.0
+                if tau > 0.0:
+                    self.bl_side[i], out[i] = 1, tau
+            elif self.bl[i] <= -half:
+                self.bl[i], self.bl_v[i] = -half, 0.0
+                if tau < 0.0:
+                    self.bl_side[i], out[i] = -1, tau
         self.tau_tx = (out[0], out[1])
 
     def advance(self, duration_s: float) -> None:

@@ -150,7 +150,7 @@ class EstimatorConfig:
     """Kalman fusion per joint (rehabdata.estimation; tuning in docs/realtime.md)."""
 
     jerk_psd: float = spec(
-        200.0,
+        20000.0,
         lo=1e-6,
         hi=1e9,
         unit="rad^2/s^5",

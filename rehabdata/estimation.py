@@ -10,9 +10,13 @@ bias of the tangential accelerometer):
 Process noise: continuous white jerk of spectral density ``jerk_psd`` on the (theta, omega,
 alpha) chain (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and
 Navigation*, 2001, sec. 6.2.3; ``filterpy.common.Q_continuous_white_noise(3, dt, q)``), plus a
-random walk of the bias with ``accel_bias_walk^2 * dt``. Measurement noise: encoder quantisation
-``q_enc^2 / 12`` with ``q_enc = 2 pi / (cpr * gear)`` (uniform quantisation error, Widrow &
-Kollar, *Quantization Noise*, 2008, ch. 4), accelerometer white noise ``accel_noise^2``.
+random walk of the bias with ``accel_bias_walk^2 * dt``. Measurement noise: encoder
+``q_enc^2 / 12 + b^2 / 12`` with ``q_enc = 2 pi / (cpr * gear)`` (uniform quantisation error,
+Widrow & Kollar, *Quantization Noise*, 2008, ch. 4) and the gearbox backlash ``b``: the encoder
+counts the motor shaft, the state (and the IMU) is the link, and the motor sits anywhere in the
+dead band ``[-b/2, b/2]`` around it (uniform, variance ``b^2 / 12``; a stiff controller makes it
+chatter there at tens of Hz while the link stands still); accelerometer white noise
+``accel_noise^2``.
 
 Two paths compute the same filter:
 
@@ -60,11 +64,12 @@ class JointNoise:
     accel_bias: float  # m/s^2, power-on standard deviation
     accel_bias_walk: float  # m/s^2/sqrt(s)
     jerk_psd: float  # rad^2/s^5
+    backlash: float = 0.0  # rad, joint side: motor-to-link dead band the encoder sees
 
     @property
     def encoder_var(self) -> float:
-        """Quantisation noise variance q^2 / 12."""
-        return self.encoder_step**2 / 12.0
+        """Encoder angle noise about the link: quantisation q^2 / 12 plus backlash b^2 / 12."""
+        return (self.encoder_step**2 + self.backlash**2) / 12.0
 
     @classmethod
     def from_config(cls, cfg: Config) -> JointNoise:
@@ -76,6 +81,7 @@ class JointNoise:
             accel_bias=max(s.accel_bias, 1e-6),
             accel_bias_walk=s.accel_bias_walk,
             jerk_psd=e.jerk_psd,
+            backlash=math.radians(r.backlash_deg),
         )
 
 
@@ -107,7 +113,7 @@ def process_noise(dt: float, noise: JointNoise) -> np.ndarray:
 
 
 def measurement_noise(noise: JointNoise) -> np.ndarray:
-    """R = diag(q_enc^2 / 12, accel_noise^2)."""
+    """R = diag((q_enc^2 + b^2) / 12, accel_noise^2)."""
     return np.diag([noise.encoder_var, noise.accel_noise**2])
 
 
@@ -412,8 +418,9 @@ class JointEstimator:
     Serial 2R: IMU 1 reads ``r theta1_dd + b1``; IMU 2 rides link 2, whose absolute angle is
     ``phi2 = theta1 + theta2``, and reads ``r phi2_dd + l1 (theta1_dd cos theta2 + theta1_d^2
     sin theta2) + b2`` (the elbow's acceleration in the link-2 frame). The second filter therefore
-    estimates ``phi2`` from the encoder sum (quantisation variance doubled) and the IMU reading
-    minus the elbow term (from the first filter); the joint estimates are the differences. On the
+    estimates ``phi2`` from the encoder sum (quantisation and backlash variance doubled) and the
+    IMU reading minus the elbow term (from the first filter); the joint estimates are the
+    differences. On the
     vertical mount both readings also contain ``g cos(phi)``, which is subtracted.
 
     After :meth:`step`: ``q1, q2, qd1, qd2, qdd1, qdd2, bias1, bias2, nis1, nis2``.
@@ -429,7 +436,10 @@ class JointEstimator:
         e = cfg.estimator
         noise2 = self.noise
         if self.serial:
-            noise2 = dataclasses.replace(self.noise, encoder_step=self.noise.encoder_step * SQRT2)
+            n = self.noise  # phi2 from the encoder sum: both quantisations and both dead bands
+            noise2 = dataclasses.replace(
+                n, encoder_step=n.encoder_step * SQRT2, backlash=n.backlash * SQRT2
+            )
         self.joints = [
             JointKalman(
                 n,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -63,7 +64,11 @@ def test_encoder_step_and_quantisation_variance():
     x = rng.uniform(0, 1, 200_000)
     q = n.encoder_step
     err = np.round(x / q) * q - x
-    assert np.var(err) == pytest.approx(n.encoder_var, rel=0.02)
+    assert np.var(err) == pytest.approx(dataclasses.replace(n, backlash=0.0).encoder_var, rel=0.02)
+    # plus the backlash dead band: the motor anywhere in [-b/2, b/2] about the link
+    b = math.radians(Config().robot.backlash_deg)
+    assert n.backlash == pytest.approx(b)
+    assert n.encoder_var == pytest.approx((q * q + b * b) / 12.0)
 
 
 def test_riccati_solution_is_a_fixed_point_of_filterpy():
@@ -189,7 +194,7 @@ def test_outliers_are_gated_and_counted():
     j.step(DT, enc[500] + 200 * n.encoder_step, acc[500])  # a glitch of 200 counts
     assert j.stats.rejected_angle == 1 and j.stats.gated == 1
     assert abs(j.theta - th[500]) < 3 * n.encoder_step
-    j.step(DT, enc[501], acc[501] + 5.0)  # an accelerometer spike (impact)
+    j.step(DT, enc[501], acc[501] + 30.0)  # an accelerometer spike (impact, 3 g)
     assert j.stats.rejected_accel == 1
     for k in range(502, 1000):
         j.step(DT, enc[k], acc[k])

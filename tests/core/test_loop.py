@@ -201,3 +201,27 @@ def test_timing_summary_on_known_frames():
     assert s["missed_deadline_pct"] == pytest.approx(100 / 1001)
     assert s["tick_compute_median_us"] == 50.0
     assert LoopPhase.RUNNING.name == "RUNNING"
+
+
+@pytest.mark.parametrize("level", [1, 2])
+def test_stiff_assistance_keeps_the_estimator_on_the_fast_path(level):
+    # a stiff attractor/channel makes the motor chatter inside the gearbox backlash while the
+    # link stands still; the encoder noise model includes the dead band, so this is not gated
+    from rehabdata.plan import build_plan
+    from rehabdata.safety import SafetyLimiter
+
+    cfg = Config()
+    runner = build_plan(cfg, exercise="centre_out", level=level, seconds=40.0)
+    emu, shm, loop = _virtual(cfg, runner, 10.0, limiter=SafetyLimiter(cfg))
+    try:
+        res = loop.run()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.error == "" and res.reason == "duration reached"
+    for name, st in res.estimator.items():
+        assert st["fast_steps"] >= 0.90 * st["steps"], (name, st)
+        rejected = st["rejected_angle"] + st["rejected_accel"]
+        assert rejected < 0.01 * st["steps"], (name, st)
+        assert st["recoveries"] == 0, (name, st)

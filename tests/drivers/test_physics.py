@@ -222,6 +222,19 @@ def test_backlash_lost_motion_after_torque_reversal():
     assert sim.truth()["backlash_offset"][0] == pytest.approx(-b / 2)
 
 
+def test_backlash_offset_stays_in_the_gap_when_the_torque_reverses_mid_gap():
+    # a motor coasting across the gap while the torque already pulls back stops on the flank;
+    # it used to pass through it (offsets of twice the half-gap under a chattering controller)
+    sim = _sim("fivebar")
+    half = 0.5 * math.radians(sim.cfg.robot.backlash_deg)
+    worst = 0.0
+    for k in range(400):
+        sim.command([0.02 if (k // 3) % 2 == 0 else -0.02, 0.0], True)
+        sim.advance(1e-3)
+        worst = max(worst, abs(sim.truth()["backlash_offset"][0]))
+    assert worst <= half + 1e-15
+
+
 @pytest.mark.parametrize("name", ["fivebar", "serial2r"])
 def test_encoder_quantisation_within_half_a_count(name):
     sim = _sim(name)
