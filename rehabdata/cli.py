@@ -15,6 +15,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import pkgutil
 import sys
 from pathlib import Path
@@ -110,11 +111,15 @@ def main(argv: list[str] | None = None) -> int:
         code = 1
     if result is None:
         return code
-    if getattr(args, "json", False):
-        sys.stdout.write(dumps(_clean(result)) + "\n")
-    else:
-        render = getattr(args, "render", None) or _render_default
-        render(result, args)
+    try:
+        if getattr(args, "json", False):
+            sys.stdout.write(dumps(_clean(result)) + "\n")
+        else:
+            render = getattr(args, "render", None) or _render_default
+            render(result, args)
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader (e.g. `| head`) has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return code
 
 
