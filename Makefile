@@ -35,7 +35,7 @@ browser:
 	  else echo "note: install Debian's chromium to run the browser tests"; fi; }
 
 demo: $(VENV)/.stamp-base
-	$(BIN)/rehab demo
+	$(BIN)/rehab demo $(if $(FORCE),--force)
 
 test: $(VENV)/.stamp-test browser
 	$(BIN)/pytest -q -p no:cacheprovider

@@ -323,8 +323,8 @@ def prepare_out(out: Path, force: bool) -> None:
             )
         if not force:
             raise DemoError(
-                f"{out} holds an earlier demo run, kept as it is; add --force to replace it, "
-                "or --out DIR for a new folder"
+                f"{out} holds an earlier demo run, kept as it is; to replace it add --force "
+                "(make demo FORCE=1), or write elsewhere with --out DIR"
             )
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
