@@ -13,13 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from rehabdata.analysis.dashboard import build
 from rehabdata.analysis.demo_data import write_demo_dataset
+from rehabdata.analysis.scores import EXERCISE_KINDS, UNASSISTED_LEVELS
+from rehabdata.commands.dashboard import make_server
 from rehabdata.datasets.catalog import Catalog
+from rehabdata.exercises import EXERCISE_NAMES
 from rehabdata.recorders.manifest import read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
-
-from rehabdata.commands.dashboard import make_server
 
 _spec = importlib.util.spec_from_file_location(
     "rehab_test_browser", Path(__file__).parents[1] / "browser.py"
@@ -86,6 +88,22 @@ def by_patient(folders):
     return out
 
 
+def scored_classes(folder: Path) -> set[bool]:
+    """Assistance classes (True: assisted) of the scored trials of a session, read from its
+    archive: the trend plots have a session point per class only if the session has such a
+    trial. A trial is a run of one ``trial_index >= 0``; it is scored if its exercise is a reach
+    (centre-out), assisted if its assist level is not an unassisted one (0, 3 transparent)."""
+    fr = read_mcap(folder / "session.mcap").frames
+    ti = fr["trial_index"]
+    out = set()
+    for k in np.unique(ti[ti >= 0]):
+        sel = ti == k
+        name = EXERCISE_NAMES.get(int(np.median(fr["exercise_id"][sel])), "none")
+        if EXERCISE_KINDS.get(name, "reach") == "reach":
+            out.add(int(np.median(fr["assist_level"][sel])) not in UNASSISTED_LEVELS)
+    return out
+
+
 def test_overview(chromium, site):
     page = open_page(chromium, f"{site['url']}/index.html")
     assert page.console_errors == []
@@ -124,10 +142,17 @@ def test_patient_page(chromium, site):
     days = {read_manifest(f)["started_utc"][:10] for f in folders}
     (day,) = [t for t in traces(page, "fig-dose-day") if t["name"] == "Active minutes"]
     assert day["n"] == len(days)
-    for fig in page.eval_on_selector_all("div.plot[id^='fig-trend-']", "els => els.map(e => e.id)"):
+    # one point per session that has scored trials of that class (P001's first session is at
+    # level 3, transparent: it has no assisted point)
+    classes = [scored_classes(f) for f in folders]
+    n_un, n_as = sum(False in c for c in classes), sum(True in c for c in classes)
+    assert 0 < n_as < len(folders) and n_un == len(folders)  # both cases are exercised
+    figs = page.eval_on_selector_all("div.plot[id^='fig-trend-']", "els => els.map(e => e.id)")
+    assert figs
+    for fig in figs:
         tr = {t["name"]: t["n"] for t in traces(page, fig)}
-        assert tr["Without assistance"] == len(folders), fig
-        assert tr["With assistance"] == len(folders), fig
+        assert tr["Without assistance"] == n_un, fig
+        assert tr["With assistance"] == n_as, fig
         assert any(n.startswith("No real change") for n in tr), fig  # the MDC band
     ass = {t["name"]: t["n"] for t in traces(page, "fig-assistance")}
     assert ass["Assistance level (0-4)"] == ass["Stiffness (N/m)"] == len(folders)
