@@ -232,7 +232,8 @@ class _Session:
     level: int = 0
     stop_ns: int | None = None
     page_to_app_ms: float | None = None
-    ended: bool = False
+    ended: bool = False  # the loop and the recorder are done: the page shows the final status
+    shm_closed: bool = False  # _teardown closed the shared memory: nothing may read it now
     gens: dict[int, Any] = dataclasses.field(default_factory=dict)
     paused_s: float = 0.0
     pause_from: float | None = None
@@ -406,7 +407,9 @@ class SessionBackend:
         s = self.session
         if s is None:
             return False, "No session is running."
-        s.shm.estop()
+        with self.lock:  # never on a closed segment (_teardown); once closed the loop is gone
+            if not s.shm_closed:
+                s.shm.estop()
         if s.stop_ns is None:
             s.stop_ns = time.monotonic_ns()
             if sent_at_ms is not None:
@@ -417,7 +420,9 @@ class SessionBackend:
         s = self.session
         if s is None:
             return False, "No session is running."
-        s.shm.set_pause(True)
+        with self.lock:
+            if not s.shm_closed:
+                s.shm.set_pause(True)
         if s.pause_from is None:
             s.pause_from = time.monotonic()
         return True, "Paused."
@@ -426,7 +431,9 @@ class SessionBackend:
         s = self.session
         if s is None:
             return False, "No session is running."
-        s.shm.set_pause(False)
+        with self.lock:
+            if not s.shm_closed:
+                s.shm.set_pause(False)
         if s.pause_from is not None:
             s.paused_s += time.monotonic() - s.pause_from
             s.pause_from = None
@@ -477,8 +484,10 @@ class SessionBackend:
         if s is not None and not s.ended:
             params = {"exercise": exercise, "level": level, "stiffness": stiffness,
                       "damping": damping}  # fmt: skip
-            sent = s.shm.send_command({"cmd": "params", "params": params, "who": who,
-                                       "at": rec["at"]})  # fmt: skip
+            with self.lock:
+                sent = not s.shm_closed and s.shm.send_command(
+                    {"cmd": "params", "params": params, "who": who, "at": rec["at"]}
+                )
             if not sent:
                 return False, f"{where.capitalize()}, but the robot did not take it (busy)."
             now = s.exercise == exercise and s.level == level
@@ -596,7 +605,12 @@ class SessionBackend:
 
         s.control.join(5.0)
         s.recorder.join(10.0)
-        status = s.shm.status_dict()
+        with self.lock:
+            # the page's state (snapshot) reads the final status from here on, never the shared
+            # memory _teardown is about to close
+            self.last_status = s.shm.status_dict()
+            s.ended = True
+        status = self.last_status
         self._teardown(s)  # the board's torque log comes back when it stops
         latency = None
         if s.stop_ns is not None and s.emu is not None:
@@ -606,7 +620,6 @@ class SessionBackend:
         except Exception:  # noqa: BLE001
             manifest = {"status": "unknown"}
         with self._ended:
-            s.ended = True
             self.last = {
                 "session_id": s.sid,
                 "folder": str(s.folder),
@@ -641,8 +654,10 @@ class SessionBackend:
             except Exception:  # noqa: BLE001
                 pass
         if s.shm is not None:
-            s.shm.close()
-            s.shm.unlink()
+            with self.lock:  # snapshot, stop, pause read it under the lock
+                s.shm_closed = True
+                s.shm.close()
+                s.shm.unlink()
 
     def wait_ended(self, timeout: float = 30.0) -> dict[str, Any] | None:
         """Block until no session runs (for tests and the CLI); the last session's summary."""
@@ -664,12 +679,16 @@ class SessionBackend:
         if s is None:
             return self._idle_state()
         f = s.frame
-        st = s.shm.status_dict() if not s.ended else self.last_status
+        with self.lock:  # _finish marks the session ended before _teardown closes the segment
+            if s.ended or s.shm_closed:
+                st, paused = self.last_status, False
+            else:
+                st, paused = s.shm.status_dict(), bool(s.shm.paused)
         out: dict[str, Any] = {
             "running": True,
-            "paused": bool(s.shm.paused),
+            "paused": paused,
             "session_id": s.sid,
-            "status": self._status(s, st),
+            "status": self._status(s, st, paused),
             "exercise": s.exercise,
             "exercise_label": self._label(s.exercise, s.level),
             "task": TASKS.get(s.exercise, ""),
@@ -755,7 +774,7 @@ class SessionBackend:
                "time_left_s": None, "progress": 1.0 if last else 0.0}  # fmt: skip
         return out
 
-    def _status(self, s: _Session, st: dict[str, Any]) -> dict[str, str]:
+    def _status(self, s: _Session, st: dict[str, Any], paused: bool) -> dict[str, str]:
         """The status block in plain words, with what to do."""
         phase = st.get("phase", "created")
         link = st.get("crc_errors", 0) + st.get("drops", 0) + st.get("sequence_gaps", 0)
@@ -787,7 +806,7 @@ class SessionBackend:
         if phase == "zeroing" or not st.get("zeroed"):
             return {"level": "warn", "text": "Finding the robot's zero position…",
                     "action": "Keep your hand still on the handle."}  # fmt: skip
-        if phase == "paused" or s.shm.paused:
+        if phase == "paused" or paused:
             return {"level": "warn", "text": "Paused. The robot is not pushing.",
                     "action": "Press Continue when you are ready."}  # fmt: skip
         if link - l0 > 5 or st.get("reconnects", 0) > r0:

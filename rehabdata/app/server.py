@@ -16,7 +16,9 @@ import hmac
 import json
 import mimetypes
 import secrets
+import sys
 import threading
+import traceback
 from importlib import resources
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -77,6 +79,7 @@ class AppServer:
         self._stop: asyncio.Event | None = None
         self._error: BaseException | None = None
         self.sent_states = 0
+        self._pump_error = ""  # the last error of the state pump (reported once)
 
     # --- HTTP ----------------------------------------------------------------------------
     def _authorised(self, path: str) -> bool:
@@ -186,7 +189,15 @@ class AppServer:
         while True:
             t0 = asyncio.get_running_loop().time()
             messages = self.backend.drain_messages()
-            state = self.backend.snapshot()
+            try:
+                state = self.backend.snapshot()
+            except Exception as e:  # noqa: BLE001 - one bad tick must not freeze every page
+                key = f"{type(e).__name__}: {e}"
+                if key != self._pump_error:
+                    self._pump_error = key
+                    sys.stderr.write("rehab app: the state update failed:\n")
+                    traceback.print_exc(file=sys.stderr)
+                state = None
             if self._clients:
                 payload = []
                 for m in messages:

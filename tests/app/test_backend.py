@@ -220,3 +220,34 @@ def test_rehab_app_serves_and_exits_on_sigint(tmp_path):
         out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     assert json.loads(out)["sessions"] == []
+
+
+def test_state_stays_readable_while_a_session_closes(tmp_path):
+    """The page's state (snapshot, 50 Hz from the server) while _finish tears the session down:
+    never a read of the closed shared memory (it froze the page at "Saving your session…")."""
+    import threading
+    import time
+    import types
+
+    from rehabdata.app.backend import _Session
+    from rehabdata.plan import PlanRunner, plan_from_dict
+    from rehabdata.ring import LoopShm
+
+    b = SessionBackend(Config(), tmp_path, "P001")
+    s = _Session("S1", tmp_path / "P001" / "S1", PLAN, PlanRunner(b.cfg, plan_from_dict(PLAN)))
+    s.shm = LoopShm.create(64)
+    unlink = s.shm.unlink
+    s.shm.unlink = lambda: (time.sleep(0.3), unlink())  # a slow close, as on a loaded machine
+    done = types.SimpleNamespace(alive=False, result={}, join=lambda *a: None, is_alive=bool)
+    s.control, s.recorder, s.stop_ns = done, done, time.monotonic_ns()
+    b.session = s
+    t = threading.Thread(target=b._finish, args=(s,))
+    t.start()
+    seen = []
+    while t.is_alive():
+        seen.append(b.snapshot())  # raises on a closed segment without the ended/closed guard
+        b.stop(), b.pause(), b.resume()  # the page may press these meanwhile: no error
+    t.join()
+    assert any(x["running"] and "Saving" in x["status"]["action"] for x in seen)
+    final = b.snapshot()
+    assert final["running"] is False and "Stopped" in final["status"]["text"]
