@@ -279,7 +279,6 @@ def collect(
     from rehabdata.analysis.progress import patient_progress
     from rehabdata.analysis.replay import workspace_boundary
     from rehabdata.datasets.catalog import Catalog
-
     from rehabdata.kinematics import robot_from_config
 
     data_dir = Path(data_dir)

@@ -23,10 +23,10 @@ import random
 from typing import Any
 
 import numpy as np
-from rehabdata.drivers.patient import PatientParams, VirtualPatient, preset
-from rehabdata.drivers.recovery import RecoveryModel
 
 from rehabdata import schema
+from rehabdata.drivers.patient import PatientParams, VirtualPatient, preset
+from rehabdata.drivers.recovery import RecoveryModel
 
 CENTER = np.array([0.0, 0.35])
 RADIUS = 0.14  # InMotion centre-out radius

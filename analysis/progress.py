@@ -31,9 +31,9 @@ import math
 from typing import Any
 
 import numpy as np
-from rehabdata.analysis.scores import SCORED
 from scipy import stats
 
+from rehabdata.analysis.scores import SCORED
 from rehabdata.config import PatientConfig
 
 MDC_Z = 1.96

@@ -181,10 +181,9 @@ def write_session(
     optionally lerobot/) from frames and events, with the recorders' own writers."""
     from pathlib import Path
 
+    from rehabdata.config import Config
     from rehabdata.recorders import manifest as mf
     from rehabdata.recorders.mcap_writer import McapSessionWriter
-
-    from rehabdata.config import Config
 
     folder = Path(data_dir) / patient_id / session_id
     folder.mkdir(parents=True)

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from rehabdata.analysis import metrics as m
 from rehabdata.analysis.segmentation import ONSET_FC, segment_reach
-
 from rehabdata.config import PatientConfig
 from rehabdata.schema import Phase
 

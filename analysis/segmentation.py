@@ -38,8 +38,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from rehabdata.analysis.metrics import MetricError, lowpass
 
+from rehabdata.analysis.metrics import MetricError, lowpass
 from rehabdata.schema import Phase
 
 #: Start zone of the start-zone onset rule, as a fraction of the start-target distance.

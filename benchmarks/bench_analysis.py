@@ -16,6 +16,7 @@ import numpy as np
 
 def _naive(frames, fs):
     from monalysa.quality import smoothness as mq
+
     from rehabdata.analysis import metrics as m
 
     out = []

@@ -18,11 +18,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rehabdata.datasets.loaders import structured_mcap
-
 from rehabdata.app.backend import SessionBackend
 from rehabdata.app.server import AppServer
 from rehabdata.config import Config
+from rehabdata.datasets.loaders import structured_mcap
 from rehabdata.loop import timing_summary
 
 CHROMIUM = os.environ.get("REHAB_CHROMIUM", "/usr/bin/chromium")

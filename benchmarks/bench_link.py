@@ -46,12 +46,11 @@ def bench_codec(n: int = 20000) -> dict:
 
 
 def bench_hot_path(n: int = 5000) -> dict:
+    from rehabdata.config import Config
     from rehabdata.drivers import protocol as P
     from rehabdata.drivers.board import BoardDriver
     from rehabdata.drivers.emulator import FirmwareEmulator
     from rehabdata.drivers.physics import RobotSim
-
-    from rehabdata.config import Config
 
     cfg = Config()
     emu = FirmwareEmulator(RobotSim(cfg), cfg, transport="pty")
@@ -107,12 +106,11 @@ def bench_hot_path(n: int = 5000) -> dict:
 
 
 def bench_lockstep(seconds: float = 10.0) -> dict:
+    from rehabdata.config import Config
     from rehabdata.drivers.board import BoardDriver
     from rehabdata.drivers.emulator import emulator_for
     from rehabdata.drivers.patient import VirtualPatient
     from rehabdata.drivers.physics import RobotSim
-
-    from rehabdata.config import Config
 
     cfg = Config()
     n = round(seconds * cfg.control.rate_hz)

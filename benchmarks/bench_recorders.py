@@ -105,10 +105,9 @@ def _control_only(cfg, plan: dict, seconds: float):
 
 def recording_on_off(seconds: float = 20.0) -> dict:
     """period_error_p99_ms of the control loop with the recorder process on and off."""
-    from rehabdata.recorders.mcap_reader import read_mcap
-
     from rehabdata.config import Config
     from rehabdata.loop import timing_summary
+    from rehabdata.recorders.mcap_reader import read_mcap
     from rehabdata.session import run_session
 
     cfg = Config()
@@ -165,11 +164,10 @@ def main(argv: list[str] | None = None) -> dict:
     args, _ = ap.parse_known_args(argv or [])
     if args.rt_only:
         return {"recording_on_off": recording_on_off(args.seconds)}
+    from rehabdata.config import Config
     from rehabdata.recorders.lerobot_stock import StockLeRobotWriter
     from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
     from rehabdata.recorders.mcap_reader import read_mcap
-
-    from rehabdata.config import Config
     from rehabdata.session import write_session_from_frames
 
     quick = "--quick" in (argv or [])

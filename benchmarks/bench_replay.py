@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rehabdata.analysis import replay as R
-from rehabdata.analysis.demo_data import FS_HZ, demo_events, demo_frames
 
 from rehabdata import schema
+from rehabdata.analysis import replay as R
+from rehabdata.analysis.demo_data import FS_HZ, demo_events, demo_frames
 
 
 def per_frame_baseline(data: R.ReplayInput, rrd: Path, n: int) -> float:

@@ -22,11 +22,11 @@ import statistics
 import time
 
 import numpy as np
-from rehabdata.drivers.patient import VirtualPatient
-from rehabdata.drivers.physics import RobotSim
 from scipy.integrate import solve_ivp
 
 from rehabdata.config import Config, serial2r_config
+from rehabdata.drivers.patient import VirtualPatient
+from rehabdata.drivers.physics import RobotSim
 
 RATE = 250.0
 

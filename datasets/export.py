@@ -7,12 +7,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
 from rehabdata.recorders.manifest import read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.session_writer import TrialSplitter, default_task
-
-from rehabdata.errors import UserError
 
 
 class ExportError(UserError):

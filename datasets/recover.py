@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
+
+from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import reconcile
 from rehabdata.recorders.manifest import finish_manifest, read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.mcap_writer import PROFILE
-
-from rehabdata.errors import UserError
 
 
 class RecoverError(UserError):

@@ -26,12 +26,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+from rehabdata.config import Config
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.clock import WALL, Clock
 from rehabdata.drivers.errors import BoardFaultError, HandshakeError, ProtocolVersionError
 from rehabdata.drivers.link import LinkStats, SerialLink
-
-from rehabdata.config import Config
 from rehabdata.schema import Fault
 
 BoardState = P.State

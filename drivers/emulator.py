@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 import serial
+
+from rehabdata.config import Config
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.link import register_url
 from rehabdata.drivers.physics import SimStatus
-
-from rehabdata.config import Config
 from rehabdata.errors import UserError
 from rehabdata.schema import Fault
 

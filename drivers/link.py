@@ -20,10 +20,10 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import serial
+
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.clock import WALL, Clock
 from rehabdata.drivers.errors import LinkError, NoDeviceError, PortBusyError
-
 from rehabdata.errors import UserError
 
 _REGISTRY: dict[str, Callable[[], Any]] = {}

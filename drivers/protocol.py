@@ -23,6 +23,7 @@ from enum import IntEnum, IntFlag
 from typing import Any, ClassVar
 
 from cobs import cobs
+
 from rehabdata.drivers.errors import ProtocolError
 
 #: Version of this protocol; the handshake refuses a board that speaks another one.

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import plotly
 import pytest
-from rehabdata.analysis import dashboard as D
-from rehabdata.analysis.demo_data import write_demo_dataset
 
 from rehabdata import cli
+from rehabdata.analysis import dashboard as D
+from rehabdata.analysis.demo_data import write_demo_dataset
 from rehabdata.commands.dashboard import make_server
 
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 from monalysa.quality import smoothness as mq
+
 from rehabdata.analysis import metrics as m
 
 

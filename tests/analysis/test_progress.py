@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from rehabdata.analysis import progress as pg
 
+from rehabdata.analysis import progress as pg
 from rehabdata.config import PatientConfig
 
 

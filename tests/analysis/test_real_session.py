@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+
 from rehabdata.analysis.scores import analyze_session
 from rehabdata.datasets.loaders import load_session
 from rehabdata.drivers.patient import preset

@@ -9,13 +9,13 @@ import numpy as np
 import pyarrow.compute as pc
 import pytest
 import rerun as rr
-from rehabdata.analysis import replay as R
-from rehabdata.analysis.demo_data import demo_events, demo_frames, write_demo_dataset
-from rehabdata.recorders.mcap_reader import read_mcap
 
 from rehabdata import cli, schema
+from rehabdata.analysis import replay as R
+from rehabdata.analysis.demo_data import demo_events, demo_frames, write_demo_dataset
 from rehabdata.config import Config, serial2r_config
 from rehabdata.kinematics import robot_from_config
+from rehabdata.recorders.mcap_reader import read_mcap
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from rehabdata.analysis import reach_sim
 from rehabdata.analysis.scores import SCORED, ReferenceCohort, analyze_trials, dose, score_trial
 

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from rehabdata.analysis.metrics import MetricError
-from rehabdata.analysis.segmentation import segment_reach
 from scipy.optimize import brentq
 
+from rehabdata.analysis.metrics import MetricError
+from rehabdata.analysis.segmentation import segment_reach
 from rehabdata.schema import Phase
 
 FS = 1000.0

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import stats
+
 from rehabdata.analysis import patient_sim as ps
 from rehabdata.analysis.progress import session_mdc, significant_pairs
 from rehabdata.analysis.scores import SCORED, analyze_trials, bootstrap_se, summarise
-from scipy import stats
 
 KEYS = ("score", *SCORED)
 N_SESSIONS = 12

@@ -42,9 +42,8 @@ def test_app_session_is_a_normal_recording(tmp_path, capsys):
     assert last["control_result"]["reason"] == "end of plan"
     folder = Path(last["folder"])
 
-    from rehabdata.datasets.loaders import load_session
-
     from rehabdata.cli import main
+    from rehabdata.datasets.loaders import load_session
 
     capsys.readouterr()
     assert main(["info", str(folder), "--json"]) == 0

@@ -190,7 +190,6 @@ def test_level2_channel_holds_a_drifting_hand():
 
 def _spasm_run(spasm_damping: bool, params, seconds: float = 30.0):
     from rehabdata.drivers.patient import VirtualPatient
-
     from rehabdata.sim_session import run_plan
 
     cfg = config_from_dict({"impedance": {"spasm_damping": spasm_damping}})

@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 import pytest
-from rehabdata.drivers.board import BoardDriver
-from rehabdata.drivers.emulator import emulator_for
 
 from rehabdata.config import Config
+from rehabdata.drivers.board import BoardDriver
+from rehabdata.drivers.emulator import emulator_for
 from rehabdata.loop import (
     ControlLoop,
     FailingController,

@@ -128,10 +128,9 @@ def test_aan_in_closed_loop_on_the_simulator():
     patient's own inaccuracy (weakness, tremor, spasticity, spasms). A patient whose
     impairment falls across blocks (RecoveryModel "improving") gets less stiffness block by
     block; one whose impairment grows ("worsening") gets more."""
+    from rehabdata.config import config_from_dict
     from rehabdata.drivers.patient import VirtualPatient, preset
     from rehabdata.drivers.recovery import RecoveryModel
-
-    from rehabdata.config import config_from_dict
     from rehabdata.plan import PlanRunner
     from rehabdata.sim_session import run_plan
 

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from rehabdata.datasets.export import ExportError, export_lerobot
-from rehabdata.recorders.synthetic import synthetic_frames
 
 from rehabdata.cli import main
+from rehabdata.datasets.export import ExportError, export_lerobot
+from rehabdata.recorders.synthetic import synthetic_frames
 from rehabdata.session import write_session_from_frames
 
 

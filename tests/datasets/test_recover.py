@@ -13,12 +13,12 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
+from rehabdata.config import Config
 from rehabdata.datasets.recover import recover_session
 from rehabdata.recorders.manifest import finish_manifest, read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.synthetic import synthetic_frames
-
-from rehabdata.config import Config
 from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
 
 PLAN = {"exercise": "centre_out", "level": 1, "seconds": 12}
@@ -97,7 +97,6 @@ def test_existing_session_refused(tmp_path):
 
 def _recorder_crash_run(tmp_path, seed, delay):
     from rehabdata.recorders.process import recorder_main
-
     from rehabdata.ring import LoopShm
     from rehabdata.session import _feeder_main
 

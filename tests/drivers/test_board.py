@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+
+from rehabdata.config import Config, serial2r_config
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.board import BoardDriver, RobotMismatchError
 from rehabdata.drivers.clock import VirtualClock
@@ -19,8 +21,6 @@ from rehabdata.drivers.errors import (
     ProtocolVersionError,
 )
 from rehabdata.drivers.physics import RobotSim
-
-from rehabdata.config import Config, serial2r_config
 from rehabdata.schema import Fault
 
 

@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 import pytest
+
+from rehabdata.config import Config
 from rehabdata.drivers.board import BoardDriver
 from rehabdata.drivers.emulator import FaultSpecError, FirmwareEmulator, parse_faults
 from rehabdata.drivers.patient import VirtualPatient
 from rehabdata.drivers.physics import RobotSim
-
-from rehabdata.config import Config
 from rehabdata.errors import UserError
 from rehabdata.schema import Fault
 

@@ -9,11 +9,11 @@ import time
 import tty
 
 import pytest
+
 from rehabdata.drivers import protocol as P
 from rehabdata.drivers.emulator import _PtyTransport
 from rehabdata.drivers.errors import NoDeviceError, PortBusyError
 from rehabdata.drivers.link import SerialLink
-
 from rehabdata.errors import UserError
 
 

@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import pytest
-from rehabdata.drivers.patient import PatientParams, VirtualPatient, movement_time, preset
-from rehabdata.drivers.physics import RobotSim
-from rehabdata.drivers.recovery import RecoveryModel
 from scipy.optimize import curve_fit
 
 from rehabdata.config import Config
+from rehabdata.drivers.patient import PatientParams, VirtualPatient, movement_time, preset
+from rehabdata.drivers.physics import RobotSim
+from rehabdata.drivers.recovery import RecoveryModel
 
 START = (0.0, 0.30)
 TARGET = (0.0, 0.44)  # a 0.14 m centre-out reach

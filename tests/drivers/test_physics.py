@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 import pytest
-from rehabdata.drivers.patient import VirtualPatient
-from rehabdata.drivers.physics import RobotSim, SimStatus
 
 from rehabdata.config import Config, serial2r_config
+from rehabdata.drivers.patient import VirtualPatient
+from rehabdata.drivers.physics import RobotSim, SimStatus
 
 
 def _cfg(base: Config, **robot) -> Config:

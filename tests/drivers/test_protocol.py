@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from rehabdata.drivers import protocol as P
 
 VECTORS = Path(P.__file__).with_name("vectors.json")

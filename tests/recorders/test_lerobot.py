@@ -9,6 +9,8 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
+from rehabdata import schema
 from rehabdata.recorders.lerobot_writer import (
     LeRobotFastWriter,
     aggregate_stats,
@@ -16,8 +18,6 @@ from rehabdata.recorders.lerobot_writer import (
     reconcile,
 )
 from rehabdata.recorders.synthetic import synthetic_frames
-
-from rehabdata import schema
 
 FPS = 250
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
+
+from rehabdata.config import Config
 from rehabdata.recorders.manifest import (
     ManifestError,
     PatientIdError,
@@ -15,8 +17,6 @@ from rehabdata.recorders.manifest import (
     validate_patient_id,
     write_manifest,
 )
-
-from rehabdata.config import Config
 
 
 @pytest.mark.parametrize("pid", ["P001", "PT-0042", "ABC123", "S2_17", "p7", "X9"])

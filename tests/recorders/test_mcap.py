@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+
+from rehabdata import schema
 from rehabdata.recorders.mcap_reader import McapFileError, read_mcap
 from rehabdata.recorders.mcap_writer import (
     BLOCKS_TOPIC,
@@ -15,8 +17,6 @@ from rehabdata.recorders.mcap_writer import (
     McapSessionWriter,
 )
 from rehabdata.recorders.synthetic import synthetic_frames
-
-from rehabdata import schema
 
 
 def _write(path, frames, events, batch=37, close=True, **kw):
