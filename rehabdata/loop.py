@@ -225,6 +225,7 @@ class LoopResult:
     ring_overflows: int = 0
     faults_seen: int = 0
     rt: dict[str, Any] = field(default_factory=dict)
+    sections: dict[str, Any] = field(default_factory=dict)
     estimator: dict[str, Any] = field(default_factory=dict)
     link: dict[str, Any] = field(default_factory=dict)
     final_torque: tuple[float, float] = (0.0, 0.0)
@@ -262,6 +263,24 @@ def timing_summary(frames: np.ndarray, rate_hz: float, skipped: int = 0) -> dict
     }
 
 
+SECTIONS = ("read", "estimate", "controller", "limiter", "send", "frame", "post")
+
+
+def section_summary(marks: np.ndarray) -> dict[str, dict[str, float]]:
+    """Median, p99 and mean (us) of each tick section from (N, 8) perf_counter_ns marks (the
+    tick's start after the wait, then the end of each of :data:`SECTIONS`)."""
+    d = np.diff(marks, axis=1) * 1e-3
+    out = {}
+    for i, name in enumerate((*SECTIONS, "total")):
+        x = d[:, i] if i < len(SECTIONS) else (marks[:, -1] - marks[:, 0]) * 1e-3
+        out[name] = {
+            "median_us": float(np.median(x)),
+            "p99_us": float(np.percentile(x, 99)),
+            "mean_us": float(np.mean(x)),
+        }
+    return out
+
+
 # --- the loop -------------------------------------------------------------------------------
 class ControlLoop:
     """The control loop over one board (see the module docstring).
@@ -285,8 +304,11 @@ class ControlLoop:
         zero: bool = True,
         rest_s: float = REST_S,
         wait_timeout_s: float = 0.5,
+        sections: bool = False,
     ) -> None:
         self.cfg = cfg
+        #: time the tick's sections (perf_counter_ns; result.sections: median/p99 us each)
+        self.sections = sections
         self.board = board
         self.rate_hz = float(rate_hz or cfg.control.rate_hz)
         if self.rate_hz <= 0:
@@ -467,6 +489,10 @@ class ControlLoop:
 
         monotonic_ns = time.monotonic_ns
         sleep = time.sleep
+        prof = self.sections
+        pc = time.perf_counter_ns
+        marks: list[tuple[int, ...]] = []
+        p0 = p1 = p2 = p3 = p4 = p5 = p6 = 0
         t_start = monotonic_ns()
         t_next = t_start
         t_prev = t_start
@@ -497,6 +523,8 @@ class ControlLoop:
                 t_ns = now
                 period_meas = now - t_prev
             t_prev = now
+            if prof:
+                p0 = pc()
             state.tick, state.t_ns = tick, t_ns
             state.t = (t_ns - t_start) * 1e-9
             # ---- flags and commands -----------------------------------------------------------
@@ -533,6 +561,8 @@ class ControlLoop:
                 s = board.wait_state(timeout_s=self.wait_timeout_s, for_cmd=board.last_sent[0])
             else:
                 s = board.latest()
+            if prof:
+                p1 = pc()
             fresh = s is not None and s.seq != last_seq
             if s is None:
                 if tick * period_ns > 1e9 * max(1.0, self.wait_timeout_s) or virtual and tick:
@@ -588,6 +618,8 @@ class ControlLoop:
             if not ok:
                 faults |= Fault.ESTIMATE_OUT_OF_BOUNDS
             state.faults, state.dt, state.paused = faults, period_meas * 1e-9, paused
+            if prof:
+                p2 = p3 = p4 = pc()
             # ---- control ----------------------------------------------------------------------
             safety = 0
             out = None
@@ -606,6 +638,8 @@ class ControlLoop:
                     f_fault[0] = faults
                     self._event(EventKind.FAULT, f"controller raised {type(e).__name__}: {e}")
                     raise
+                if prof:
+                    p3 = pc()
                 ct = out.tau
                 tau[0], tau[1] = float(ct[0]), float(ct[1])
                 if tau[0] != tau[0] or tau[1] != tau[1]:
@@ -613,6 +647,8 @@ class ControlLoop:
                     safety |= Safety.ZERO_TORQUE
                 safety |= int(getattr(out, "flags", 0))
                 tau_l, lf = limiter.apply(tau, state)
+                if prof:
+                    p4 = pc()
                 safety |= int(lf)
                 t1, t2 = float(tau_l[0]), float(tau_l[1])
                 if t1 > max_tau:
@@ -640,6 +676,8 @@ class ControlLoop:
                 enable = False
             # ---- torques out ------------------------------------------------------------------
             sent_faults = board.send_torque((t1, t2), enable)
+            if prof:
+                p5 = pc()
             if sent_faults:
                 faults |= int(sent_faults)
             if faults and not prev_faults:
@@ -698,6 +736,8 @@ class ControlLoop:
                 res.overruns += 1
             pending_skip = 0
             f_comp[0] = (monotonic_ns() - now) * 1e-3
+            if prof:
+                p6 = pc()
             if not ring.push():
                 st["ring_overflows"] = ring.overflows
             st["tick"], st["t_ns"], st["fault_flags"], st["safety_flags"] = (
@@ -726,9 +766,13 @@ class ControlLoop:
                     t_next += skip * period_ns
                     res.skipped_deadlines += skip
                     pending_skip = skip
+            if prof:
+                marks.append((p0, p1, p2, p3, p4, p5, p6, pc()))
         self._phase(LoopPhase.STOPPING)
         st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
         self._link_status()
+        if prof and marks:
+            res.sections = section_summary(np.array(marks, dtype=np.int64))
 
 
 def _todict(obj: Any) -> dict[str, Any]:
@@ -760,6 +804,7 @@ class LoopSpec:
     virtual_time: bool = False
     zero: bool = True
     board_kwargs: dict[str, Any] = field(default_factory=dict)
+    sections: bool = False
 
 
 def build_loop(spec: LoopSpec, shm: LoopShm, board: Any = None) -> ControlLoop:
@@ -781,6 +826,7 @@ def build_loop(spec: LoopSpec, shm: LoopShm, board: Any = None) -> ControlLoop:
         seconds=spec.seconds,
         virtual_time=spec.virtual_time,
         zero=spec.zero,
+        sections=spec.sections,
     )
 
 

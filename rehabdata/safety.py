@@ -459,6 +459,8 @@ class SafetyLimiter:
         return t0, t1, (fl | bit) if hit else fl
 
     def _wall1(self, t0, t1, fl, bit, depth, g0, g1, rate):
+        if rate >= 0.0 and not depth > 0:
+            return t0, t1, fl  # not moving towards the limit and outside the wall: no-op
         t0, t1, fl = self._brake1(t0, t1, fl, bit, depth, g0, g1, rate)
         if not depth > 0:
             return t0, t1, fl
