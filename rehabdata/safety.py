@@ -188,6 +188,9 @@ class SafetyLimiter:
         self._centre_q = tuple(
             float(v) for v in np.ravel(self.robot.inverse_kinematics(self.ws.c, check=False))
         )
+        # braking deceleration of a joint wall (g a unit vector: _brake1's acc, same floats)
+        cap = self.tau_max * 1.0 / 1.0
+        self._acc_joint = max(cap - self.tau_hold * (1.0 + 0.0), 0.1 * cap) / self.inertia
         self.estopped = False
         self.count = 0
 
@@ -557,12 +560,23 @@ class SafetyLimiter:
             t0, t1 = t0 * (tm / m), t1 * (tm / m)
             fl |= int(Safety.TORQUE_LIMIT)
         # 4. joint walls, stop walls, per-joint clip
+        # (a joint wall is a no-op outside it unless moving towards the limit faster than
+        # 0.8 v_max: that cheap test first, the same floats as _brake1, then the full wall)
         mg, lo, hi = self.margin, self._lo, self._hi
         jw = int(Safety.JOINT_WALL)
-        t0, t1, fl = self._wall1(t0, t1, fl, jw, lo[0] + mg - q0, 1.0, 0.0, w0)
-        t0, t1, fl = self._wall1(t0, t1, fl, jw, q0 - (hi[0] - mg), -1.0, -0.0, -w0)
-        t0, t1, fl = self._wall1(t0, t1, fl, jw, lo[1] + mg - q1, 0.0, 1.0, w1)
-        t0, t1, fl = self._wall1(t0, t1, fl, jw, q1 - (hi[1] - mg), -0.0, -1.0, -w1)
+        ja, rsv, sqrt = 2.0 * self._acc_joint, self.reserve, math.sqrt
+        d = lo[0] + mg - q0
+        if d > 0 or (w0 < 0 and -w0 > 0.8 * sqrt(ja * max(mg - d - rsv, 0.0))):
+            t0, t1, fl = self._wall1(t0, t1, fl, jw, d, 1.0, 0.0, w0)
+        d = q0 - (hi[0] - mg)
+        if d > 0 or (w0 > 0 and w0 > 0.8 * sqrt(ja * max(mg - d - rsv, 0.0))):
+            t0, t1, fl = self._wall1(t0, t1, fl, jw, d, -1.0, -0.0, -w0)
+        d = lo[1] + mg - q1
+        if d > 0 or (w1 < 0 and -w1 > 0.8 * sqrt(ja * max(mg - d - rsv, 0.0))):
+            t0, t1, fl = self._wall1(t0, t1, fl, jw, d, 0.0, 1.0, w1)
+        d = q1 - (hi[1] - mg)
+        if d > 0 or (w1 > 0 and w1 > 0.8 * sqrt(ja * max(mg - d - rsv, 0.0))):
+            t0, t1, fl = self._wall1(t0, t1, fl, jw, d, -0.0, -1.0, -w1)
         if self._fivebar:
             t0, t1, fl = self._stop_walls1(t0, t1, fl, fk, (j00, j01, j10, j11), w0, w1)
         if t0 > tm or t0 < -tm or t1 > tm or t1 < -tm:
