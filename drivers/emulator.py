@@ -67,6 +67,10 @@ _EVENT_DEFAULT_S = {"disconnect": 0.3, "reset": 0.0, "stuck_encoder": 1.0, "imu_
 _RATES = ("bitflip", "drop", "delay", "delay_ms")
 
 
+#: a shown dot that moved less than this since the last update is pursued, not re-reached
+PURSUIT_JUMP_M = 5e-3
+
+
 class FaultSpecError(UserError):
     """An --inject SPEC cannot be parsed."""
 
@@ -901,11 +905,14 @@ class FirmwareEmulator:
                 self._send_state()
 
     def show_target(self, xy: Any) -> None:
-        """Tell the virtual patient what the screen shows (None: nothing)."""
+        """Tell the virtual patient what the screen shows (None: nothing).
+
+        A dot that moved less than :data:`PURSUIT_JUMP_M` since the last call is a moving
+        target: the patient pursues it (``track_target``) instead of planning a new reach."""
         patient = getattr(self.sim, "patient", None)
         if patient is not None:
             with self.lock:
-                patient.show_target(None if xy is None else np.asarray(xy, float))
+                show_to_patient(patient, xy, self.sim.t, self)
 
     # -- results -----------------------------------------------------------------------------
     def max_torque_after_link_loss_ms(self) -> float:
@@ -947,6 +954,23 @@ def emulator_for(cfg: Config | None = None, *, seed: int = 0, **kw: Any) -> Firm
         patient = None
     sim = RobotSim(cfg, patient=patient, seed=seed)
     return FirmwareEmulator(sim, cfg, seed=seed, **kw)
+
+
+def show_to_patient(patient: Any, xy: Any, t: float, memo: Any) -> None:
+    """Show ``xy`` (or nothing) to a virtual patient at simulated time ``t``; ``memo`` keeps the
+    last shown position (attribute ``_shown``) to tell a moving dot from a new target."""
+    last = getattr(memo, "_shown", None)
+    if xy is None:
+        memo._shown = None
+        patient.show_target(None, t=t)
+        return
+    xy = np.asarray(xy, dtype=float)
+    track = getattr(patient, "track_target", None)
+    if last is not None and track is not None and np.hypot(*(xy - last)) < PURSUIT_JUMP_M:
+        track(xy, t=t)
+    elif last is None or np.hypot(*(xy - last)) > 1e-9:
+        patient.show_target(xy, t=t)
+    memo._shown = xy
 
 
 __all__ = [

@@ -201,21 +201,13 @@ class _SimSessionController:
     def __init__(self, runner: Any, patient: Any, sim: Any, shm: Any, virtual: bool) -> None:
         self.runner, self.patient, self.sim, self.shm = runner, patient, sim, shm
         self.virtual = virtual
-        self._last: np.ndarray | None = None
+        self._shown: np.ndarray | None = None
         runner.on_screen = self._show
 
     def _show(self, xy: Any) -> None:
-        if xy is None:
-            self._last = None
-            self.patient.show_target(None, t=self.sim.t)
-            return
-        xy = np.asarray(xy, dtype=float)
-        track = getattr(self.patient, "track_target", None)
-        if self._last is not None and track is not None and np.hypot(*(xy - self._last)) < 5e-3:
-            track(xy, t=self.sim.t)  # a moving dot: pursue it
-        elif self._last is None or np.hypot(*(xy - self._last)) > 1e-9:
-            self.patient.show_target(xy, t=self.sim.t)
-        self._last = xy
+        from rehabdata.drivers.emulator import show_to_patient
+
+        show_to_patient(self.patient, xy, self.sim.t, self)
 
     def __getattr__(self, name: str) -> Any:  # set_params etc. go to the runner
         return getattr(self.runner, name)

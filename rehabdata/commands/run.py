@@ -46,24 +46,68 @@ TIMING_KEYS = (
 
 # --- extension points --------------------------------------------------------------------------
 def add_controller_options(p: argparse.ArgumentParser) -> None:
-    """Options that choose the controller (the plan runner adds its own here)."""
+    """Options that choose the controller: a plan (file or one exercise block) or a hold."""
+    p.add_argument("--plan", metavar="FILE", help="TOML session plan, e.g. plans/home-week1.toml")
+    p.add_argument("--exercise", help="one exercise block: centre_out, square, circle, ...")
+    p.add_argument("--level", type=int, help="assistance level 1-4 of --exercise (default 3)")
     p.add_argument(
         "--hold",
         action="store_true",
-        help="softly hold the start pose instead of the default zero torque",
+        help="no plan: softly hold the start pose instead of the default zero torque",
     )
+
+
+def plan_controller(cfg: Config, plan: dict[str, Any], seed: int = 0) -> Any:
+    """Loop plug-in (built in the control process): the plan runner of a plan dict."""
+    from rehabdata.plan import PlanRunner, plan_from_dict
+
+    return PlanRunner(cfg, plan_from_dict(plan, "plan"), seed=seed)
+
+
+def _plan_dict(args: argparse.Namespace, cfg: Config) -> dict[str, Any] | None:
+    """The plan of these options as a plan dict, validated here (before any torque)."""
+    if args.plan is None and args.exercise is None:
+        if args.level is not None:
+            raise UserError("--level goes with --exercise")
+        return None
+    import tomllib
+    from pathlib import Path
+
+    from rehabdata.plan import build_plan
+
+    # with a plan, --seconds bounds the run; with one exercise it is the block's length
+    seconds = None if args.plan else args.seconds
+    runner = build_plan(cfg, args.plan, args.exercise, args.level, seconds, seed=args.seed)
+    if args.plan:
+        return tomllib.loads(Path(args.plan).read_text(encoding="utf-8"))
+    b = runner.plan.blocks[0]
+    block: dict[str, Any] = {"exercise": b.exercise, "level": b.level}
+    if b.seconds is not None:
+        block["seconds"] = b.seconds
+    else:
+        block["repetitions"] = b.repetitions
+    return {"name": runner.plan.name, "block": [block]}
 
 
 def controller_spec(args: argparse.Namespace, cfg: Config) -> PluginSpec:
     """The controller plug-in for these options (built inside the control process)."""
+    plan = _plan_dict(args, cfg)
+    if plan is not None:
+        if args.hold:
+            raise UserError("--hold and a plan exclude each other")
+        return ("rehabdata.commands.run:plan_controller", {"plan": plan, "seed": args.seed})
     return (DEFAULT_CONTROLLER, {"mode": "hold" if args.hold else "zero"})
 
 
 def extra_figures(
     args: argparse.Namespace, cfg: Config, frames: np.ndarray, events: list[dict[str, Any]]
 ) -> dict[str, Any]:
-    """Keys beyond the timing figures (e.g. tracking error of a plan)."""
-    return {}
+    """Keys beyond the timing figures: a plan's tracking error, torques, forces, safety."""
+    if args.plan is None and args.exercise is None:
+        return {}
+    from rehabdata.plan import summary
+
+    return summary(frames, events)
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -167,10 +211,17 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.sim:
         raise UserError("only --sim is supported so far: add --sim to run on the simulator")
     cfg = with_rate(load_config(args.config), args.rate)
+    controller = controller_spec(args, cfg)
+    if args.seconds is None:
+        args.seconds = 10.0
+        if args.plan is not None:
+            from rehabdata.plan import build_plan
+
+            args.seconds = build_plan(cfg, args.plan).expected_duration * 1.2 + 5.0
     frames, events, info = run_sim(
         cfg,
         args.seconds,
-        controller=controller_spec(args, cfg),
+        controller=controller,
         realtime=False if args.no_realtime else None,
         virtual=args.virtual,
         faults=args.faults,
@@ -256,7 +307,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the real-time control loop (on the simulator: --sim)")
     p.add_argument("--sim", action="store_true", help="the simulator over a pseudo-terminal")
     p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default: config)")
-    p.add_argument("--seconds", type=float, default=10.0, metavar="S", help="run time (10)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        metavar="S",
+        help="run time (default 10 s, or the whole plan); with --exercise, the block's length",
+    )
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
     p.add_argument(
         "--virtual", action="store_true", help="lock-step virtual time (as fast as possible)"

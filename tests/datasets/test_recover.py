@@ -22,6 +22,8 @@ from rehabdata.recorders.synthetic import synthetic_frames
 from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
 
 PLAN = {"exercise": "centre_out", "level": 1, "seconds": 12}
+#: long enough that the recorder is still writing when it is killed (it drains ~20k frames/s)
+LONG_PLAN = {**PLAN, "seconds": 120}
 
 
 def _trials(fr):
@@ -112,8 +114,12 @@ def _recorder_crash_run(tmp_path, seed, delay):
     rec.start()
     while not (folder / "manifest.json").exists():
         time.sleep(0.01)
-    feed = ctx.Process(target=_feeder_main, args=(shm.name, cfg.to_dict(), PLAN, seed, False))
+    first = ctx.Event()  # set by the producer once its first frame is in the ring
+    feed = ctx.Process(
+        target=_feeder_main, args=(shm.name, cfg.to_dict(), LONG_PLAN, seed, False, first)
+    )
     feed.start()
+    assert first.wait(60)
     time.sleep(delay)
     os.kill(rec.pid, signal.SIGKILL)
     rec.join()
@@ -129,14 +135,13 @@ def _recorder_crash_run(tmp_path, seed, delay):
 def test_crash_kill_recorder(tmp_path):
     """kill -9 the recorder at random moments (10 runs): at most ~1 s of frames lost."""
     rng = np.random.default_rng(6)
-    expected, _ = frames_for_plan(Config(), PLAN, seed=0)
     losses = []
     for run in range(10):
         folder, consumed, code = _recorder_crash_run(tmp_path, run, float(rng.uniform(0.05, 0.6)))
         assert code == -signal.SIGKILL
         assert read_manifest(folder)["status"] == "recording"
         recover_session(folder)
-        exp, _ = frames_for_plan(Config(), PLAN, seed=run)
+        exp, _ = frames_for_plan(Config(), LONG_PLAN, seed=run)
         s = _check_recovered(folder, exp)
         n = len(s.frames)
         if consumed and n:
@@ -144,7 +149,6 @@ def test_crash_kill_recorder(tmp_path):
             losses.append(lost_s)
             assert lost_s <= 1.02  # 0.75 s chunk + 64-frame drain batch
     sys.stderr.write(f"recorder kill: lost {np.round(losses, 3).tolist()} s\n")
-    del expected
 
 
 @pytest.mark.slow
