@@ -10,8 +10,9 @@ recorded through the real stack in lock-step virtual time, in one worker process
       → shared-memory ring → drained once a simulated second by the recorder's ``drain_once``
       → SessionWriter (session.mcap, lerobot/, manifest.json)
 
-The screen the patient sees (the plan runner's target) goes to the virtual patient in steps, as
-in :mod:`rehabdata.sim_session`. Sessions carry their simulated dates (``started_utc``): three a
+The stack is :func:`rehabdata.session.sim_control_loop`, the same one ``rehab record --sim``
+runs; the screen the patient sees (the plan runner's target) goes to the virtual patient as in
+a recorded session (a moving dot is pursued). Sessions carry their simulated dates (``started_utc``): three a
 week on spread-out days ending today; the worsening patient misses some, so the adherence alert
 shows. Sessions run in parallel worker processes (``jobs``). Each worker also analyses the
 session it recorded (:func:`rehabdata.analysis.scores.analyze_session`); the parent indexes the
@@ -38,13 +39,13 @@ from typing import Any
 import numpy as np
 
 from rehabdata.errors import UserError
+from rehabdata.session import SimSessionController
 
 PROFILES = ("improving", "stable", "worsening")
 MARKER = "demo.json"
 BASELINE = "moderate"
 #: share of a worsening patient's sessions that are missed (every n-th from the second week)
 MISS_EVERY = 4
-SCREEN_STEP_M = 0.02
 DRAIN_EVERY_TICKS = 250
 #: centre-out reaches with a shorter hold and rest than the defaults
 REACH = {"hold": 0.3, "rest": 0.2}
@@ -161,32 +162,19 @@ def programme(
 
 
 # --- one session through the real stack (in a worker process) ----------------------------------
-class _ScreenAndRecorder:
-    """The loop's controller: the plan runner, plus the two things a session process does
-    beside the loop in production: the screen shows the target to the (virtual) patient, and
-    the recorder drains the ring into the writers (here once a simulated second)."""
+class _ScreenAndRecorder(SimSessionController):
+    """The loop's controller in a demo worker: the session's plan runner with the patient's eyes
+    (:class:`rehabdata.session.SimSessionController`), plus the recorder's work done in
+    process: the ring is drained into the writers once a simulated second."""
 
     def __init__(self, runner: Any, patient: Any, sim: Any, shm: Any, writer: Any) -> None:
         from rehabdata.recorders.process import drain_once
 
-        self.runner, self.patient, self.sim, self.shm, self.writer = (
-            runner,
-            patient,
-            sim,
-            shm,
-            writer,
-        )
+        super().__init__(runner, patient, sim, shm, virtual=False)
+        self.writer = writer
         self._drain = drain_once
         self.ticks = [-1, 0]
-        self._shown: np.ndarray | None = None
         self._n = 0
-        runner.on_screen = self._show
-
-    def _show(self, xy: Any) -> None:
-        last = self._shown
-        if xy is None or last is None or float(np.hypot(*(np.asarray(xy) - last))) >= SCREEN_STEP_M:
-            self._shown = None if xy is None else np.array(xy, float)
-            self.patient.show_target(self._shown, t=self.sim.t)
 
     def drain(self) -> None:
         while self._drain(self.shm, self.writer, None, self.ticks):
@@ -202,17 +190,12 @@ class _ScreenAndRecorder:
 def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None = None) -> dict:
     """Record one session of ``spec`` into ``out`` and analyse it; returns a summary."""
     from rehabdata.config import Config, config_from_dict
-    from rehabdata.drivers.board import BoardDriver
-    from rehabdata.drivers.emulator import FirmwareEmulator
     from rehabdata.drivers.patient import VirtualPatient
-    from rehabdata.drivers.physics import RobotSim
-    from rehabdata.loop import ControlLoop
     from rehabdata.plan import PlanRunner, plan_from_dict
     from rehabdata.recorders.manifest import new_session_id
     from rehabdata.recorders.session_writer import SessionWriter
     from rehabdata.ring import LoopShm
-    from rehabdata.safety import SafetyLimiter
-    from rehabdata.session import session_folder
+    from rehabdata.session import session_folder, sim_control_loop
 
     t0, c0 = time.perf_counter(), time.process_time()
     cfg = config_from_dict(cfg_dict) if cfg_dict else Config()
@@ -232,11 +215,6 @@ def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None 
     plan_keys = {k: v for k, v in spec["plan"].items() if k != "prescription"}
     runner = PlanRunner(cfg, plan_from_dict(plan_keys, plan["name"]), seed=spec["seed"])
     patient = VirtualPatient(params, seed=spec["seed"])
-    q0 = runner.robot.inverse_kinematics(runner.ws.c)
-    sim = RobotSim(cfg, patient=patient, seed=spec["seed"], q0=q0)
-    emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode="lockstep", seed=spec["seed"])
-    url = emu.start()
-    board = BoardDriver(url, cfg, clock=emu)
     shm = LoopShm.create(int(cfg.control.ring_frames))
     writer = SessionWriter(
         folder,
@@ -247,17 +225,16 @@ def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None 
         fsync=False,
         started_utc=started.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
     )
-    ctl = _ScreenAndRecorder(runner, patient, sim, shm, writer)
+    ctl: _ScreenAndRecorder | None = None
+    emu = None
+
+    def wrap(sim: Any) -> _ScreenAndRecorder:
+        nonlocal ctl
+        ctl = _ScreenAndRecorder(runner, patient, sim, shm, writer)
+        return ctl
+
     try:
-        loop = ControlLoop(
-            cfg,
-            board,
-            shm=shm,
-            controller=ctl,
-            limiter=SafetyLimiter(cfg, runner.robot, runner.ws),
-            virtual_time=True,
-            seconds=runner.expected_duration * 1.5 + 10.0,
-        )
+        loop, emu = sim_control_loop(cfg, runner, patient, shm, seed=spec["seed"], controller=wrap)
         res = loop.run()
         ctl.drain()
         writer.ring_overflows = shm.frames.overflows
@@ -272,7 +249,8 @@ def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None 
     finally:
         if not writer.closed:
             writer.close("interrupted")
-        emu.stop()
+        if emu is not None:
+            emu.stop()
         shm.close()
         shm.unlink()
     t_rec = time.perf_counter() - t0

@@ -8,7 +8,7 @@ process (a simulator run or synthetic data) through the real writers; :func:`run
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -192,7 +192,7 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
     return {"name": f"{block['exercise']} level {block['level']}", "block": [block]}
 
 
-class _SimSessionController:
+class SimSessionController:
     """The plan runner as the loop's controller, plus the patient's eyes: what the screen shows
     goes to the virtual patient at once (same process, so virtual time stays exact). In virtual
     time it also waits while the ring is nearly full, so the recorder never loses a frame (a
@@ -220,26 +220,65 @@ class _SimSessionController:
         return self.runner.step(state, dt)
 
 
+def sim_control_loop(
+    cfg: Any,
+    runner: Any,
+    patient: Any,
+    shm: Any,
+    *,
+    seed: int = 0,
+    realtime: bool = False,
+    controller: Callable[[Any], Any] | None = None,
+) -> tuple[Any, Any]:
+    """The real control stack around a simulated robot: the firmware emulator (physics and
+    ``patient``) behind the wire protocol and the board driver, the control loop with the plan
+    ``runner`` (or ``controller(sim)``, a wrapper around it) and the safety limiter, writing
+    frames into ``shm``. Returns ``(loop, emulator)``; the caller runs ``loop.run()`` and stops
+    the emulator.
+
+    Virtual time (default): the emulator steps in lock-step with the loop over the in-process
+    ``direct`` transport, as fast as the machine allows. ``realtime``: the emulator runs its own
+    1 kHz clock behind a pseudo-terminal and the loop keeps absolute deadlines.
+    """
+    from rehabdata.drivers.board import BoardDriver
+    from rehabdata.drivers.emulator import FirmwareEmulator
+    from rehabdata.drivers.physics import RobotSim
+    from rehabdata.loop import ControlLoop
+    from rehabdata.safety import SafetyLimiter
+
+    q0 = runner.robot.inverse_kinematics(runner.ws.c)
+    sim = RobotSim(cfg, patient=patient, seed=seed, q0=q0)
+    if realtime:
+        emu = FirmwareEmulator(sim, cfg, transport="pty", time_mode="wall", seed=seed)
+    else:
+        emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode="lockstep", seed=seed)
+    url = emu.start()
+    try:
+        board = BoardDriver(url, cfg) if realtime else BoardDriver(url, cfg, clock=emu)
+        loop = ControlLoop(
+            cfg,
+            board,
+            shm=shm,
+            controller=controller(sim) if controller else runner,
+            limiter=SafetyLimiter(cfg, runner.robot, runner.ws),
+            virtual_time=not realtime,
+            seconds=runner.expected_duration * 1.5 + 10.0,
+        )
+    except BaseException:
+        emu.stop()
+        raise
+    return loop, emu
+
+
 def _sim_control_main(
     shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, patient: Any = None
 ) -> None:
-    """The control process of a simulated session: the firmware emulator (physics + virtual
-    patient) behind the real wire protocol and board driver, the real control loop with the
-    plan runner and the safety limiter, frames into the shared-memory ring.
-
-    Virtual time (default): the emulator steps in lock-step with the loop, as fast as the
-    machine allows. ``realtime``: the emulator runs its own 1 kHz clock and the loop keeps
-    absolute deadlines.
-    """
+    """The control process of a simulated session (:func:`sim_control_loop`), frames into the
+    shared-memory ring for the recorder process."""
     from rehabdata.config import config_from_dict
-    from rehabdata.drivers.board import BoardDriver
-    from rehabdata.drivers.emulator import FirmwareEmulator
     from rehabdata.drivers.patient import VirtualPatient
-    from rehabdata.drivers.physics import RobotSim
-    from rehabdata.loop import ControlLoop
     from rehabdata.plan import PlanRunner, plan_from_dict
     from rehabdata.ring import LoopPhase, LoopShm
-    from rehabdata.safety import SafetyLimiter
 
     cfg = config_from_dict(cfg_dict)
     shm = LoopShm.attach(shm_name)
@@ -247,24 +286,10 @@ def _sim_control_main(
     try:
         runner = PlanRunner(cfg, plan_from_dict(plan_dict(plan), "plan"), seed=seed)
         vp = VirtualPatient(patient, seed=seed)
-        sim = RobotSim(cfg, patient=vp, seed=seed, q0=runner.robot.inverse_kinematics(runner.ws.c))
-        # lock-step: the in-process direct transport; wall clock: a pseudo-terminal, which the
-        # driver opens like /dev/ttyACM0 while the emulator's own 1 kHz thread runs the physics
-        if realtime:
-            emu = FirmwareEmulator(sim, cfg, transport="pty", time_mode="wall", seed=seed)
-        else:
-            emu = FirmwareEmulator(sim, cfg, transport="direct", time_mode="lockstep", seed=seed)
-        url = emu.start()
-        board = BoardDriver(url, cfg) if realtime else BoardDriver(url, cfg, clock=emu)
-        loop = ControlLoop(
-            cfg,
-            board,
-            shm=shm,
-            controller=_SimSessionController(runner, vp, sim, shm, virtual=not realtime),
-            limiter=SafetyLimiter(cfg, runner.robot, runner.ws),
-            virtual_time=not realtime,
-            seconds=runner.expected_duration * 1.5 + 10.0,
-        )
+        loop, emu = sim_control_loop(
+            cfg, runner, vp, shm, seed=seed, realtime=realtime,
+            controller=lambda sim: SimSessionController(runner, vp, sim, shm, not realtime),
+        )  # fmt: skip
         res = loop.run(realtime=realtime)
         if res.error:
             shm.set_error(str(res.error))
