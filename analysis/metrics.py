@@ -15,6 +15,7 @@ standard; :data:`FILTER_DESCRIPTION` says which filter was used and is stored wi
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -69,6 +70,15 @@ def _fs(fs: float) -> float:
 # --------------------------------------------------------------------------------- filtering
 
 
+@functools.lru_cache(maxsize=32)
+def _butter(order: int, wn: float) -> tuple[np.ndarray, np.ndarray]:
+    """Butterworth coefficients, designed once per (order, normalised cut-off): every trial of a
+    session uses the same filter, and the design costs more than the filtering."""
+    b, den = signal.butter(order, wn)
+    b.flags.writeable = den.flags.writeable = False
+    return b, den
+
+
 def lowpass(x, fs: float, fc: float = FILTER_FC, order: int = FILTER_ORDER) -> np.ndarray:
     """Zero-phase Butterworth low-pass along axis 0 (``scipy.signal.butter`` + ``filtfilt``).
 
@@ -82,7 +92,7 @@ def lowpass(x, fs: float, fc: float = FILTER_FC, order: int = FILTER_ORDER) -> n
         raise MetricError(f"low-pass filter needs at least 3 samples, got {a.shape[0]}")
     if not 0 < fc < fs / 2:
         raise MetricError(f"cut-off fc = {fc} Hz must lie in (0, fs/2 = {fs / 2} Hz)")
-    b, den = signal.butter(order, fc / (fs / 2))
+    b, den = _butter(order, fc / (fs / 2))
     padlen = min(3 * max(len(b), len(den)), a.shape[0] - 1)
     return signal.filtfilt(b, den, a, axis=0, padlen=padlen)
 
