@@ -11,13 +11,13 @@ recorded through the real stack in lock-step virtual time, in one worker process
       → SessionWriter (session.mcap, lerobot/, manifest.json)
 
 The stack is :func:`rehabdata.session.sim_control_loop`, the same one ``rehab record --sim``
-runs; the screen the patient sees (the plan runner's target) goes to the virtual patient as in
-a recorded session (a moving dot is pursued). Sessions carry their simulated dates (``started_utc``): three a
-week on spread-out days ending today; the worsening patient misses some, so the adherence alert
-shows. Sessions run in parallel worker processes (``jobs``). Each worker also analyses the
-session it recorded (:func:`rehabdata.analysis.scores.analyze_session`); the parent indexes the
-catalog, stores the analyses, computes each patient's progress, builds the dashboard and saves
-one Rerun replay.
+runs; the screen the patient sees (the plan runner's target) goes to the virtual patient as in a
+recorded session (a moving dot is pursued). Sessions carry their simulated dates
+(``started_utc``): three a week on spread-out days ending today; the worsening patient misses
+some, so the adherence alert shows. Sessions run in parallel worker processes (``jobs``). Each
+worker also analyses the session it recorded
+(:func:`rehabdata.analysis.scores.analyze_session`); the parent indexes the catalog, stores the
+analyses, computes each patient's progress, builds the dashboard and saves one Rerun replay.
 
 Output folder: ``OUT/<patient>/<session-id>/`` (the data folder), ``OUT/catalog.sqlite``,
 ``OUT/site/index.html``, ``OUT/replay.rrd`` and ``OUT/demo.json`` (the marker and summary). An
