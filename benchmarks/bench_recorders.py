@@ -24,6 +24,8 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_HOME", tempfile.mkdtemp(prefix="rehab-hf-"))
+# the stock writer's per-row `datasets.map` progress bar would bury the figures
+os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
 
 RATE = 250
 # `python -m benchmarks` puts the repository root on sys.path, where the folder `datasets/` would
