@@ -101,22 +101,12 @@ def write_session_from_frames(
 def frames_for_plan(
     cfg: Any, plan: dict[str, Any], seed: int = 0
 ) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    """Frames and events of a simulated session for ``plan`` (``exercise``, ``level``,
-    ``seconds``), produced in process.
-
-    Uses the closed-loop simulator harness ``rehabdata.sim_session`` when present, otherwise the
-    kinematic centre-out reach model of :mod:`rehabdata.analysis.reach_sim`.
+    """Precomputed frames and events for ``plan`` (``level``, ``seconds``) from the kinematic
+    centre-out reach model of :mod:`rehabdata.analysis.reach_sim`: reproducible bit for bit, for
+    the test producer :func:`_feeder_main` (sessions come from :func:`sim_control_loop`).
     """
     seconds = float(plan.get("seconds", 60.0))
     level = int(plan.get("level", 0))
-    try:
-        from rehabdata import sim_session  # type: ignore[attr-defined]
-
-        run = getattr(sim_session, "simulate_frames", None)
-        if run is not None:
-            return run(cfg, plan, seed=seed)
-    except ImportError:
-        pass
     from rehabdata.analysis.reach_sim import session_frames
 
     trial_s, rest_s = 3.0, 0.4
@@ -135,7 +125,6 @@ def _feeder_main(
     Virtual time waits when the ring is full (it has no deadline); ``realtime`` paces frames at
     the control rate with absolute deadlines and drops (counts) on a full ring, as the loop does.
     """
-    import time
 
     from rehabdata.config import config_from_dict
     from rehabdata.ring import LoopPhase, LoopShm
@@ -324,7 +313,6 @@ def run_session(
     Returns the final manifest. If the recorder dies, the manifest is marked ``interrupted``.
     """
     import multiprocessing as mp
-    import time
 
     from rehabdata.config import Config
     from rehabdata.recorders.manifest import finish_manifest, new_session_id, read_manifest

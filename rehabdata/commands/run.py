@@ -64,12 +64,13 @@ def plan_controller(cfg: Config, plan: dict[str, Any], seed: int = 0) -> Any:
     return PlanRunner(cfg, plan_from_dict(plan, "plan"), seed=seed)
 
 
-def _plan_dict(args: argparse.Namespace, cfg: Config) -> dict[str, Any] | None:
-    """The plan of these options as a plan dict, validated here (before any torque)."""
+def _plan_dict(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any] | None, float]:
+    """The plan of these options as a plan dict, validated here (before any torque), and its
+    expected duration in seconds (0 without a plan)."""
     if args.plan is None and args.exercise is None:
         if args.level is not None:
             raise UserError("--level goes with --exercise")
-        return None
+        return None, 0.0
     import tomllib
     from pathlib import Path
 
@@ -79,19 +80,23 @@ def _plan_dict(args: argparse.Namespace, cfg: Config) -> dict[str, Any] | None:
     seconds = None if args.plan else args.seconds
     runner = build_plan(cfg, args.plan, args.exercise, args.level, seconds, seed=args.seed)
     if args.plan:
-        return tomllib.loads(Path(args.plan).read_text(encoding="utf-8"))
+        return tomllib.loads(Path(args.plan).read_text(encoding="utf-8")), runner.expected_duration
     b = runner.plan.blocks[0]
     block: dict[str, Any] = {"exercise": b.exercise, "level": b.level}
     if b.seconds is not None:
         block["seconds"] = b.seconds
     else:
         block["repetitions"] = b.repetitions
-    return {"name": runner.plan.name, "block": [block]}
+    return {"name": runner.plan.name, "block": [block]}, runner.expected_duration
 
 
-def controller_spec(args: argparse.Namespace, cfg: Config) -> PluginSpec:
-    """The controller plug-in for these options (built inside the control process)."""
-    plan = _plan_dict(args, cfg)
+def controller_spec(
+    args: argparse.Namespace, cfg: Config, plan: dict[str, Any] | None = None
+) -> PluginSpec:
+    """The controller plug-in for these options (built inside the control process); ``plan``:
+    the options' plan dict when the caller already has it."""
+    if plan is None:
+        plan, _ = _plan_dict(args, cfg)
     if plan is not None:
         if args.hold:
             raise UserError("--hold and a plan exclude each other")
@@ -211,13 +216,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.sim:
         raise UserError("only --sim is supported so far: add --sim to run on the simulator")
     cfg = with_rate(load_config(args.config), args.rate)
-    controller = controller_spec(args, cfg)
+    plan, expected_s = _plan_dict(args, cfg)
+    controller = controller_spec(args, cfg, plan)
     if args.seconds is None:
-        args.seconds = 10.0
-        if args.plan is not None:
-            from rehabdata.plan import build_plan
-
-            args.seconds = build_plan(cfg, args.plan).expected_duration * 1.2 + 5.0
+        args.seconds = expected_s * 1.2 + 5.0 if args.plan is not None else 10.0
     frames, events, info = run_sim(
         cfg,
         args.seconds,
