@@ -131,11 +131,13 @@ class ControlConfig:
 
     rate_hz: float = spec(250.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate")
     spin_us: float = spec(
-        1000.0,
+        3600.0,
         lo=0.0,
-        hi=5000.0,
+        hi=100_000.0,
         unit="us",
-        doc="sleep until this long before each deadline, then spin",
+        doc="sleep until this long before each deadline, then spin (capped to leave a tenth "
+        "of the period, 300 us at least, to sleep); a long spin keeps the tick's caches warm "
+        "and costs most of one CPU core",
     )
     ramp_s: float = spec(0.5, lo=0.0, hi=10.0, unit="s", doc="torque ramp-in at start")
     stale_ms: float = spec(

@@ -334,11 +334,16 @@ class ImpedanceController:
         """:meth:`joint_torques` in plain floats. Uses ``state.jacobian`` (``p_dot = J q_dot``,
         computed by the loop's handle kinematics at the same ``q``) when the state has one, so
         the tick does not evaluate the kinematics twice; otherwise the robot model's."""
-        jac = getattr(state, "jacobian", None)
-        if jac is None:
-            t = self.joint_torques(state, np.array([f0, f1]))
-            return float(t[0]), float(t[1])
-        j00, j01, j10, j11 = float(jac[0, 0]), float(jac[0, 1]), float(jac[1, 0]), float(jac[1, 1])
+        kin = getattr(state, "kin", None)
+        if kin is not None and kin.ok:  # the loop's kinematics at state.q, in plain floats
+            j00, j01, j10, j11 = kin.j00, kin.j01, kin.j10, kin.j11
+        else:
+            jac = getattr(state, "jacobian", None)
+            if jac is None:
+                t = self.joint_torques(state, np.array([f0, f1]))
+                return float(t[0]), float(t[1])
+            j00, j01 = float(jac[0, 0]), float(jac[0, 1])
+            j10, j11 = float(jac[1, 0]), float(jac[1, 1])
         t0 = j00 * f0 + j10 * f1
         t1 = j01 * f0 + j11 * f1
         imp, r = self.cfg.impedance, self.cfg.robot

@@ -218,6 +218,8 @@ class JointKalman:
         self._F = transition(dt)
         self._Q = process_noise(dt, noise)
         self._K_abs = np.abs(self.ss.K)
+        self._fq = {dt: (self._F, self._Q)}  # (F, Q) of each dt the full filter has seen
+        self._r00, self._r11 = float(self._R[0, 0]), float(self._R[1, 1])
         # plain-float constants of the fast path
         self._dt, self._hdt2, self._r = dt, 0.5 * dt * dt, noise.imu_radius
         K = self.ss.K
@@ -321,31 +323,39 @@ class JointKalman:
         st.full_steps += 1
         self.fast = False
         nominal = abs(dt - self._dt) <= self.dt_tolerance * self._dt
-        if dt == self._dt:
-            F, Q = self._F, self._Q
-        else:
-            F, Q = transition(dt), process_noise(dt, self.noise)
+        FQ = self._fq.get(dt)
+        if FQ is None:  # board times are whole microseconds: a few dts recur, keep them
+            if len(self._fq) >= 64:
+                self._fq.clear()
+                self._fq[self._dt] = (self._F, self._Q)
+            FQ = self._fq[dt] = (transition(dt), process_noise(dt, self.noise))
         kf.x = np.array([[self.theta], [self.omega], [self.alpha], [self.bias]])
-        kf.predict(F=F, Q=Q)
-        z = np.array([[angle], [accel]])
-        have = np.isfinite(z[:, 0])
-        H, R = self._H, self._R
-        y = z[:, 0] - (H @ kf.x)[:, 0]
-        S = H @ kf.P @ H.T + R
-        use = have.copy()
+        kf.predict(F=FQ[0], Q=FQ[1])
+        # the innovation and its covariance in plain floats: H = [[1, 0, 0, 0], [0, 0, r, 1]]
+        x, P, r = kf.x, kf.P, self._r
+        y = (angle - float(x[0, 0]), accel - (r * float(x[2, 0]) + float(x[3, 0])))
+        p02, p03, p22, p23 = float(P[0, 2]), float(P[0, 3]), float(P[2, 2]), float(P[2, 3])
+        s00 = float(P[0, 0]) + self._r00
+        s01 = r * p02 + p03
+        s11 = r * r * p22 + 2.0 * r * p23 + float(P[3, 3]) + self._r11
+        sdiag = (s00, s11)
+        have = [angle == angle, accel == accel]  # not NaN
+        use = list(have)
         nis = 0.0
-        if have.all():
-            nis = float(y @ np.linalg.solve(S, y))
+        if have[0] and have[1]:
+            det = s00 * s11 - s01 * s01
+            nis = (y[0] * y[0] * s11 - 2.0 * y[0] * y[1] * s01 + y[1] * y[1] * s00) / det
             if nis > self.gate2:
                 st.gated += 1
+                e = (y[0] * y[0] / s00, y[1] * y[1] / s11)
                 for i in range(2):
-                    if y[i] * y[i] / S[i, i] > self.gate1:
+                    if e[i] > self.gate1:
                         use[i] = False
-                if use.all():  # jointly unlikely, each alone plausible: drop the larger one
-                    use[int(np.argmax(y * y / np.diag(S)))] = False
-        elif have.any():
-            i = int(np.flatnonzero(have)[0])
-            nis = float(y[i] * y[i] / S[i, i])
+                if use[0] and use[1]:  # jointly unlikely, each alone plausible: drop the larger
+                    use[0 if e[0] >= e[1] else 1] = False
+        elif have[0] or have[1]:
+            i = 0 if have[0] else 1
+            nis = y[i] * y[i] / sdiag[i]
             if nis > self.gate1:
                 st.gated += 1
                 use[i] = False
@@ -366,23 +376,30 @@ class JointKalman:
                     self._rejected_run[i] = 0
             else:
                 self._rejected_run[i] = 0
-        if use.all() and have.all():
-            kf.update(z)
-        elif use.any():
-            idx = np.flatnonzero(use)
-            kf.update(z[idx], R=R[np.ix_(idx, idx)], H=H[idx])
-        self.theta, self.omega, self.alpha, self.bias = (float(v) for v in kf.x[:, 0])
+        both = use[0] and use[1]
+        if both:
+            kf.update(np.array([[angle], [accel]]))
+        elif use[0] or use[1]:
+            i = 0 if use[0] else 1
+            kf.update(
+                np.array([[angle if i == 0 else accel]]),
+                R=self._R[i : i + 1, i : i + 1],
+                H=self._H[i : i + 1],
+            )
+        x = kf.x
+        self.theta, self.omega = float(x[0, 0]), float(x[1, 0])
+        self.alpha, self.bias = float(x[2, 0]), float(x[3, 0])
         self.nis = nis
         st.nis_last = nis
-        if use.all():  # the consistency statistic counts accepted joint updates only
+        if both:  # the consistency statistic counts accepted joint updates only
             st.nis_n += 1
             st.nis_sum += nis
             st.nis_max = max(st.nis_max, nis)
         if (
             self.use_steady_state
             and nominal
-            and use.all()
-            and bool(np.all(np.abs(kf.K - self.ss.K) <= GAIN_RTOL * self._K_abs))
+            and both
+            and bool((np.abs(kf.K - self.ss.K) <= GAIN_RTOL * self._K_abs).all())
         ):
             self._full = False
 
@@ -522,13 +539,23 @@ class HandleKinematics:
 
     After :meth:`update`: ``x, y, vx, vy, ax, ay`` and the Jacobian ``j00, j01, j10, j11``
     (``p_dot = Jx q_dot``, ``tau = Jx^T F``); ``ok`` is False where the handle is undefined or
-    the Jacobian singular.
+    the Jacobian singular. It keeps the joint state it was given (``q1, q2, w1, w2``) and, for
+    the five-bar, the elbows ``e1x, e1y, e2x, e2y``, for the limiter (``SafetyLimiter.apply_xy``).
     """
 
     __slots__ = (
         "model",
+        "fivebar",
         "l1",
         "l2",
+        "q1",
+        "q2",
+        "w1",
+        "w2",
+        "e1x",
+        "e1y",
+        "e2x",
+        "e2y",
         "x",
         "y",
         "vx",
@@ -546,6 +573,10 @@ class HandleKinematics:
         if model not in ("fivebar", "serial2r"):
             raise ValueError(f"unknown robot model {model!r}")
         self.model, self.l1, self.l2 = model, float(l1), float(l2)
+        self.fivebar = model == "fivebar"
+        #: the joint state of the last update, and (five-bar) the two elbows
+        self.q1 = self.q2 = self.w1 = self.w2 = 0.0
+        self.e1x = self.e1y = self.e2x = self.e2y = math.nan
         self.x = self.y = self.vx = self.vy = self.ax = self.ay = 0.0
         self.j00 = self.j01 = self.j10 = self.j11 = 0.0
         self.ok = False
@@ -555,7 +586,8 @@ class HandleKinematics:
         return cls(cfg.robot.model, cfg.robot.l1, cfg.robot.l2)
 
     def update(self, q1: float, q2: float, w1: float, w2: float, a1: float, a2: float) -> bool:
-        if self.model == "fivebar":
+        self.q1, self.q2, self.w1, self.w2 = q1, q2, w1, w2
+        if self.fivebar:
             return self._fivebar(q1, q2, w1, w2, a1, a2)
         return self._serial(q1, q2, w1, w2, a1, a2)
 
@@ -581,6 +613,7 @@ class HandleKinematics:
         l1, l2 = self.l1, self.l2
         c1, s1, c2, s2 = math.cos(q1), math.sin(q1), math.cos(q2), math.sin(q2)
         e1x, e1y, e2x, e2y = l1 * c1, l1 * s1, l1 * c2, l1 * s2
+        self.e1x, self.e1y, self.e2x, self.e2y = e1x, e1y, e2x, e2y
         cx, cy = e1x - e2x, e1y - e2y
         d2 = cx * cx + cy * cy
         h2 = l2 * l2 - 0.25 * d2

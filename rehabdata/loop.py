@@ -5,7 +5,10 @@ handle kinematics -> ``controller.step(state, dt)`` -> ``limiter.apply(tau, stat
 ``board.send_torque`` -> one frame into the shared-memory ring (:mod:`rehabdata.ring`).
 
 Timing (wall clock): absolute deadlines on ``time.monotonic_ns`` (``t_next += period``); sleep
-until ``spin_us`` before the deadline (at most a quarter of the period), then spin. A tick that
+until ``spin_us`` before the deadline, then spin. The spin leaves at least a tenth of the period
+(300 us at the least) to sleep, for the kernel's SCHED_FIFO throttling. A long spin is what
+keeps the tick fast: a CPU that slept for milliseconds (on a VM: whose host ran something else)
+computes the next tick about twice as slowly, from cold caches. A tick that
 ends after the next deadline is an overrun: the skipped deadlines are counted and the loop
 resynchronises to the grid ``t0 + k period`` instead of catching up with a burst. Each frame
 holds the measured period, the compute time and an overrun flag (the tick began more than
@@ -39,6 +42,7 @@ import math
 import multiprocessing as mp
 import os
 import signal
+import struct
 import sys
 import time
 import traceback
@@ -52,11 +56,13 @@ from rehabdata import rt
 from rehabdata.config import Config
 from rehabdata.errors import RehabError
 from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias
-from rehabdata.ring import ESTOP, PAUSE, STOP, LoopPhase, LoopShm, RtGranted
+from rehabdata.ring import ESTOP, PAUSE, STOP, LoopPhase, LoopShm, RtGranted, frame_struct
 from rehabdata.schema import EventKind, Fault, Safety
 
 #: a tick that begins later than this fraction of the period after its deadline missed it
 LATE_FRACTION = 0.10
+#: the least of each period the loop leaves to sleep, whatever ``control.spin_us`` asks
+MIN_IDLE_NS = 300_000
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
 
@@ -74,7 +80,9 @@ class LoopState:
     Same attribute names as :class:`rehabdata.control.ControlState`: ``t`` (s since the loop
     started), ``q, qd, qdd, hand_pos, hand_vel, hand_acc, interaction_force`` ((2,) arrays),
     ``tick``, ``t_ns``; plus ``dt`` (the measured period), ``jacobian`` ((2, 2), ``p_dot = J
-    q_dot``), ``faults`` (schema.Fault bits), ``paused``, ``fresh`` (a new board sample arrived).
+    q_dot``), ``faults`` (schema.Fault bits), ``paused``, ``fresh`` (a new board sample arrived),
+    and ``kin``, the loop's :class:`rehabdata.estimation.HandleKinematics` evaluated at ``q``:
+    the same numbers as plain floats (``kin.ok`` False where the estimate left the workspace).
     """
 
     __slots__ = (
@@ -93,6 +101,7 @@ class LoopState:
         "faults",
         "paused",
         "fresh",
+        "kin",
     )
 
     def __init__(self) -> None:
@@ -102,6 +111,7 @@ class LoopState:
         self.interaction_force = np.zeros(2)
         self.jacobian = np.zeros((2, 2))
         self.faults, self.paused, self.fresh = 0, False, False
+        self.kin: Any = None
 
     @property
     def time_ns(self) -> int:
@@ -314,7 +324,10 @@ class ControlLoop:
         if self.rate_hz <= 0:
             raise LoopError(f"rate must be positive, not {self.rate_hz}")
         self.period_ns = round(1e9 / self.rate_hz)
-        self.spin_ns = min(int(cfg.control.spin_us * 1e3), self.period_ns // 4)
+        # the spin keeps the CPU (and its caches) ours; the sleep left after it must stay long
+        # enough for the kernel's real-time throttling (SCHED_FIFO may use 95 % of each second)
+        idle_ns = max(self.period_ns // 10, MIN_IDLE_NS)
+        self.spin_ns = max(0, min(int(cfg.control.spin_us * 1e3), self.period_ns - idle_ns))
         self.seconds = seconds
         self.virtual_time = virtual_time
         self.zero = zero
@@ -457,6 +470,8 @@ class ControlLoop:
         ctl_word = shm._control_word
         commands = shm.commands
         controller, limiter = self.controller, self.limiter
+        limit_xy = getattr(limiter, "apply_xy", None)  # plain floats in and out, if it has it
+        state.kin = hand
         virtual = self.virtual_time
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
@@ -468,20 +483,25 @@ class ControlLoop:
         n_ticks = None if self.seconds is None else max(1, round(self.seconds * self.rate_hz))
         res = self.result
 
-        # preallocated field views of the frame record
-        v = {name: ring.view(name) for name in ring.record.dtype.names}
-        f_t, f_tick, f_btime = v["t_ns"], v["tick"], v["board_time_us"]
-        f_enc, f_acc, f_gyr = v["encoder_counts"], v["imu_accel"], v["imu_gyro"]
-        f_cur, f_force, f_emg = v["motor_current"], v["force_sensor"], v["emg"]
-        f_q, f_qd, f_qdd = v["joint_angle"], v["joint_velocity"], v["joint_acceleration"]
-        f_bias, f_nis = v["accel_bias"], v["kf_innovation"]
-        f_p, f_v, f_a = v["hand_pos"], v["hand_vel"], v["hand_acc"]
-        f_tp, f_tv = v["target_pos"], v["target_vel"]
-        f_ex, f_trial, f_phase = v["exercise_id"], v["trial_index"], v["phase"]
-        f_tau, f_hf, f_if = v["joint_torque_cmd"], v["handle_force_cmd"], v["interaction_force"]
-        f_lvl, f_k, f_b = v["assist_level"], v["stiffness"], v["damping"]
-        f_safe, f_fault = v["safety_flags"], v["fault_flags"]
-        f_per, f_comp, f_over = v["period_us"], v["compute_us"], v["overrun"]
+        # the frame: one flat list of its elements, packed into the ring slot once per tick
+        # (ring.frame_struct); f_* are the indices of the fields in it
+        packer, ix = frame_struct(ring.record.dtype)
+        fr: list[Any] = [0] * len(packer.unpack(bytes(packer.size)))
+        f_t, f_tick, f_btime = ix["t_ns"], ix["tick"], ix["board_time_us"]
+        f_enc, f_acc, f_gyr = ix["encoder_counts"], ix["imu_accel"], ix["imu_gyro"]
+        f_cur, f_force, f_emg = ix["motor_current"], ix["force_sensor"], ix["emg"]
+        f_q, f_qd, f_qdd = ix["joint_angle"], ix["joint_velocity"], ix["joint_acceleration"]
+        f_bias, f_nis = ix["accel_bias"], ix["kf_innovation"]
+        f_p, f_v, f_a = ix["hand_pos"], ix["hand_vel"], ix["hand_acc"]
+        f_tp, f_tv = ix["target_pos"], ix["target_vel"]
+        f_ex, f_trial, f_phase = ix["exercise_id"], ix["trial_index"], ix["phase"]
+        f_tau, f_hf, f_if = ix["joint_torque_cmd"], ix["handle_force_cmd"], ix["interaction_force"]
+        f_lvl, f_k, f_b = ix["assist_level"], ix["stiffness"], ix["damping"]
+        f_safe, f_fault = ix["safety_flags"], ix["fault_flags"]
+        f_per, f_comp, f_over = ix["period_us"], ix["compute_us"], ix["overrun"]
+        fr[f_tp] = fr[f_tp + 1] = math.nan  # no target yet
+        fr[f_trial] = -1
+        push_values = ring.push_values
         rest = np.full((rest_ticks, 2), np.nan)
         tau = np.zeros(2)
         sq, sqd, sqdd = state.q, state.qd, state.qdd
@@ -503,6 +523,8 @@ class ControlLoop:
         prev_faults = 0
         pending_skip = 0
         paused = False
+        shown: Any = None  # the controller's last screen object written to the status
+        st["screen_on"] = 0
         tick = 0
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
@@ -588,17 +610,16 @@ class ControlLoop:
                 sq[0], sq[1], sqd[0], sqd[1] = est.q1, est.q2, est.qd1, est.qd2
                 sqdd[0], sqdd[1] = est.qdd1, est.qdd2
                 # raw sensors into the frame
-                f_btime[0] = bt
-                c = s.encoder_counts
-                f_enc[0], f_enc[1] = c[0], c[1]
-                f_acc[:] = acc
-                f_gyr[:] = s.imu_gyro
-                f_cur[:] = s.motor_current
+                fr[f_btime] = bt
+                fr[f_enc : f_enc + 2] = s.encoder_counts
+                fr[f_acc : f_acc + 6] = acc
+                fr[f_gyr : f_gyr + 6] = s.imu_gyro
+                fr[f_cur : f_cur + 2] = s.motor_current
                 if s.force:
-                    f_force[:] = s.force[:2]
+                    fr[f_force : f_force + 2] = s.force[:2]
                     state.interaction_force[:] = s.force[:2]
                 if s.emg:
-                    f_emg[:] = s.emg[:2]
+                    fr[f_emg : f_emg + 2] = s.emg[:2]
             else:
                 res.missed_samples += 1
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
@@ -635,22 +656,25 @@ class ControlLoop:
                 except Exception as e:
                     faults |= Fault.CONTROLLER_EXCEPTION
                     self._zero_torque()
-                    f_fault[0] = faults
                     self._event(EventKind.FAULT, f"controller raised {type(e).__name__}: {e}")
                     raise
                 if prof:
                     p3 = pc()
                 ct = out.tau
-                tau[0], tau[1] = float(ct[0]), float(ct[1])
-                if tau[0] != tau[0] or tau[1] != tau[1]:
-                    tau[0] = tau[1] = 0.0
+                c1, c2 = float(ct[0]), float(ct[1])
+                if c1 != c1 or c2 != c2:
+                    c1 = c2 = 0.0
                     safety |= Safety.ZERO_TORQUE
                 safety |= int(getattr(out, "flags", 0))
-                tau_l, lf = limiter.apply(tau, state)
+                if limit_xy is not None:
+                    t1, t2, lf = limit_xy(c1, c2, state)
+                else:
+                    tau[0], tau[1] = c1, c2
+                    tau_l, lf = limiter.apply(tau, state)
+                    t1, t2 = float(tau_l[0]), float(tau_l[1])
                 if prof:
                     p4 = pc()
                 safety |= int(lf)
-                t1, t2 = float(tau_l[0]), float(tau_l[1])
                 if t1 > max_tau:
                     t1, safety = max_tau, safety | Safety.TORQUE_LIMIT
                 elif t1 < -max_tau:
@@ -691,27 +715,26 @@ class ControlLoop:
                 ramp_start = tick  # ramp back in after a fault clears
             prev_faults = faults
             # ---- the frame ----------------------------------------------------------------------
-            f_t[0], f_tick[0] = t_ns, tick
-            f_q[0], f_q[1], f_qd[0], f_qd[1] = sq[0], sq[1], sqd[0], sqd[1]
-            f_qdd[0], f_qdd[1] = sqdd[0], sqdd[1]
-            f_bias[0], f_bias[1], f_nis[0], f_nis[1] = est.bias1, est.bias2, est.nis1, est.nis2
-            f_p[0], f_p[1], f_v[0], f_v[1], f_a[0], f_a[1] = (
-                sp[0],
-                sp[1],
-                sv[0],
-                sv[1],
-                sa[0],
-                sa[1],
-            )
-            f_tau[0], f_tau[1] = t1, t2
+            fr[f_t] = t_ns
+            fr[f_tick] = tick
+            fr[f_q : f_q + 2] = sq.tolist()  # (the extrapolation when no sample came)
+            fr[f_qd : f_qd + 2] = sqd.tolist()
+            fr[f_qdd : f_qdd + 2] = sqdd.tolist()
+            fr[f_bias : f_bias + 2] = est.bias1, est.bias2
+            fr[f_nis : f_nis + 2] = est.nis1, est.nis2
+            fr[f_p : f_p + 2] = hand.x, hand.y
+            fr[f_v : f_v + 2] = hand.vx, hand.vy
+            fr[f_a : f_a + 2] = hand.ax, hand.ay
+            fr[f_tau], fr[f_tau + 1] = t1, t2
             if out is not None:
                 tp, tv, hf = out.target_pos, out.target_vel, out.force
-                f_tp[0], f_tp[1], f_tv[0], f_tv[1] = tp[0], tp[1], tv[0], tv[1]
-                f_hf[0], f_hf[1] = hf[0], hf[1]
-                f_ex[0], f_trial[0], f_phase[0] = out.exercise_id, out.trial_index, out.phase
-                f_lvl[0], f_k[0], f_b[0] = out.assist_level, out.stiffness, out.damping
+                fr[f_tp : f_tp + 2] = tp[0], tp[1]
+                fr[f_tv : f_tv + 2] = tv[0], tv[1]
+                fr[f_hf : f_hf + 2] = hf[0], hf[1]
+                fr[f_ex], fr[f_trial], fr[f_phase] = out.exercise_id, out.trial_index, out.phase
+                fr[f_lvl], fr[f_k], fr[f_b] = out.assist_level, out.stiffness, out.damping
                 fi = state.interaction_force
-                f_if[0], f_if[1] = fi[0], fi[1]
+                fr[f_if : f_if + 2] = fi[0], fi[1]
                 if out.events:
                     for e in out.events:
                         e.setdefault("t_ns", t_ns)
@@ -720,25 +743,32 @@ class ControlLoop:
                         shm.events.push_json(e)
                     out.events.clear()
                 scr = out.screen
-                if scr is None:
-                    st["screen_on"] = 0
-                else:
-                    st["screen"] = scr
-                    st["screen_on"] = 1
+                if scr is not shown:  # a new object when what the screen shows changes
+                    shown = scr
+                    if scr is None:
+                        st["screen_on"] = 0
+                    else:
+                        st["screen"] = scr
+                        st["screen_on"] = 1
             else:
-                f_tp[0] = f_tp[1] = math.nan
-                f_trial[0] = -1
-            f_safe[0], f_fault[0] = safety, faults
+                fr[f_tp] = fr[f_tp + 1] = math.nan
+                fr[f_trial] = -1
+            fr[f_safe], fr[f_fault] = safety, faults
             late = lateness > late_ns or pending_skip > 0
-            f_per[0] = period_meas * 1e-3
-            f_over[0] = 1 if late else 0
+            fr[f_per] = period_meas * 1e-3
+            fr[f_over] = 1 if late else 0
             if late:
                 res.overruns += 1
             pending_skip = 0
-            f_comp[0] = (monotonic_ns() - now) * 1e-3
+            fr[f_comp] = (monotonic_ns() - now) * 1e-3
             if prof:
                 p6 = pc()
-            if not ring.push():
+            try:
+                pushed = push_values(fr, packer)
+            except (OverflowError, struct.error):  # a value float32 cannot hold: infinity
+                fr[:] = _packable(fr)
+                pushed = push_values(fr, packer)
+            if not pushed:
                 st["ring_overflows"] = ring.overflows
             st["tick"], st["t_ns"], st["fault_flags"], st["safety_flags"] = (
                 tick,
@@ -773,6 +803,22 @@ class ControlLoop:
         self._link_status()
         if prof and marks:
             res.sections = section_summary(np.array(marks, dtype=np.int64))
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _packable(values: list) -> list:
+    """``values`` with every finite float beyond float32 made infinite (what NumPy's cast
+    does) and NumPy scalars made Python numbers, so that the frame packs."""
+    out = []
+    for v in values:
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and v == v and abs(v) > _F32_MAX:
+            v = math.copysign(math.inf, v)
+        out.append(v)
+    return out
 
 
 def _todict(obj: Any) -> dict[str, Any]:
@@ -869,9 +915,13 @@ def _child_main(spec: LoopSpec, conn: Any) -> None:
 class ControlProcess:
     """Handle of the control process started by :func:`start_control_process`."""
 
-    def __init__(self, proc: Any, conn: Any, shm: LoopShm) -> None:
+    def __init__(
+        self, proc: Any, conn: Any, shm: LoopShm, moved: dict[int, set[int]] | None = None
+    ) -> None:
         self.process, self._conn, self.shm = proc, conn, shm
         self.result: dict[str, Any] | None = None
+        #: this process's threads kept off the loop's CPU while it runs (rt.keep_off)
+        self._moved = moved or {}
 
     @property
     def alive(self) -> bool:
@@ -904,6 +954,8 @@ class ControlProcess:
             if deadline is not None and time.monotonic() >= deadline:
                 break
         self.process.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        if not self.process.is_alive():
+            rt.restore_affinity(self._moved)
         return self.result
 
     @property
@@ -919,4 +971,9 @@ def start_control_process(spec: LoopSpec, shm: LoopShm) -> ControlProcess:
     proc = ctx.Process(target=_child_main, args=(spec, child), name="rehab-control", daemon=True)
     proc.start()
     child.close()
-    return ControlProcess(proc, parent, shm)
+    moved: dict[int, set[int]] = {}
+    if spec.realtime and not spec.virtual_time:
+        # the child has its own copy of the full mask (forked above); it pins itself to this
+        # CPU, and everything of ours in this process keeps off it until the loop ends
+        moved = rt.keep_off(rt.control_cpu(spec.rt_kwargs.get("cpu", -1)))
+    return ControlProcess(proc, parent, shm, moved)

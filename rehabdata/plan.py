@@ -409,8 +409,16 @@ class PlanRunner:
     # --- the controller interface --------------------------------------------------------------
     def step(self, state: ControlState, dt: float) -> ControlOutput:
         """One control tick: the joint torques of the impedance law and the task fields."""
-        x = np.asarray(state.hand_pos, float)
+        kin = getattr(state, "kin", None)
+        if kin is not None and kin.ok:  # the loop's kinematics: the same numbers, as floats
+            x0, x1, v0, v1 = kin.x, kin.y, kin.vx, kin.vy
+            x: Any = (x0, x1)
+        else:
+            x = np.asarray(state.hand_pos, float)
+            hv = state.hand_vel
+            x0, x1, v0, v1 = float(x[0]), float(x[1]), float(hv[0]), float(hv[1])
         if not self.started:
+            x = np.array([x0, x1])
             self.started = True
             self.pending.append(
                 _event(state, EventKind.SESSION_START, -1, f"plan {self.plan.name}",
@@ -421,7 +429,7 @@ class PlanRunner:
             self.t += dt
             self.block_t += dt
             self.seg_t += dt
-        if self.seg is not None and self.seg_t >= self.seg.trial.duration - 1e-9:
+        if self.seg is not None and self.seg_t >= self.seg.trial.rows.duration - 1e-9:
             if self.seg.kind == "transition":
                 self._begin_trial(state, self.next_trial)
             else:
@@ -430,17 +438,15 @@ class PlanRunner:
         if self.done or self.seg is None:
             self._show(None)
             return ControlOutput(
-                np.zeros(2), np.zeros(2), x.copy(), np.zeros(2), events=events, done=True
+                np.zeros(2), np.zeros(2), np.array([x0, x1]), np.zeros(2), events=events, done=True
             )
         seg, b, lp = self.seg, self.block, self.lp
         tr = seg.trial
-        i = tr.index_at(self.seg_t)
-        x_d, v_d = tr.pos[i], tr.vel[i]
-        # the impedance law in plain floats: no per-tick NumPy algebra (docs/realtime.md)
-        x0, x1 = float(x[0]), float(x[1])
-        hv = state.hand_vel
-        v0, v1 = float(hv[0]), float(hv[1])
-        xd0, xd1, vd0, vd1 = float(x_d[0]), float(x_d[1]), float(v_d[0]), float(v_d[1])
+        rows = tr.rows
+        i = min(max(int(round(self.seg_t / tr.dt)), 0), rows.n - 1)  # tr.index_at
+        # the impedance law in plain floats: no per-tick NumPy (docs/realtime.md)
+        xd0, xd1 = rows.pos[i]
+        vd0, vd1 = rows.vel[i]
         if seg.score is not None:
             seg.score.update(i, x)
         f0, f1, k, bd = self.controller.handle_force_xy(
@@ -455,7 +461,7 @@ class PlanRunner:
         if self.spasm is not None:
             v = np.array([v0, v1])
             what = self.spasm.update(
-                self.t, v, state.hand_acc, dt, tr.peak_speed, self._peak_acc(tr)
+                self.t, v, state.hand_acc, dt, rows.peak_speed, self._peak_acc(tr)
             )
             if self.spasm.active:
                 ex = self.spasm.extra
@@ -490,19 +496,19 @@ class PlanRunner:
                            duration_s=self.pert.duration, direction=fp.tolist())
                 )  # fmt: skip
         t0, t1 = self.controller.joint_torques_xy(state, f0, f1)
-        scr = tr.screen[i]
-        s0, s1 = float(scr[0]), float(scr[1])
-        if math.isfinite(s0) and math.isfinite(s1):
-            if self._screen_xy != (s0, s1):
+        scr = rows.screen[i]
+        s0, s1 = scr
+        if s0 - s0 == 0.0 and s1 - s1 == 0.0:  # finite: the screen shows a target
+            if self._screen_xy != scr:
                 self._show(scr)
-                self._screen_xy = (s0, s1)
+                self._screen_xy = scr
         elif self.screen is not None:
             self._show(None)
         return ControlOutput(
             tau=np.array([t0, t1]), force=np.array([f0, f1]), target_pos=np.array([xd0, xd1]),
             target_vel=np.array([vd0, vd1]), assist_level=b.level, stiffness=float(k),
             damping=float(bd), exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
-            phase=int(tr.phase[i]), flags=flags, events=events, screen=self.screen,
+            phase=rows.phase[i], flags=flags, events=events, screen=self.screen,
         )  # fmt: skip
 
     def _stiffness_limit(self, damping: float) -> float:

@@ -6,9 +6,10 @@ all another process needs (:meth:`LoopShm.attach`):
 * a **frame ring** of :data:`rehabdata.schema.FRAME_DTYPE` records. Single producer (the control
   loop), single consumer (the recorder). The producer fills a preallocated record
   (:attr:`FrameRing.record` and its field views) and :meth:`FrameRing.push` copies its bytes into
-  the next slot, then publishes the write index. It never blocks: when the ring is full the frame
-  is dropped, :attr:`FrameRing.overflows` counts it and the status block says so; the consumer sees
-  the gap in ``tick``.
+  the next slot, or packs a flat list of values straight into the slot
+  (:meth:`FrameRing.push_values`, the loop's way), then publishes the write index. It never
+  blocks: when the ring is full the frame is dropped, :attr:`FrameRing.overflows` counts it and
+  the status block says so; the consumer sees the gap in ``tick``.
 * an **event ring** of fixed-size byte slots carrying JSON objects with the keys of
   :data:`rehabdata.schema.EVENT_FIELDS` (loop -> recorder), and a **command ring** of the same kind
   (session app -> loop: parameter mailbox, one writer).
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from enum import IntEnum, IntFlag
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
@@ -133,6 +135,35 @@ class _Indices:
         return 3 * _ALIGN
 
 
+_STRUCT_CODES = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "i8": "q",
+                 "u8": "Q", "f4": "f", "f8": "d"}  # fmt: skip
+
+
+def frame_struct(dtype: np.dtype = FRAME_DTYPE) -> tuple[struct.Struct, dict[str, int]]:
+    """A :class:`struct.Struct` that packs one record of ``dtype`` from a flat sequence of its
+    elements (fields in offset order, sub-arrays flattened), and each field's first index in
+    that sequence: one ``pack_into`` instead of one NumPy item assignment per element."""
+    fmt, index, n, pos = ["<"], {}, 0, 0
+    for name in sorted(dtype.names, key=lambda k: dtype.fields[k][1]):
+        ft, off = dtype.fields[name][:2]
+        if off > pos:
+            fmt.append(f"{off - pos}x")
+        base, shape = ft.subdtype if ft.subdtype else (ft, ())
+        count = int(np.prod(shape)) if shape else 1
+        key = f"{base.kind}{base.itemsize}"
+        if key not in _STRUCT_CODES or base.byteorder == ">":
+            raise TypeError(f"field {name}: {ft} has no struct code")
+        fmt.append(f"{count}{_STRUCT_CODES[key]}")
+        index[name] = n
+        n += count
+        pos = off + ft.itemsize
+    if dtype.itemsize > pos:
+        fmt.append(f"{dtype.itemsize - pos}x")
+    st = struct.Struct("".join(fmt))
+    assert st.size == dtype.itemsize, (st.size, dtype.itemsize)
+    return st, index
+
+
 class FrameRing:
     """Single-producer single-consumer ring of frames (see the module docstring).
 
@@ -176,6 +207,20 @@ class FrameRing:
             return False
         start = (w % self.n) * self.itemsize
         self._bytes[start : start + self.itemsize] = self._rec_bytes
+        self._w = w + 1
+        a[0] = self._w
+        return True
+
+    def push_values(self, values: list, packer: struct.Struct) -> bool:
+        """:meth:`push` of a record given as the flat element list of :func:`frame_struct`,
+        packed straight into the next slot. ``OverflowError`` (a finite float beyond float32)
+        and ``struct.error`` (a wrong type) leave the ring unchanged."""
+        w = self._w
+        a = self._idx.a
+        if w - int(a[_IDX_STRIDE]) >= self.n:
+            a[2 * _IDX_STRIDE] += 1
+            return False
+        packer.pack_into(self._buf, self._data_off + (w % self.n) * self.itemsize, *values)
         self._w = w + 1
         a[0] = self._w
         return True

@@ -15,6 +15,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import threading
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -30,6 +31,9 @@ class RtReport:
     mlockall: bool = False
     gc_frozen: bool = False
     refused: dict[str, str] = field(default_factory=dict)
+    #: what release() restores: this thread's CPU mask, and the other threads moved off the CPU
+    _prev_mask: set[int] | None = field(default=None, repr=False, compare=False)
+    _moved: dict[int, set[int]] = field(default_factory=dict, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {
@@ -67,6 +71,52 @@ def default_cpu() -> int | None:
     return cpus[-1] if len(cpus) > 1 else None
 
 
+def control_cpu(cpu: int | None = -1) -> int | None:
+    """The CPU :func:`acquire` pins the loop to for ``cpu`` (``-1``: :func:`default_cpu`)."""
+    if cpu is None:
+        return None
+    return default_cpu() if cpu == -1 else cpu
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [threading.get_native_id()]
+
+
+def keep_off(cpu: int | None, tids: list[int] | None = None) -> dict[int, set[int]]:
+    """Move the threads ``tids`` (default: every thread of this process) off ``cpu``, the
+    control loop's CPU, so that nothing of ours runs there between its ticks and its caches stay
+    warm (a sleeping loop woken on a CPU that ran the emulator, the recorder or the app computes
+    its tick about twice as slowly). A thread allowed only ``cpu`` is left alone, and threads
+    started later inherit the mask of the thread that starts them. Returns the previous masks,
+    for :func:`restore_affinity`; empty where the OS has no affinity calls."""
+    prev: dict[int, set[int]] = {}
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        return prev
+    for tid in _threads() if tids is None else tids:
+        try:
+            mask = os.sched_getaffinity(tid)
+            rest = mask - {cpu}
+            if rest and rest != mask:
+                os.sched_setaffinity(tid, rest)
+                prev[tid] = mask
+        except OSError:  # the thread ended, or no permission: not ours to insist on
+            pass
+    return prev
+
+
+def restore_affinity(prev: dict[int, set[int]]) -> None:
+    """Undo :func:`keep_off` for the threads that still exist."""
+    for tid, mask in prev.items():
+        try:
+            os.sched_setaffinity(tid, mask)
+        except OSError:
+            pass
+    prev.clear()
+
+
 def acquire(
     *,
     priority: int = 50,
@@ -89,15 +139,19 @@ def acquire(
         except (AttributeError, OSError) as e:
             rep.refused["sched_fifo"] = _why(e)
     if cpu is not None:
-        target = default_cpu() if cpu == -1 else cpu
+        target = control_cpu(cpu)
         if target is None:
             rep.refused["affinity"] = "only one CPU available"
         else:
             try:
+                prev = os.sched_getaffinity(0)
                 os.sched_setaffinity(0, {target})
-                rep.affinity = [target]
+                rep.affinity, rep._prev_mask = [target], prev
             except (AttributeError, OSError) as e:
                 rep.refused["affinity"] = _why(e)
+            else:  # this process's other threads (an in-process emulator) go elsewhere
+                me = threading.get_native_id()
+                rep._moved = keep_off(target, [t for t in _threads() if t != me])
     if lock_memory:
         err = _mlockall()
         if err is None:
@@ -113,7 +167,15 @@ def acquire(
 
 
 def release(rep: RtReport) -> None:
-    """Undo what :func:`acquire` changed in this process (gc, scheduler, memory lock)."""
+    """Undo what :func:`acquire` changed in this process (gc, scheduler, memory lock, CPU
+    affinity)."""
+    restore_affinity(rep._moved)
+    if rep._prev_mask is not None:
+        try:
+            os.sched_setaffinity(0, rep._prev_mask)
+        except OSError:
+            pass
+        rep._prev_mask = None
     if rep.gc_frozen:
         gc.unfreeze()
         gc.enable()

@@ -137,10 +137,6 @@ def _pair(a) -> tuple[float, float]:
     return float(a[0]), float(a[1])
 
 
-def _finite(*xs: float) -> bool:
-    return all(x - x == 0.0 for x in xs)
-
-
 class SafetyLimiter:
     """Torque, force, speed, joint, stop, workspace and singularity limits, e-stop."""
 
@@ -481,17 +477,53 @@ class SafetyLimiter:
         w0, w1 = _pair(state.qd)
         x0, x1 = _pair(state.hand_pos)
         v0, v1 = _pair(state.hand_vel)
+        t0, t1, fl = self._limit(t0, t1, q0, q1, w0, w1, x0, x1, v0, v1, None, None)
+        return np.array([t0, t1]), fl
+
+    def apply_xy(self, t0: float, t1: float, state) -> tuple[float, float, int]:
+        """:meth:`apply_one` in plain floats, the control loop's call: torques in, limited
+        torques and flags out. A loop state carries its handle kinematics (``state.kin``, a
+        :class:`rehabdata.estimation.HandleKinematics` updated at ``state.q``): its joint and
+        handle floats, Jacobian and elbows are used as they are instead of being read out of
+        the arrays and computed again. Without it (or where it failed) the arrays are read."""
+        kin = getattr(state, "kin", None)
+        if (
+            kin is None
+            or not kin.ok
+            or kin.fivebar is not self._fivebar
+            or kin.l1 != self._l1
+            or kin.l2 != self._l2
+        ):
+            q0, q1 = _pair(state.q)
+            w0, w1 = _pair(state.qd)
+            x0, x1 = _pair(state.hand_pos)
+            v0, v1 = _pair(state.hand_vel)
+            return self._limit(float(t0), float(t1), q0, q1, w0, w1, x0, x1, v0, v1, None, None)
+        x, y = kin.x, kin.y
+        return self._limit(
+            float(t0), float(t1), kin.q1, kin.q2, kin.w1, kin.w2, x, y, kin.vx, kin.vy,
+            (kin.j00, kin.j01, kin.j10, kin.j11),
+            (x, y, kin.e1x, kin.e1y, kin.e2x, kin.e2y) if self._fivebar else None,
+        )  # fmt: skip
+
+    def _limit(self, t0, t1, q0, q1, w0, w1, x0, x1, v0, v1, jx, fk) -> tuple[float, float, int]:
+        """The limiter of one state in floats; ``jx, fk`` as :meth:`_jac1` returns them at
+        ``q`` (None: computed here)."""
         fl = 0
-        bad = not _finite(t0, t1, q0, q1, w0, w1, x0, x1, v0, v1)
+        z = t0 + t1 + q0 + q1 + w0 + w1 + x0 + x1 + v0 + v1  # NaN if any is NaN or infinite
+        bad = z - z != 0.0
         if bad:
             fl = int(Safety.ZERO_TORQUE)
             t0 = t1 = w0 = w1 = x0 = x1 = v0 = v1 = 0.0
             q0, q1 = self._centre_q
+            jx = None
         if self.estopped:
             self.count += 1
-            return np.zeros(2), fl | int(Safety.ESTOP)
+            return 0.0, 0.0, fl | int(Safety.ESTOP)
         s = self.cfg.safety
-        (j00, j01, j10, j11), fk = self._jac1(q0, q1)
+        if jx is None:
+            jx, fk = self._jac1(q0, q1)
+        j00, j01, j10, j11 = jx
         j00, j01 = (j00 if math.isfinite(j00) else 0.0), (j01 if math.isfinite(j01) else 0.0)
         j10, j11 = (j10 if math.isfinite(j10) else 0.0), (j11 if math.isfinite(j11) else 0.0)
         det = j00 * j11 - j01 * j10
@@ -586,7 +618,7 @@ class SafetyLimiter:
             t0 = t1 = 0.0
         if fl:
             self.count += 1
-        return np.array([t0, t1]), fl
+        return t0, t1, fl
 
     def _stop_walls1(self, t0, t1, fl, fk, jx, w0, w1):
         px, py, e1x, e1y, e2x, e2y = fk

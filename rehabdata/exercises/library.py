@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -123,9 +124,43 @@ class Trial:
     def index_at(self, t: float) -> int:
         return min(max(int(round(t / self.dt)), 0), self.n - 1)
 
+    @cached_property
+    def rows(self) -> TrialRows:
+        """The samples as plain Python lists, for the control tick (built once, on first use:
+        a trial's arrays are never changed after it is generated)."""
+        g = self.goal
+        return TrialRows(
+            pos=[tuple(r) for r in self.pos.tolist()],
+            vel=[tuple(r) for r in self.vel.tolist()],
+            screen=[tuple(r) for r in self.screen.tolist()],
+            phase=self.phase.tolist(),
+            n=self.n,
+            duration=self.duration,
+            goal=None if g is None else (float(g[0]), float(g[1])),
+            peak_speed=self.peak_speed,
+        )
+
     @property
     def peak_speed(self) -> float:
         return float(np.max(np.linalg.norm(self.vel, axis=1))) if self.n else 0.0
+
+
+@dataclass(frozen=True)
+class TrialRows:
+    """:attr:`Trial.rows`: per-sample tuples ``(x, y)`` and phase ints, no NumPy per tick."""
+
+    pos: list[tuple[float, float]]
+    vel: list[tuple[float, float]]
+    screen: list[tuple[float, float]]
+    phase: list[int]
+    n: int
+    duration: float
+    goal: tuple[float, float] | None
+    peak_speed: float
+
+
+_MOVEMENT = int(Phase.MOVEMENT)
+_NEAR_GOAL = frozenset(int(p) for p in (Phase.MOVEMENT, Phase.HOLD, Phase.CORRECTION))
 
 
 class TrialScore:
@@ -142,24 +177,28 @@ class TrialScore:
 
     def update(self, i: int, hand: Array) -> None:
         tr = self.trial
-        ph = int(tr.phase[i])
+        rows = tr.rows  # plain floats: called every control tick
+        ph = rows.phase[i]
         if tr.kind == "free":
             if i % 5 == 0:
                 self.hand.append(np.array(hand, float))
             return
-        h0, h1 = float(hand[0]), float(hand[1])  # plain floats: called every control tick
-        if ph == Phase.MOVEMENT or tr.kind == "track":
-            p = tr.pos[i]
-            e0, e1 = h0 - float(p[0]), h1 - float(p[1])
+        h0, h1 = float(hand[0]), float(hand[1])
+        if ph == _MOVEMENT or tr.kind == "track":
+            p0, p1 = rows.pos[i]
+            e0, e1 = h0 - p0, h1 - p1
             self.sq_err += e0 * e0 + e1 * e1
             dev = nearest_on_polyline(h0, h1, tr.path)[0]
             self.path_dev_sum += dev
-            self.path_dev_max = max(self.path_dev_max, dev)
+            if dev > self.path_dev_max:
+                self.path_dev_max = dev
             self.n += 1
-        if tr.goal is not None and ph in (Phase.MOVEMENT, Phase.HOLD, Phase.CORRECTION):
-            g = tr.goal
-            d0, d1 = h0 - float(g[0]), h1 - float(g[1])
-            self.min_goal = min(self.min_goal, math.sqrt(d0 * d0 + d1 * d1))
+        g = rows.goal
+        if g is not None and ph in _NEAR_GOAL:
+            d0, d1 = h0 - g[0], h1 - g[1]
+            d = math.sqrt(d0 * d0 + d1 * d1)
+            if d < self.min_goal:
+                self.min_goal = d
 
     @property
     def rms_error(self) -> float:

@@ -70,11 +70,24 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
     ``(d, near_x, near_y, tan_x, tan_y)``. Same arithmetic and tie-breaking (first nearest
     segment; NaN propagates like ``np.argmin``); paths longer than :data:`SCALAR_PATH_POINTS`
     go through the NumPy version."""
+    m = _LAST[0]  # one read: another thread may replace it meanwhile
+    if m is not None and m[0] is path and m[1] == x and m[2] == y:
+        return m[3]  # the channel and the score of one tick ask the same
     n = len(path)
     if n > SCALAR_PATH_POINTS:
         d, near, tan = polyline_distance((x, y), path)
-        return float(d[0]), float(near[0, 0]), float(near[0, 1]), float(tan[0, 0]), float(tan[0, 1])
-    pts = path.tolist() if isinstance(path, np.ndarray) else path
+        r = float(d[0]), float(near[0, 0]), float(near[0, 1]), float(tan[0, 0]), float(tan[0, 1])
+        _LAST[0] = (path, x, y, r)
+        return r
+    if isinstance(path, np.ndarray):
+        c = _POINTS.get(id(path))
+        if c is None or c[0] is not path:
+            if len(_POINTS) > 64:
+                _POINTS.clear()
+            c = _POINTS[id(path)] = (path, path.tolist())
+        pts = c[1]
+    else:
+        pts = path
     ax, ay = pts[0]
     best = bnx = bny = btx = bty = math.nan
     first = True
@@ -97,4 +110,12 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
             s = math.sqrt(L2)
             btx, bty = abx / s, aby / s
         ax, ay = bx, by
-    return math.sqrt(best), bnx, bny, btx, bty
+    r = math.sqrt(best), bnx, bny, btx, bty
+    _LAST[0] = (path, x, y, r)
+    return r
+
+
+# nearest_on_polyline's memory: the last call, and the plain-float points of the paths seen
+# (a trial's path is built once and never changed in place)
+_LAST: list = [None]
+_POINTS: dict[int, tuple[np.ndarray, list]] = {}

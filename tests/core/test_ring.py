@@ -7,6 +7,7 @@ import sys
 import tracemalloc
 
 import numpy as np
+import pytest
 
 from rehabdata.ring import LoopPhase, LoopShm
 from rehabdata.schema import FRAME_DTYPE
@@ -119,3 +120,50 @@ def test_push_does_not_allocate():
         tracemalloc.stop()
         grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
         assert grown < 4096  # a few snapshot-internal blocks at most, not 3000 records
+
+
+def test_frame_struct_packs_what_numpy_stores():
+    """frame_struct's flat packing of a record equals NumPy's field assignment, element by
+    element, for random values of every field (and the loop's float32 overflow rule)."""
+    from rehabdata.loop import _packable
+    from rehabdata.ring import frame_struct
+
+    packer, index = frame_struct(FRAME_DTYPE)
+    assert packer.size == FRAME_DTYPE.itemsize
+    rng = np.random.default_rng(3)
+    rec = np.zeros(1, FRAME_DTYPE)
+    flat = [0] * len(packer.unpack(bytes(packer.size)))
+    for name in FRAME_DTYPE.names:
+        ft = FRAME_DTYPE.fields[name][0]
+        base, shape = ft.subdtype if ft.subdtype else (ft, ())
+        n = int(np.prod(shape)) if shape else 1
+        if base.kind == "f":
+            vals = rng.normal(0, 100, n).tolist()
+        else:
+            info = np.iinfo(base)
+            vals = rng.integers(max(info.min, -1000), min(info.max, 1000), n).tolist()
+        rec[name] = np.array(vals).reshape(shape) if shape else vals[0]
+        flat[index[name] : index[name] + n] = vals
+    assert packer.pack(*flat) == rec.tobytes()
+    # through a ring slot
+    shm = LoopShm.create(8)
+    try:
+        assert shm.frames.push_values(flat, packer)
+        got = shm.frames.read()
+        assert got.tobytes() == rec.tobytes()
+        # a finite float beyond float32 cannot pack; the loop makes it infinite, as NumPy does
+        big = list(flat)
+        big[index["kf_innovation"]] = 1e300
+        with pytest.raises(OverflowError):
+            shm.frames.push_values(big, packer)
+        assert shm.frames.available() == 0  # nothing half-written was published
+        assert shm.frames.push_values(_packable(big), packer)
+        got = shm.frames.read()
+        assert got["kf_innovation"][0, 0] == np.inf
+        rec2 = rec.copy()
+        with np.errstate(over="ignore"):
+            rec2["kf_innovation"][0, 0] = 1e300
+        assert got.tobytes() == rec2.tobytes()
+    finally:
+        shm.close()
+        shm.unlink()

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from rehabdata.config import Config, config_from_dict, serial2r_config
 from rehabdata.errors import UserError
+from rehabdata.estimation import HandleKinematics
 from rehabdata.kinematics import robot_from_config
 from rehabdata.plan import build_plan
 from rehabdata.safety import SafetyLimiter, passivity_bound
@@ -296,3 +297,38 @@ def test_single_state_fast_path_equals_batch_path(k):
         assert np.all(t1 == 0) and f1 & Safety.ESTOP
     finally:
         lim.release()
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_loop_call_with_its_kinematics_equals_batch_path(k):
+    """apply_xy, the control loop's call, reads the loop's HandleKinematics (state.kin) instead
+    of the arrays and its own Jacobian: same torques and flags as the batch path."""
+    lim = LIMITERS[k]
+    r = lim.robot
+    rng = np.random.default_rng(7 + k)
+    q, qd, tau = _random_states(lim, 3000, rng)
+    batch = _state(q, qd, r)
+    tb, fb = lim.apply_batch(tau, batch)
+    kin = HandleKinematics.from_config(CFGS[k])
+    used = degenerate = 0
+    for i in range(len(q)):
+        ok = kin.update(q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], 0.0, 0.0)
+        if ok and abs(kin.j00 * kin.j11 - kin.j01 * kin.j10) < 1e-12:
+            degenerate += 1  # the handle on a base pivot: J is round-off in both codes
+            continue
+        one = types.SimpleNamespace(
+            q=q[i], qd=qd[i], hand_pos=batch.hand_pos[i], hand_vel=batch.hand_vel[i], kin=kin
+        )
+        t0, t1, f = lim.apply_xy(float(tau[i, 0]), float(tau[i, 1]), one)
+        assert isinstance(t0, float) and isinstance(f, int)
+        assert f == int(fb[i]), (i, Safety(f), Safety(int(fb[i])))
+        np.testing.assert_allclose([t0, t1], tb[i], rtol=0, atol=1e-9)
+        used += ok
+    assert used > 0.9 * len(q)  # the kinematics path, not the fallback, was tested
+    assert degenerate < 0.1 * len(q)  # (the generator folds unreachable points onto a pivot)
+    # a state without kinematics, and one whose kinematics failed, read the arrays
+    one = types.SimpleNamespace(q=q[0], qd=qd[0], hand_pos=batch.hand_pos[0],
+                                hand_vel=batch.hand_vel[0], kin=None)  # fmt: skip
+    t0, t1, f = lim.apply_xy(float(tau[0, 0]), float(tau[0, 1]), one)
+    np.testing.assert_allclose([t0, t1], tb[0], rtol=0, atol=1e-12)
+    assert f == int(fb[0])

@@ -1,0 +1,70 @@
+"""rt: pinning the control loop to its CPU keeps everything else of ours off that CPU, and
+release() puts every mask back."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+from rehabdata import rt
+
+pytestmark = pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs CPU affinity and two CPUs",
+)
+
+
+def _sleeper():
+    ready, done = threading.Event(), threading.Event()
+    tid: list[int] = []
+
+    def run():
+        tid.append(threading.get_native_id())
+        ready.set()
+        done.wait(10)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    ready.wait(5)
+    return th, tid[0], done
+
+
+def test_acquire_pins_this_thread_and_moves_the_others_off_then_release_restores():
+    before = os.sched_getaffinity(0)
+    th, tid, done = _sleeper()
+    cpu = rt.default_cpu()
+    try:
+        rep = rt.acquire(cpu=-1, fifo=False, lock_memory=False, freeze_gc=False)
+        assert rep.affinity == [cpu]
+        assert os.sched_getaffinity(0) == {cpu}
+        assert cpu not in os.sched_getaffinity(tid)  # the other thread keeps off the loop's CPU
+        rt.release(rep)
+        assert os.sched_getaffinity(0) == before
+        assert os.sched_getaffinity(tid) == before
+    finally:
+        os.sched_setaffinity(0, before)
+        done.set()
+        th.join(5)
+
+
+def test_keep_off_moves_every_thread_and_restore_puts_them_back():
+    before = os.sched_getaffinity(0)
+    th, tid, done = _sleeper()
+    try:
+        cpu = rt.control_cpu(-1)
+        moved = rt.keep_off(cpu)
+        assert cpu not in os.sched_getaffinity(0) and cpu not in os.sched_getaffinity(tid)
+        assert threading.get_native_id() in moved and tid in moved
+        # a thread allowed only that CPU is left where it is (it has nowhere else to go)
+        os.sched_setaffinity(tid, {cpu})
+        assert rt.keep_off(cpu, [tid]) == {}
+        assert os.sched_getaffinity(tid) == {cpu}
+        rt.restore_affinity(moved)
+        assert os.sched_getaffinity(0) == before and os.sched_getaffinity(tid) == before
+        assert moved == {}
+    finally:
+        os.sched_setaffinity(tid, before)
+        done.set()
+        th.join(5)
