@@ -192,6 +192,15 @@ class BoardDriver:
         self._last_rx = self.clock.now_ns()  # staleness counts from the reconnect
 
     # -- receiving -----------------------------------------------------------------------
+    def receive(self) -> bool:
+        """Take in and decode what the board has sent so far (non-blocking), without the fault
+        bookkeeping of :meth:`latest`; True if a new state came. A real-time loop calls it
+        while it waits for its deadline, so that the tick itself finds the newest state
+        already decoded."""
+        old = self._state
+        self._pump()
+        return self._state is not old
+
     def _pump(self) -> None:
         msgs = self.link.poll()
         if not msgs:

@@ -488,6 +488,18 @@ class JointEstimator:
         self.joints[1].reset(b1, bias[1])
         self._publish()
 
+    def settle(self, bias: tuple[float, float]) -> None:
+        """End of the rest window: the robot stood still, so velocity and acceleration are
+        zero, and the accelerometer biases are ``bias`` (:func:`rest_bias`). The angles and
+        the covariances are kept: the filters converged during the window, and a
+        :meth:`reset` would widen them again and run the full filter for another 20 steps."""
+        for j, b in zip(self.joints, bias, strict=True):
+            j.omega = j.alpha = 0.0
+            j.bias = float(b)
+            if j._full:  # keep filterpy's state in step (it is rebuilt from these each step)
+                j.kf.x = np.array([[j.theta], [0.0], [0.0], [j.bias]])
+        self._publish()
+
     def step(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:
         """One sample: joint angles from the encoders [rad], tangential IMU readings [m/s^2]."""
         z1, z2, t1, t2 = self.compensate(angle1, angle2, tan1, tan2)

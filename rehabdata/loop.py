@@ -63,6 +63,9 @@ from rehabdata.schema import EventKind, Fault, Safety
 LATE_FRACTION = 0.10
 #: the least of each period the loop leaves to sleep, whatever ``control.spin_us`` asks
 MIN_IDLE_NS = 300_000
+#: while spinning, the loop takes in board input this often, but not in the last stretch
+#: before the deadline (a decode there could make the tick start late)
+POLL_EVERY_NS, POLL_GUARD_NS = 100_000, 80_000
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
 
@@ -471,6 +474,7 @@ class ControlLoop:
         commands = shm.commands
         controller, limiter = self.controller, self.limiter
         limit_xy = getattr(limiter, "apply_xy", None)  # plain floats in and out, if it has it
+        receive = getattr(board, "receive", None)  # decodes input while the loop spins
         state.kin = hand
         virtual = self.virtual_time
         period_ns = self.period_ns
@@ -539,7 +543,15 @@ class ControlLoop:
                 if rest_ns > 0:
                     sleep(rest_ns * 1e-9)
                 now = monotonic_ns()
+                # while spinning, take in what the board sends, so that the tick finds the
+                # newest state decoded; never in the last stretch before the deadline
+                last_poll = t_next - POLL_GUARD_NS if receive is not None else 0
+                next_poll = now
                 while now < t_next:
+                    if now >= next_poll and now < last_poll:
+                        if receive():
+                            last_poll = 0  # this period's state is in: no more reads
+                        next_poll = now + POLL_EVERY_NS
                     now = monotonic_ns()
                 lateness = now - t_next
                 t_ns = now
@@ -648,7 +660,7 @@ class ControlLoop:
                 if tick == rest_ticks:
                     b1 = rest_bias(rest[:, 0])
                     b2 = rest_bias(rest[:, 1])
-                    est.reset((sq[0], sq[1]), (b1, b2))
+                    est.settle((b1, b2))
                     self._phase(LoopPhase.RAMP)
                     self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
                 try:

@@ -204,3 +204,25 @@ def test_latest_and_send_torque_cost_under_50us() -> None:
     assert lat < 50 and snd < 50
     b.close()
     emu.stop()
+
+
+def test_receive_takes_in_new_states_and_latest_returns_the_newest() -> None:
+    """receive() (what the loop calls while it spins) decodes what came, says whether a new
+    state did, and leaves latest() the same newest state with the fault bookkeeping."""
+    emu, b = make(transport="pty", time_mode="wall")
+    try:
+        b.open()
+        b.zero()
+        deadline = time.monotonic() + 2.0
+        while not b.receive() and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        s1 = b.latest()
+        assert s1 is not None and b.faults == 0
+        assert not b.receive() or b.latest() is not s1  # nothing new, or a newer state
+        time.sleep(3 * emu.period_s)
+        assert b.receive()  # states came meanwhile
+        s2 = b.latest()
+        assert s2.seq > s1.seq and s2.board_time_us > s1.board_time_us
+    finally:
+        b.close()
+        emu.stop()
