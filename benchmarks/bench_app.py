@@ -61,11 +61,15 @@ def _plan(seconds: float) -> str:
     return f'name = "bench"\n[[block]]\nexercise = "centre_out"\nlevel = 2\nseconds = {seconds}\n'
 
 
-def run(data: Path, seconds: float, page: bool, lerobot: bool) -> dict[str, Any]:
+def run(
+    data: Path, seconds: float, page: bool, lerobot: bool, reserve: bool = True
+) -> dict[str, Any]:
     plan = data / f"plan-{int(page)}.toml"
     plan.parent.mkdir(parents=True, exist_ok=True)
     plan.write_text(_plan(seconds))
     b = SessionBackend(Config(), data, "P900", plan_file=plan, lerobot=lerobot)
+    if reserve:
+        b.reserve_control_cpu()  # as `rehab app` does; the browser below inherits it
     server = AppServer(b, port=0)
     url = server.start()
     pw = browser = None

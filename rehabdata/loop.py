@@ -934,10 +934,21 @@ class ControlProcess:
         self.result: dict[str, Any] | None = None
         #: this process's threads kept off the loop's CPU while it runs (rt.keep_off)
         self._moved = moved or {}
+        self.cpu: int | None = None  #: the loop's CPU, when it is pinned to one
 
     @property
     def alive(self) -> bool:
         return self.process.is_alive()
+
+    def keep_off(self, pids: list[int | None]) -> None:
+        """Keep the processes ``pids`` (the recorder, a simulated board: ours, started before
+        the loop) off the loop's CPU too, until it ends."""
+        cpu = self.cpu
+        if cpu is None:
+            return
+        for pid in pids:
+            if pid is not None:
+                self._moved.update(rt.keep_off(cpu, rt.threads_of(pid)))
 
     def stop(self, timeout: float = 5.0) -> dict[str, Any]:
         """Ask the loop to stop (control flag, then SIGTERM, then kill) and collect its result."""
@@ -979,13 +990,20 @@ def start_control_process(spec: LoopSpec, shm: LoopShm) -> ControlProcess:
     """Start the control loop in a ``spawn`` child; ``shm`` must exist (the parent owns it)."""
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
+    cpu = None
+    if spec.realtime and not spec.virtual_time:
+        # name the CPU here: a thread of ours narrowed by an earlier loop's keep_off would
+        # hand the child a mask without it
+        cpu = rt.control_cpu(spec.rt_kwargs.get("cpu", -1))
+        if cpu is not None:
+            spec = dataclasses.replace(spec, rt_kwargs={**spec.rt_kwargs, "cpu": cpu})
     spec = dataclasses.replace(spec, shm_name=shm.name)
     proc = ctx.Process(target=_child_main, args=(spec, child), name="rehab-control", daemon=True)
     proc.start()
     child.close()
-    moved: dict[int, set[int]] = {}
-    if spec.realtime and not spec.virtual_time:
-        # the child has its own copy of the full mask (forked above); it pins itself to this
-        # CPU, and everything of ours in this process keeps off it until the loop ends
-        moved = rt.keep_off(rt.control_cpu(spec.rt_kwargs.get("cpu", -1)))
-    return ControlProcess(proc, parent, shm, moved)
+    # the child pins itself to that CPU; everything of ours in this process keeps off it until
+    # the loop ends
+    moved = rt.keep_off(cpu) if cpu is not None else {}
+    handle = ControlProcess(proc, parent, shm, moved)
+    handle.cpu = cpu
+    return handle

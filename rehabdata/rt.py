@@ -62,20 +62,33 @@ class RtReport:
         return text
 
 
-def default_cpu() -> int | None:
-    """The last CPU this process may run on (the first one usually takes the interrupts)."""
+def _mask() -> set[int] | None:
     try:
-        cpus = sorted(os.sched_getaffinity(0))
+        return set(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         return None
-    return cpus[-1] if len(cpus) > 1 else None
+
+
+#: this process's CPUs when rt was imported, before any keep_off narrowed a thread's mask
+BASE_MASK = _mask()
+
+
+def default_cpu() -> int | None:
+    """The last CPU this process may run on (the first one usually takes the interrupts)."""
+    cpus = _mask()
+    return max(cpus) if cpus and len(cpus) > 1 else None
 
 
 def control_cpu(cpu: int | None = -1) -> int | None:
-    """The CPU :func:`acquire` pins the loop to for ``cpu`` (``-1``: :func:`default_cpu`)."""
+    """The CPU a control loop started from this process should be pinned to, for ``cpu``
+    (``-1``: the last of :data:`BASE_MASK`, so that a thread narrowed by :func:`keep_off`, and
+    a process it starts, still name the same CPU; None on a single CPU)."""
     if cpu is None:
         return None
-    return default_cpu() if cpu == -1 else cpu
+    if cpu != -1:
+        return cpu
+    cpus = BASE_MASK or _mask()
+    return max(cpus) if cpus and len(cpus) > 1 else None
 
 
 def _threads() -> list[int]:
@@ -83,6 +96,14 @@ def _threads() -> list[int]:
         return [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         return [threading.get_native_id()]
+
+
+def threads_of(pid: int) -> list[int]:
+    """The thread ids of process ``pid`` (empty if it is gone)."""
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{int(pid)}/task")]
+    except OSError:
+        return []
 
 
 def keep_off(cpu: int | None, tids: list[int] | None = None) -> dict[int, set[int]]:
@@ -107,14 +128,25 @@ def keep_off(cpu: int | None, tids: list[int] | None = None) -> dict[int, set[in
     return prev
 
 
-def restore_affinity(prev: dict[int, set[int]]) -> None:
-    """Undo :func:`keep_off` for the threads that still exist."""
+def restore_affinity(prev: dict[int, set[int]], cpu: int | None = None) -> None:
+    """Undo :func:`keep_off` for the threads that still exist. With ``cpu``, also give it back
+    to this process's threads started meanwhile from a narrowed thread (their mask is
+    :data:`BASE_MASK` without ``cpu``)."""
     for tid, mask in prev.items():
         try:
             os.sched_setaffinity(tid, mask)
         except OSError:
             pass
     prev.clear()
+    if cpu is None or not BASE_MASK:
+        return
+    narrowed = BASE_MASK - {cpu}
+    for tid in _threads():
+        try:
+            if os.sched_getaffinity(tid) == narrowed:
+                os.sched_setaffinity(tid, BASE_MASK)
+        except OSError:
+            pass
 
 
 def acquire(

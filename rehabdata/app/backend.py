@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from rehabdata import rt
 from rehabdata.app import patient as pfiles
 from rehabdata.app.controller import check_preset
 from rehabdata.config import Config
@@ -290,6 +291,8 @@ class SessionBackend:
         self.sessions: list[dict[str, Any]] = []
         self._ended = threading.Condition(self.lock)
         self._start_error = ""
+        self.control_cpu: int | None = None  # reserved by reserve_control_cpu()
+        self._reserved: dict[int, set[int]] = {}
 
     # --- what the page asks for ------------------------------------------------------------
     def scene(self) -> dict[str, Any]:
@@ -391,6 +394,7 @@ class SessionBackend:
                 rt_kwargs={"cpu": -1},
             )  # fmt: skip
             s.control = start_control_process(spec, s.shm)
+            s.control.keep_off([s.recorder.pid, s.emu.process.pid])
         except BaseException:
             self._teardown(s)
             raise
@@ -667,11 +671,26 @@ class SessionBackend:
                 self._ended.wait(0.1)
         return self.last
 
+    def reserve_control_cpu(self) -> int | None:
+        """Keep this process off the control loop's CPU until :meth:`close`, and so what it
+        starts from now on: the recorder, the simulated board, a browser opened by
+        ``rehab app --open`` (a child inherits the mask). ``rehab app`` calls it at start.
+        Returns the CPU (None on one CPU, or without real-time)."""
+        on = self.cfg.control.realtime if self.realtime is None else self.realtime
+        if on and self.control_cpu is None:
+            self.control_cpu = rt.control_cpu(-1)
+            self._reserved = rt.keep_off(self.control_cpu)
+        return self.control_cpu
+
     def close(self) -> None:
-        """Stop any session (zero torque) and wait for its files to close."""
+        """Stop any session (zero torque) and wait for its files to close; give the loop's CPU
+        back to this process."""
         if self.session is not None:
             self.stop()
         self.wait_ended(30.0)
+        if self.control_cpu is not None:
+            rt.restore_affinity(self._reserved, self.control_cpu)
+            self.control_cpu = None
 
     # --- the state message ---------------------------------------------------------------------
     def snapshot(self) -> dict[str, Any] | None:

@@ -32,6 +32,7 @@ def _app(args: argparse.Namespace) -> dict:
         cfg, args.data, args.patient, plan_file=args.plan, sim=True, seed=args.seed,
         lerobot=not args.no_lerobot,
     )  # fmt: skip
+    backend.reserve_control_cpu()
     server = AppServer(
         backend, host=args.host, port=args.port, pin=backend.cfg.app.pin,
         rate_hz=backend.cfg.app.state_rate_hz,
@@ -40,6 +41,13 @@ def _app(args: argparse.Namespace) -> dict:
     print(f"rehab app for {args.patient}: open {url}", file=sys.stderr, flush=True)
     if not server.local:
         print("  LAN address: the token in this URL is needed to open the app.", file=sys.stderr)
+    if args.open:
+        import webbrowser
+
+        # started from here, the browser inherits this process's CPU mask: it keeps off the
+        # control loop's CPU (a browser already running opens a tab where it runs)
+        if not webbrowser.open(url):
+            print("  could not start a browser: open the URL above", file=sys.stderr)
     done = threading.Event()
 
     def on_signal(signum, frame) -> None:
@@ -78,6 +86,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
     p.add_argument("--seed", type=int, default=0, help="simulator and patient seed")
     p.add_argument("--no-lerobot", action="store_true", help="write only the MCAP")
+    p.add_argument(
+        "--open", action="store_true", help="open the app in the default browser (started "
+        "from here, it keeps off the control loop's CPU)",
+    )  # fmt: skip
     p.add_argument("--exit-after-session", action="store_true", help=argparse.SUPPRESS)
     add_json(p)
     p.set_defaults(func=_app)

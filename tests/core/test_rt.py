@@ -34,7 +34,7 @@ def _sleeper():
 def test_acquire_pins_this_thread_and_moves_the_others_off_then_release_restores():
     before = os.sched_getaffinity(0)
     th, tid, done = _sleeper()
-    cpu = rt.default_cpu()
+    cpu = rt.control_cpu(-1)
     try:
         rep = rt.acquire(cpu=-1, fifo=False, lock_memory=False, freeze_gc=False)
         assert rep.affinity == [cpu]
@@ -68,3 +68,46 @@ def test_keep_off_moves_every_thread_and_restore_puts_them_back():
         os.sched_setaffinity(tid, before)
         done.set()
         th.join(5)
+
+
+def test_keep_off_reaches_the_threads_of_another_process():
+    """What the app does for its recorder and simulated board, started before the loop."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        tids = rt.threads_of(p.pid)
+        assert p.pid in tids
+        cpu = rt.control_cpu(-1)
+        before = os.sched_getaffinity(p.pid)
+        moved = rt.keep_off(cpu, tids)
+        assert cpu not in os.sched_getaffinity(p.pid)
+        rt.restore_affinity(moved)
+        assert os.sched_getaffinity(p.pid) == before
+    finally:
+        p.kill()
+        p.wait(5)
+    assert rt.threads_of(p.pid) == []  # gone
+
+
+def test_a_narrowed_thread_still_names_the_loop_cpu_and_restore_widens_its_offspring():
+    """A second session's control process is started from a thread the first one narrowed
+    (or from one it started): it must still get the loop's CPU, and restoring after the loop
+    gives that CPU back to threads started meanwhile."""
+    base = os.sched_getaffinity(0)
+    cpu = rt.control_cpu(-1)
+    moved = rt.keep_off(cpu)
+    try:
+        assert cpu not in os.sched_getaffinity(0)
+        assert rt.default_cpu() is None or rt.default_cpu() != cpu
+        assert rt.control_cpu(-1) == cpu  # from BASE_MASK, not the narrowed mask
+        th, tid, done = _sleeper()  # inherits the narrowed mask
+        assert cpu not in os.sched_getaffinity(tid)
+        rt.restore_affinity(moved, cpu)
+        assert os.sched_getaffinity(0) == base
+        assert os.sched_getaffinity(tid) == base
+        done.set()
+        th.join(5)
+    finally:
+        os.sched_setaffinity(0, base)
