@@ -287,8 +287,8 @@ class JointKalman:
         if (
             not self._full
             and abs(dt - self._dt) <= self.dt_tolerance * self._dt
-            and angle == angle  # not NaN
-            and accel == accel
+            and angle - angle == 0.0  # finite (NaN: missing)
+            and accel - accel == 0.0
         ):
             # fast path: fixed gain, plain floats
             d = self._dt
@@ -339,7 +339,7 @@ class JointKalman:
         s01 = r * p02 + p03
         s11 = r * r * p22 + 2.0 * r * p23 + float(P[3, 3]) + self._r11
         sdiag = (s00, s11)
-        have = [angle == angle, accel == accel]  # not NaN
+        have = [angle - angle == 0.0, accel - accel == 0.0]  # finite (NaN: missing)
         use = list(have)
         nis = 0.0
         if have[0] and have[1]:

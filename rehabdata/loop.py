@@ -63,6 +63,9 @@ from rehabdata.schema import EventKind, Fault, Safety
 LATE_FRACTION = 0.10
 #: the least of each period the loop leaves to sleep, whatever ``control.spin_us`` asks
 MIN_IDLE_NS = 300_000
+#: every tick sleeps at least this share of the period, however long it took (a run of long
+#: ticks would otherwise spin the SCHED_FIFO budget away), waking this long before the deadline
+MIN_SLEEP_FRACTION, WAKE_MARGIN_NS = 0.08, 100_000
 #: while spinning, the loop takes in board input this often, but not in the last stretch
 #: before the deadline (a decode there could make the tick start late)
 POLL_EVERY_NS, POLL_GUARD_NS = 100_000, 80_000
@@ -475,6 +478,8 @@ class ControlLoop:
         controller, limiter = self.controller, self.limiter
         limit_xy = getattr(limiter, "apply_xy", None)  # plain floats in and out, if it has it
         receive = getattr(board, "receive", None)  # decodes input while the loop spins
+        poll_guard_ns = POLL_GUARD_NS
+        min_sleep_ns = int(MIN_SLEEP_FRACTION * self.period_ns)
         state.kin = hand
         virtual = self.virtual_time
         period_ns = self.period_ns
@@ -539,17 +544,25 @@ class ControlLoop:
                 period_meas = period_ns
                 lateness = 0
             else:
-                rest_ns = t_next - spin_ns - monotonic_ns()
+                now = monotonic_ns()
+                rest_ns = t_next - spin_ns - now
+                if rest_ns < min_sleep_ns:  # however long the tick took, sleep a little
+                    rest_ns = min(min_sleep_ns, t_next - now - WAKE_MARGIN_NS)
                 if rest_ns > 0:
                     sleep(rest_ns * 1e-9)
                 now = monotonic_ns()
                 # while spinning, take in what the board sends, so that the tick finds the
-                # newest state decoded; never in the last stretch before the deadline
-                last_poll = t_next - POLL_GUARD_NS if receive is not None else 0
+                # newest state decoded; never in the last stretch before the deadline (twice
+                # the longest receive so far, 80 us at the least)
+                last_poll = t_next - poll_guard_ns if receive is not None else 0
                 next_poll = now
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
-                        if receive():
+                        got = receive()
+                        took = monotonic_ns() - now
+                        if 2 * took > poll_guard_ns:
+                            poll_guard_ns = 2 * took
+                        if got:
                             last_poll = 0  # this period's state is in: no more reads
                         next_poll = now + POLL_EVERY_NS
                     now = monotonic_ns()
@@ -628,10 +641,12 @@ class ControlLoop:
                 fr[f_gyr : f_gyr + 6] = s.imu_gyro
                 fr[f_cur : f_cur + 2] = s.motor_current
                 if s.force:
-                    fr[f_force : f_force + 2] = s.force[:2]
-                    state.interaction_force[:] = s.force[:2]
+                    fo = s.force
+                    fr[f_force], fr[f_force + 1] = fo[0], fo[1] if len(fo) > 1 else fo[0]
+                    state.interaction_force[:] = fo[:2]
                 if s.emg:
-                    fr[f_emg : f_emg + 2] = s.emg[:2]
+                    em = s.emg
+                    fr[f_emg], fr[f_emg + 1] = em[0], em[1] if len(em) > 1 else em[0]
             else:
                 res.missed_samples += 1
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
@@ -777,9 +792,10 @@ class ControlLoop:
                 p6 = pc()
             try:
                 pushed = push_values(fr, packer)
-            except (OverflowError, struct.error):  # a value float32 cannot hold: infinity
-                fr[:] = _packable(fr)
-                pushed = push_values(fr, packer)
+            except (OverflowError, struct.error, TypeError):
+                # a value struct will not take (beyond float32, a float or None where an int
+                # goes, from a plug-in): NumPy's casts, field by field, as before the packing
+                pushed = _push_cast(ring, ix, fr)
             if not pushed:
                 st["ring_overflows"] = ring.overflows
             st["tick"], st["t_ns"], st["fault_flags"], st["safety_flags"] = (
@@ -817,20 +833,25 @@ class ControlLoop:
             res.sections = section_summary(np.array(marks, dtype=np.int64))
 
 
-_F32_MAX = float(np.finfo(np.float32).max)
-
-
-def _packable(values: list) -> list:
-    """``values`` with every finite float beyond float32 made infinite (what NumPy's cast
-    does) and NumPy scalars made Python numbers, so that the frame packs."""
-    out = []
-    for v in values:
-        if isinstance(v, np.generic):
-            v = v.item()
-        if isinstance(v, float) and v == v and abs(v) > _F32_MAX:
-            v = math.copysign(math.inf, v)
-        out.append(v)
-    return out
+def _push_cast(ring: Any, index: dict[str, int], values: list) -> bool:
+    """Push the frame ``values`` (the flat list of ``ring.frame_struct``) through the ring's
+    record with NumPy's casts, field by field: a value struct refused becomes what NumPy makes
+    of it (beyond float32: infinity; None in a float: NaN); one NumPy refuses too is left 0.
+    Returns what :meth:`FrameRing.push` returns."""
+    rec = ring.record
+    rec[0] = np.zeros((), rec.dtype)
+    with np.errstate(all="ignore"):
+        for name in rec.dtype.names:
+            ft = rec.dtype.fields[name][0]
+            n = int(np.prod(ft.shape)) if ft.shape else 1
+            i = index[name]
+            v = values[i : i + n]
+            try:
+                vv = [math.nan if x is None and ft.base.kind == "f" else x for x in v]
+                rec[name] = np.asarray(vv if ft.shape else vv[0]).astype(ft.base).reshape(ft.shape)
+            except (TypeError, ValueError, OverflowError):
+                pass
+    return ring.push()
 
 
 def _todict(obj: Any) -> dict[str, Any]:
@@ -960,6 +981,7 @@ class ControlProcess:
         if self.process.is_alive():
             self.process.kill()
             self.join(timeout)
+        rt.restore_affinity(self._moved, self.cpu)  # however it ended
         return self.result or {}
 
     def join(self, timeout: float | None = None) -> dict[str, Any] | None:
@@ -978,7 +1000,7 @@ class ControlProcess:
                 break
         self.process.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
         if not self.process.is_alive():
-            rt.restore_affinity(self._moved)
+            rt.restore_affinity(self._moved, self.cpu)
         return self.result
 
     @property

@@ -128,6 +128,23 @@ def keep_off(cpu: int | None, tids: list[int] | None = None) -> dict[int, set[in
     return prev
 
 
+#: CPUs this process keeps off for good (reserve): restore_affinity then leaves threads narrow
+_RESERVED: set[int] = set()
+
+
+def reserve(cpu: int) -> dict[int, set[int]]:
+    """Keep this process, and what it starts from now on, off ``cpu`` until :func:`unreserve`
+    (the session app does, for its control loops); ``restore_affinity`` does not undo it."""
+    _RESERVED.add(cpu)
+    return keep_off(cpu)
+
+
+def unreserve(cpu: int, prev: dict[int, set[int]]) -> None:
+    """End :func:`reserve`: every thread of this process may use ``cpu`` again."""
+    _RESERVED.discard(cpu)
+    restore_affinity(prev, cpu)
+
+
 def restore_affinity(prev: dict[int, set[int]], cpu: int | None = None) -> None:
     """Undo :func:`keep_off` for the threads that still exist. With ``cpu``, also give it back
     to this process's threads started meanwhile from a narrowed thread (their mask is
@@ -138,7 +155,7 @@ def restore_affinity(prev: dict[int, set[int]], cpu: int | None = None) -> None:
         except OSError:
             pass
     prev.clear()
-    if cpu is None or not BASE_MASK:
+    if cpu is None or not BASE_MASK or cpu in _RESERVED:
         return
     narrowed = BASE_MASK - {cpu}
     for tid in _threads():

@@ -679,7 +679,8 @@ class SessionBackend:
         on = self.cfg.control.realtime if self.realtime is None else self.realtime
         if on and self.control_cpu is None:
             self.control_cpu = rt.control_cpu(-1)
-            self._reserved = rt.keep_off(self.control_cpu)
+            if self.control_cpu is not None:
+                self._reserved = rt.reserve(self.control_cpu)
         return self.control_cpu
 
     def close(self) -> None:
@@ -689,7 +690,7 @@ class SessionBackend:
             self.stop()
         self.wait_ended(30.0)
         if self.control_cpu is not None:
-            rt.restore_affinity(self._reserved, self.control_cpu)
+            rt.unreserve(self.control_cpu, self._reserved)
             self.control_cpu = None
 
     # --- the state message ---------------------------------------------------------------------

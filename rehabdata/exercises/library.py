@@ -127,7 +127,7 @@ class Trial:
     @cached_property
     def rows(self) -> TrialRows:
         """The samples as plain Python lists, for the control tick (built once, on first use:
-        a trial's arrays are never changed after it is generated)."""
+        a trial's arrays must not be changed after it is generated; make a new Trial)."""
         g = self.goal
         return TrialRows(
             pos=[tuple(r) for r in self.pos.tolist()],

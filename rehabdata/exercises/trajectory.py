@@ -69,7 +69,8 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
     """:func:`polyline_distance` for one point in plain floats (the control tick's form):
     ``(d, near_x, near_y, tan_x, tan_y)``. Same arithmetic and tie-breaking (first nearest
     segment; NaN propagates like ``np.argmin``); paths longer than :data:`SCALAR_PATH_POINTS`
-    go through the NumPy version."""
+    go through the NumPy version. It remembers the last call and each path's points by the
+    path object: a path must not be changed in place once used (make a new array)."""
     m = _LAST[0]  # one read: another thread may replace it meanwhile
     if m is not None and m[0] is path and m[1] == x and m[2] == y:
         return m[3]  # the channel and the score of one tick ask the same

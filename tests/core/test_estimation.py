@@ -296,3 +296,50 @@ def test_joint_estimator_serial2r_tracks_both_joints():
     assert np.sqrt(np.mean((out[s, 0] - qd1[s]) ** 2)) < 0.01
     assert np.sqrt(np.mean((out[s, 1] - qd2[s]) ** 2)) < 0.02
     assert abs(est.q2 - q2[-1]) < 3 * q
+
+
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
+def test_a_non_finite_measurement_is_missing_on_both_paths(bad):
+    """inf is no measurement, like NaN: the fast path hands over to the full filter, which
+    updates with the other measurement only (and stays finite)."""
+    n = _noise()
+    _, th, om, al, enc, acc = _trajectory(300, DT, 0.0, n)
+    for which in (0, 1):
+        j = JointKalman(n, DT)
+        j.start_steady(np.array([th[0], om[0], al[0], 0.0]))
+        for k in range(1, 100):
+            j.step(DT, enc[k], acc[k])
+        assert j.fast
+        x, P = j.x, j.P
+        z = [enc[100], acc[100]]
+        z[which] = bad
+        j.step(DT, z[0], z[1])
+        assert not j.fast and np.all(np.isfinite(j.x))
+        ref = _filterpy(n, DT, x, P)
+        ref.predict()
+        keep = 1 - which
+        ref.update(np.array([[z[keep]]]), R=ref.R[keep : keep + 1, keep : keep + 1],
+                   H=ref.H[keep : keep + 1])  # fmt: skip
+        np.testing.assert_allclose(j.x, ref.x[:, 0], rtol=1e-12, atol=1e-15)
+
+
+def test_settle_zeroes_the_motion_sets_the_bias_and_keeps_the_covariance():
+    cfg = Config()
+    e = JointEstimator(cfg)
+    e.reset((0.8, 2.3))
+    rng = np.random.default_rng(1)
+    q = encoder_step(cfg.robot.encoder_cpr, cfg.robot.gear_ratio)
+    for _ in range(60):  # at rest, biased accelerometers
+        e.step(DT, 0.8 + q * rng.integers(-1, 2), 2.3, 0.3 + rng.normal(0, 0.05), -0.2)
+    P = [j.P for j in e.joints]
+    th = [j.theta for j in e.joints]
+    e.settle((0.3, -0.2))
+    for j, p, t, b in zip(e.joints, P, th, (0.3, -0.2), strict=True):
+        assert (j.omega, j.alpha, j.bias, j.theta) == (0.0, 0.0, b, t)
+        np.testing.assert_array_equal(j.P, p)
+    assert (e.qd1, e.qd2, e.qdd1, e.qdd2, e.bias1, e.bias2) == (0, 0, 0, 0, 0.3, -0.2)
+    # the filters go on from there on the fast path (no second convergence)
+    full0 = [j.stats.full_steps for j in e.joints]
+    for _ in range(20):
+        e.step(DT, 0.8, 2.3, 0.3, -0.2)
+    assert [j.stats.full_steps for j in e.joints] == full0

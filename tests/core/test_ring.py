@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 import subprocess
 import sys
 import tracemalloc
@@ -125,7 +126,7 @@ def test_push_does_not_allocate():
 def test_frame_struct_packs_what_numpy_stores():
     """frame_struct's flat packing of a record equals NumPy's field assignment, element by
     element, for random values of every field (and the loop's float32 overflow rule)."""
-    from rehabdata.loop import _packable
+    from rehabdata.loop import _push_cast
     from rehabdata.ring import frame_struct
 
     packer, index = frame_struct(FRAME_DTYPE)
@@ -151,18 +152,31 @@ def test_frame_struct_packs_what_numpy_stores():
         assert shm.frames.push_values(flat, packer)
         got = shm.frames.read()
         assert got.tobytes() == rec.tobytes()
-        # a finite float beyond float32 cannot pack; the loop makes it infinite, as NumPy does
-        big = list(flat)
-        big[index["kf_innovation"]] = 1e300
-        with pytest.raises(OverflowError):
-            shm.frames.push_values(big, packer)
+        # what struct refuses and NumPy casts (a plug-in's float in an int field, None in a
+        # float, a finite float beyond float32) goes through the loop's per-field fallback
+        odd = list(flat)
+        odd[index["kf_innovation"]] = 1e300
+        odd[index["assist_level"]] = 2.0
+        odd[index["stiffness"]] = None
+        for bad in (
+            {"kf_innovation": 1e300},
+            {"assist_level": 2.0},
+            {"stiffness": None},
+        ):
+            one = list(flat)
+            for k, v in bad.items():
+                one[index[k]] = v
+            with pytest.raises((OverflowError, struct.error, TypeError)):
+                shm.frames.push_values(one, packer)
         assert shm.frames.available() == 0  # nothing half-written was published
-        assert shm.frames.push_values(_packable(big), packer)
+        assert _push_cast(shm.frames, index, odd)
         got = shm.frames.read()
         assert got["kf_innovation"][0, 0] == np.inf
+        assert got["assist_level"][0] == 2 and np.isnan(got["stiffness"][0])
         rec2 = rec.copy()
         with np.errstate(over="ignore"):
             rec2["kf_innovation"][0, 0] = 1e300
+        rec2["assist_level"], rec2["stiffness"] = 2, np.nan
         assert got.tobytes() == rec2.tobytes()
     finally:
         shm.close()

@@ -207,22 +207,26 @@ def test_latest_and_send_torque_cost_under_50us() -> None:
 
 
 def test_receive_takes_in_new_states_and_latest_returns_the_newest() -> None:
-    """receive() (what the loop calls while it spins) decodes what came, says whether a new
-    state did, and leaves latest() the same newest state with the fault bookkeeping."""
-    emu, b = make(transport="pty", time_mode="wall")
+    """receive() (what the loop calls while it spins) decodes what came and says whether a new
+    state did; latest() then returns that state, with the fault bookkeeping. In lock-step the
+    board answers each command with one state, so the answers are exact."""
+    emu, b = make()
     try:
         b.open()
         b.zero()
-        deadline = time.monotonic() + 2.0
-        while not b.receive() and time.monotonic() < deadline:
-            time.sleep(0.0005)
-        s1 = b.latest()
-        assert s1 is not None and b.faults == 0
-        assert not b.receive() or b.latest() is not s1  # nothing new, or a newer state
-        time.sleep(3 * emu.period_s)
-        assert b.receive()  # states came meanwhile
-        s2 = b.latest()
-        assert s2.seq > s1.seq and s2.board_time_us > s1.board_time_us
+        while b.receive():
+            pass
+        s0 = b.latest()
+        assert not b.receive()  # nothing came since
+        assert b.latest() is s0
+        for _ in range(3):
+            b.send_torque((0.1, -0.1), True)
+            assert b.receive()  # the state answering it
+            s1 = b.latest()
+            assert s1 is not s0 and s1.seq > s0.seq and s1.cmd_seq == b.last_sent[0]
+            assert not b.receive()
+            s0 = s1
+        assert b.faults == 0
     finally:
         b.close()
         emu.stop()
