@@ -68,7 +68,7 @@ MIN_IDLE_NS = 300_000
 MIN_SLEEP_FRACTION, WAKE_MARGIN_NS = 0.08, 100_000
 #: while spinning, the loop takes in board input this often, but not in the last stretch
 #: before the deadline (a decode there could make the tick start late)
-POLL_EVERY_NS, POLL_GUARD_NS = 100_000, 80_000
+POLL_EVERY_NS, POLL_GUARD_NS, POLL_GUARD_MAX_NS = 100_000, 80_000, 400_000
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
 
@@ -553,15 +553,16 @@ class ControlLoop:
                 now = monotonic_ns()
                 # while spinning, take in what the board sends, so that the tick finds the
                 # newest state decoded; never in the last stretch before the deadline (twice
-                # the longest receive so far, 80 us at the least)
+                # the longest recent receive, 80 to 400 us)
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
+                poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = now
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
                         got = receive()
                         took = monotonic_ns() - now
                         if 2 * took > poll_guard_ns:
-                            poll_guard_ns = 2 * took
+                            poll_guard_ns = min(2 * took, POLL_GUARD_MAX_NS)
                         if got:
                             last_poll = 0  # this period's state is in: no more reads
                         next_poll = now + POLL_EVERY_NS
