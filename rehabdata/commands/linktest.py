@@ -153,10 +153,18 @@ def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -
         kp, kd, bias = (0.0, 0.0, 0.0) if args.zero_torque else (args.kp, args.kd, args.bias)
         loop = _hold_loop(board, args.seconds, args.rate, kp, kd, bias)
         rep = emu.pause() if emu is not None else None  # no more states; drain the wire
-        t_drain = time.monotonic() + 0.1
-        while time.monotonic() < t_drain:
-            board.latest()
+        # until nothing has come for 50 ms (at least 0.1 s, at most 2 s: a host that stalls
+        # this process must not leave a state counted as lost in the pipe)
+        t0 = time.monotonic()
+        t_last = t0
+        while True:
+            if board.receive():
+                t_last = time.monotonic()
+            t = time.monotonic()
+            if (t - t0 >= 0.1 and t - t_last >= 0.05) or t - t0 >= 2.0:
+                break
             time.sleep(0.002)
+        board.latest()
         st = board.stats_dict()
     finally:
         board.close()
