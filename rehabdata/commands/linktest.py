@@ -183,6 +183,7 @@ def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -
         "emulator": ("process" if args.process else "thread") if emu else None,
         "frames_sent": rep["states_sent"] if rep else None,
         "frames_received": st["states"],
+        "emulator_write_failures": rep.get("write_failures", 0) if rep else None,
         "lost_frames": (rep["states_sent"] - st["states"]) if rep else st["drops"],
         "crc_errors": st["crc_errors"],
         "bad_frames": st["bad_frames"],
