@@ -17,18 +17,11 @@ import time
 
 import numpy as np
 
-from rehabdata.commands.run import run_sim
+from rehabdata.commands.run import TIMING_KEYS, run_sim
 from rehabdata.config import Config
 from rehabdata.loop import timing_summary
 
-KEYS = (
-    "rate_hz_achieved",
-    "rate_error_pct",
-    "period_error_p99_ms",
-    "missed_deadline_pct",
-    "tick_compute_median_us",
-    "tick_compute_p99_us",
-)
+KEYS = tuple(k for k in TIMING_KEYS if k != "ring_overflows")  # printed beside the baseline
 
 
 def relative_sleep_baseline(rate_hz: float, seconds: float, work) -> dict:

@@ -494,10 +494,8 @@ class JointEstimator:
         the covariances are kept: the filters converged during the window, and a
         :meth:`reset` would widen them again and run the full filter for another 20 steps."""
         for j, b in zip(self.joints, bias, strict=True):
-            j.omega = j.alpha = 0.0
+            j.omega = j.alpha = 0.0  # (the full step builds filterpy's x from these floats)
             j.bias = float(b)
-            if j._full:  # keep filterpy's state in step (it is rebuilt from these each step)
-                j.kf.x = np.array([[j.theta], [0.0], [0.0], [j.bias]])
         self._publish()
 
     def step(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:

@@ -950,13 +950,18 @@ class ControlProcess:
     """Handle of the control process started by :func:`start_control_process`."""
 
     def __init__(
-        self, proc: Any, conn: Any, shm: LoopShm, moved: dict[int, set[int]] | None = None
+        self,
+        proc: Any,
+        conn: Any,
+        shm: LoopShm,
+        moved: dict[int, set[int]] | None = None,
+        cpu: int | None = None,
     ) -> None:
         self.process, self._conn, self.shm = proc, conn, shm
         self.result: dict[str, Any] | None = None
         #: this process's threads kept off the loop's CPU while it runs (rt.keep_off)
         self._moved = moved or {}
-        self.cpu: int | None = None  #: the loop's CPU, when it is pinned to one
+        self.cpu = cpu  #: the loop's CPU, when it is pinned to one
 
     @property
     def alive(self) -> bool:
@@ -1027,6 +1032,4 @@ def start_control_process(spec: LoopSpec, shm: LoopShm) -> ControlProcess:
     # the child pins itself to that CPU; everything of ours in this process keeps off it until
     # the loop ends
     moved = rt.keep_off(cpu) if cpu is not None else {}
-    handle = ControlProcess(proc, parent, shm, moved)
-    handle.cpu = cpu
-    return handle
+    return ControlProcess(proc, parent, shm, moved, cpu)

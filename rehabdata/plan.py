@@ -450,7 +450,7 @@ class PlanRunner:
         if seg.score is not None:
             seg.score.update(i, x)
         f0, f1, k, bd = self.controller.handle_force_xy(
-            lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, tr.path
+            lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
         )
         flags = 0
         k_lim = self._stiffness_limit(bd)

@@ -92,10 +92,7 @@ def control_cpu(cpu: int | None = -1) -> int | None:
 
 
 def _threads() -> list[int]:
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return [threading.get_native_id()]
+    return threads_of(os.getpid()) or [threading.get_native_id()]
 
 
 def threads_of(pid: int) -> list[int]:

@@ -20,6 +20,7 @@ import numpy as np
 
 from rehabdata.errors import UserError
 from rehabdata.exercises.trajectory import (
+    SCALAR_PATH_POINTS,
     minimum_jerk,
     minimum_jerk_scalar,
     nearest_on_polyline,
@@ -138,6 +139,8 @@ class Trial:
             duration=self.duration,
             goal=None if g is None else (float(g[0]), float(g[1])),
             peak_speed=self.peak_speed,
+            # short paths as plain points for nearest_on_polyline, long ones stay NumPy
+            path=self.path.tolist() if len(self.path) <= SCALAR_PATH_POINTS else self.path,
         )
 
     @property
@@ -157,6 +160,7 @@ class TrialRows:
     duration: float
     goal: tuple[float, float] | None
     peak_speed: float
+    path: Any  # list of [x, y], or the (m, 2) array when longer than SCALAR_PATH_POINTS
 
 
 _MOVEMENT = int(Phase.MOVEMENT)
@@ -188,7 +192,7 @@ class TrialScore:
             p0, p1 = rows.pos[i]
             e0, e1 = h0 - p0, h1 - p1
             self.sq_err += e0 * e0 + e1 * e1
-            dev = nearest_on_polyline(h0, h1, tr.path)[0]
+            dev = nearest_on_polyline(h0, h1, rows.path)[0]
             self.path_dev_sum += dev
             if dev > self.path_dev_max:
                 self.path_dev_max = dev

@@ -69,8 +69,9 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
     """:func:`polyline_distance` for one point in plain floats (the control tick's form):
     ``(d, near_x, near_y, tan_x, tan_y)``. Same arithmetic and tie-breaking (first nearest
     segment; NaN propagates like ``np.argmin``); paths longer than :data:`SCALAR_PATH_POINTS`
-    go through the NumPy version. It remembers the last call and each path's points by the
-    path object: a path must not be changed in place once used (make a new array)."""
+    go through the NumPy version. A short path may be a list of points (``Trial.rows.path``),
+    which saves the conversion. It remembers the last call by the path object: a path must not
+    be changed in place once used (make a new one)."""
     m = _LAST[0]  # one read: another thread may replace it meanwhile
     if m is not None and m[0] is path and m[1] == x and m[2] == y:
         return m[3]  # the channel and the score of one tick ask the same
@@ -80,15 +81,7 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
         r = float(d[0]), float(near[0, 0]), float(near[0, 1]), float(tan[0, 0]), float(tan[0, 1])
         _LAST[0] = (path, x, y, r)
         return r
-    if isinstance(path, np.ndarray):
-        c = _POINTS.get(id(path))
-        if c is None or c[0] is not path:
-            if len(_POINTS) > 64:
-                _POINTS.clear()
-            c = _POINTS[id(path)] = (path, path.tolist())
-        pts = c[1]
-    else:
-        pts = path
+    pts = path.tolist() if isinstance(path, np.ndarray) else path
     ax, ay = pts[0]
     best = bnx = bny = btx = bty = math.nan
     first = True
@@ -116,7 +109,5 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
     return r
 
 
-# nearest_on_polyline's memory: the last call, and the plain-float points of the paths seen
-# (a trial's path is built once and never changed in place)
+# nearest_on_polyline's memory of its last call (a trial's path is never changed in place)
 _LAST: list = [None]
-_POINTS: dict[int, tuple[np.ndarray, list]] = {}

@@ -263,14 +263,18 @@ def _random_states(lim, n, rng):
     return q, qd, tau
 
 
+def _against_batch(k: int, seed: int):
+    """3000 random states of limiter k and the batch path's torques and flags for them."""
+    lim = LIMITERS[k]
+    q, qd, tau = _random_states(lim, 3000, np.random.default_rng(seed))
+    batch = _state(q, qd, lim.robot)
+    tb, fb = lim.apply_batch(tau, batch)
+    return lim, lim.robot, q, qd, tau, batch, tb, fb
+
+
 @pytest.mark.parametrize("k", [0, 1, 2])
 def test_single_state_fast_path_equals_batch_path(k):
-    lim = LIMITERS[k]
-    r = lim.robot
-    rng = np.random.default_rng(42 + k)
-    q, qd, tau = _random_states(lim, 3000, rng)
-    batch = _state(q, qd, r)
-    tb, fb = lim.apply_batch(tau, batch)
+    lim, r, q, qd, tau, batch, tb, fb = _against_batch(k, 42 + k)
     seen = 0
     for i in range(len(q)):
         one = types.SimpleNamespace(
@@ -303,12 +307,7 @@ def test_single_state_fast_path_equals_batch_path(k):
 def test_loop_call_with_its_kinematics_equals_batch_path(k):
     """apply_xy, the control loop's call, reads the loop's HandleKinematics (state.kin) instead
     of the arrays and its own Jacobian: same torques and flags as the batch path."""
-    lim = LIMITERS[k]
-    r = lim.robot
-    rng = np.random.default_rng(7 + k)
-    q, qd, tau = _random_states(lim, 3000, rng)
-    batch = _state(q, qd, r)
-    tb, fb = lim.apply_batch(tau, batch)
+    lim, _, q, qd, tau, batch, tb, fb = _against_batch(k, 7 + k)
     kin = HandleKinematics.from_config(CFGS[k])
     used = degenerate = 0
     for i in range(len(q)):
