@@ -171,6 +171,11 @@ class EstimatorConfig:
         doc="a sample interval further than this fraction from nominal takes the full filter",
     )
     steady_state: bool = spec(True, doc="use the fixed Riccati gain when the period is nominal")
+    full_filter: str = spec(
+        "floats",
+        choices=("floats", "filterpy"),
+        doc="engine of the full filter: plain floats (fast) or filterpy's KalmanFilter (reference)",
+    )
     imu_axis: int = spec(
         1, lo=0, hi=2, doc="index (x, y, z) of the tangential axis in each IMU triplet"
     )

@@ -100,7 +100,7 @@ def score_estimator(
     ang_kf = float(np.sqrt(np.mean((est[s, :, 0] - data["motor"][s]) ** 2)))
     ang_link = float(np.sqrt(np.mean((est[s, :, 0] - data["q"][s]) ** 2)))
     acc_kf = float(np.sqrt(np.mean((est[s, :, 2] - data["qdd"][s]) ** 2)))
-    step_fast, step_full = step_costs(noise, dt, angle[:, 0], data["tan"][:, 0])
+    step_fast, step_full, step_floats = step_costs(noise, dt, angle[:, 0], data["tan"][:, 0])
     stats = {f"joint{i + 1}": f.stats.to_dict() for i, f in enumerate(filters)}
     return {
         "velocity_rmse_kf": vel_kf,
@@ -114,6 +114,7 @@ def score_estimator(
         "speed_rms_true": float(np.sqrt(np.mean(data["qd"][s] ** 2))),
         "step_us_steady_state": step_fast,
         "step_us_filterpy": step_full,
+        "step_us_full_floats": step_floats,
         "step_speedup": step_full / step_fast if step_fast > 0 else math.nan,
         "seconds": seconds,
         "rate_hz": cfg.control.rate_hz,
@@ -123,7 +124,8 @@ def score_estimator(
 
 
 def step_costs(noise: JointNoise, dt: float, angle: np.ndarray, tan: np.ndarray) -> tuple:
-    """Microseconds per step: the steady-state fast path, and filterpy's predict + update."""
+    """Microseconds per step: the steady-state fast path, filterpy's predict + update, and the
+    full filter in plain floats (the loop's engine)."""
     from filterpy.kalman import KalmanFilter
 
     from rehabdata.estimation import (
@@ -156,7 +158,13 @@ def step_costs(noise: JointNoise, dt: float, angle: np.ndarray, tan: np.ndarray)
         kf.predict()
         kf.update(z[k])
     full = (time.perf_counter() - t0) / mm * 1e6
-    return best_fast, full
+    g = JointKalman(noise, dt, use_steady_state=False)  # the full filter on every step
+    g.start_steady(np.array([ang[0], 0.0, 0.0, 0.0]))
+    t0 = time.perf_counter()
+    for a, b in zip(ang[:mm], acc[:mm], strict=True):
+        g.step(dt, a, b)
+    floats = (time.perf_counter() - t0) / mm * 1e6
+    return best_fast, full, floats
 
 
 def _estimator(args: argparse.Namespace) -> dict[str, Any]:
@@ -175,7 +183,8 @@ def _render_estimator(r: dict[str, Any], args: argparse.Namespace) -> None:
     )
     print(
         f"  step cost       steady state {r['step_us_steady_state']:.2f} us, filterpy "
-        f"{r['step_us_filterpy']:.1f} us ({r['step_speedup']:.0f}x)"
+        f"{r['step_us_filterpy']:.1f} us ({r['step_speedup']:.0f}x), full filter in floats "
+        f"{r['step_us_full_floats']:.1f} us"
     )
 
 

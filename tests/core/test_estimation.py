@@ -11,6 +11,7 @@ from filterpy.kalman import KalmanFilter
 
 from rehabdata.config import Config, serial2r_config
 from rehabdata.estimation import (
+    ENGINES,
     HandleKinematics,
     JointEstimator,
     JointKalman,
@@ -27,6 +28,8 @@ from rehabdata.estimation import (
 from rehabdata.kinematics import robot_from_config
 
 DT = 1.0 / 250.0
+#: the tests of the full filter run on both its engines (plain floats, filterpy)
+each_engine = pytest.mark.parametrize("engine", ENGINES)
 
 
 def _noise(cfg: Config | None = None) -> JointNoise:
@@ -101,13 +104,14 @@ def test_steady_state_path_equals_filterpy():
     assert j.stats.fast_steps == len(enc) - 1
 
 
-def test_full_filter_converges_to_the_fast_path():
-    """From the default start covariance the full filter runs until its gain is within 0.1 %
+@each_engine
+def test_full_filter_converges_to_the_fast_path(engine):
+    """From the default start covariance the full filter runs until its gain is within 1 %
     of the Riccati gain, then the fast path takes over; the state stays close to filterpy."""
     n = _noise()
     _, _, _, _, enc, acc = _trajectory(2000, DT, 0.0, n)
-    j = JointKalman(n, DT, theta0=enc[0])
-    kf = _filterpy(n, DT, j.kf.x, j.kf.P)
+    j = JointKalman(n, DT, theta0=enc[0], engine=engine)
+    kf = _filterpy(n, DT, j.x, j.P)
     first_fast = None
     for k in range(1, len(enc)):
         j.step(DT, enc[k], acc[k])
@@ -141,10 +145,11 @@ def test_filter_converges_on_synthetic_data():
     assert j.stats.gated == 0
 
 
-def test_dropped_sample_takes_the_full_filter_with_the_true_dt():
+@each_engine
+def test_dropped_sample_takes_the_full_filter_with_the_true_dt(engine):
     n = _noise()
     _, th, om, al, enc, acc = _trajectory(400, DT, 0.0, n)
-    j = JointKalman(n, DT)
+    j = JointKalman(n, DT, engine=engine)
     j.start_steady(np.array([th[0], om[0], al[0], 0.0]))
     for k in range(1, 200):
         j.step(DT, enc[k], acc[k])
@@ -158,20 +163,39 @@ def test_dropped_sample_takes_the_full_filter_with_the_true_dt():
     ref.predict()
     ref.update(np.array([enc[201], acc[201]]))
     np.testing.assert_allclose(j.x, ref.x[:, 0], rtol=1e-12, atol=1e-15)
-    # a period 5 % off stays on the fast path (tolerance 10 %); 20 % off does not
-    for k in range(202, 260):
+    # the full filter goes on at the nominal dt until its gain is back at the fixed one
+    j.step(DT, enc[202], acc[202])
+    assert not j.fast
+    ref.predict(F=transition(DT), Q=process_noise(DT, n))
+    ref.update(np.array([enc[202], acc[202]]))
+    np.testing.assert_allclose(j.x, ref.x[:, 0], rtol=1e-12, atol=1e-15)
+    for k in range(203, 260):
         j.step(DT, enc[k], acc[k])
     assert j.fast
-    j.step(1.05 * DT, enc[260], acc[260])
+    # a second loss starts again from the steady-state covariance, not the first one's
+    x, P = j.x, j.P
+    np.testing.assert_allclose(P, j.ss.P_post, rtol=1e-15, atol=0)
+    j.step(2 * DT, enc[261], acc[261])
+    ref = _filterpy(n, 2 * DT, x, P)
+    ref.predict()
+    ref.update(np.array([enc[261], acc[261]]))
+    np.testing.assert_allclose(j.x, ref.x[:, 0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(j.P, ref.P, rtol=1e-9, atol=1e-20)
+    # a period 5 % off stays on the fast path (tolerance 10 %); 20 % off does not
+    for k in range(262, 320):
+        j.step(DT, enc[k], acc[k])
     assert j.fast
-    j.step(1.2 * DT, enc[261], acc[261])
+    j.step(1.05 * DT, enc[320], acc[320])
+    assert j.fast
+    j.step(1.2 * DT, enc[321], acc[321])
     assert not j.fast
 
 
-def test_missing_imu_updates_with_the_encoder_only():
+@each_engine
+def test_missing_imu_updates_with_the_encoder_only(engine):
     n = _noise()
     _, th, om, al, enc, acc = _trajectory(300, DT, 0.0, n)
-    j = JointKalman(n, DT)
+    j = JointKalman(n, DT, engine=engine)
     j.start_steady(np.array([th[0], om[0], al[0], 0.0]))
     for k in range(1, 100):
         j.step(DT, enc[k], acc[k])
@@ -184,10 +208,11 @@ def test_missing_imu_updates_with_the_encoder_only():
     np.testing.assert_allclose(j.x, ref.x[:, 0], rtol=1e-12, atol=1e-15)
 
 
-def test_outliers_are_gated_and_counted():
+@each_engine
+def test_outliers_are_gated_and_counted(engine):
     n = _noise()
     t, th, om, al, enc, acc = _trajectory(1000, DT, 0.0, n)
-    j = JointKalman(n, DT)
+    j = JointKalman(n, DT, engine=engine)
     j.start_steady(np.array([th[0], om[0], al[0], 0.0]))
     for k in range(1, 500):
         j.step(DT, enc[k], acc[k])
@@ -204,9 +229,10 @@ def test_outliers_are_gated_and_counted():
     assert d["gated"] == 2 and d["steps"] == 999 and 0 < d["nis_mean"] < 10
 
 
-def test_a_wrong_model_recovers_instead_of_rejecting_forever():
+@each_engine
+def test_a_wrong_model_recovers_instead_of_rejecting_forever(engine):
     n = _noise()
-    j = JointKalman(n, DT)
+    j = JointKalman(n, DT, engine=engine)
     j.start_steady(np.array([0.0, 0, 0, 0]))
     # the joint is really somewhere else (e.g. after a reconnect): 1000 counts away
     for _ in range(20):
@@ -299,13 +325,14 @@ def test_joint_estimator_serial2r_tracks_both_joints():
 
 
 @pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
-def test_a_non_finite_measurement_is_missing_on_both_paths(bad):
+@each_engine
+def test_a_non_finite_measurement_is_missing_on_both_paths(bad, engine):
     """inf is no measurement, like NaN: the fast path hands over to the full filter, which
     updates with the other measurement only (and stays finite)."""
     n = _noise()
     _, th, om, al, enc, acc = _trajectory(300, DT, 0.0, n)
     for which in (0, 1):
-        j = JointKalman(n, DT)
+        j = JointKalman(n, DT, engine=engine)
         j.start_steady(np.array([th[0], om[0], al[0], 0.0]))
         for k in range(1, 100):
             j.step(DT, enc[k], acc[k])
@@ -343,3 +370,50 @@ def test_settle_zeroes_the_motion_sets_the_bias_and_keeps_the_covariance():
     for _ in range(20):
         e.step(DT, 0.8, 2.3, 0.3, -0.2)
     assert [j.stats.full_steps for j in e.joints] == full0
+
+
+def test_the_float_engine_equals_filterpy_on_a_rough_sequence():
+    """The full filter in plain floats against filterpy's KalmanFilter, step by step from the
+    wide start covariance, through lost samples (2 to 4 periods), jittered periods, missing
+    and non-finite measurements, outliers (one of each sensor and both at once) and a model
+    that is wrong for a while (the recovery): state and covariance agree to 1e-9."""
+    n = _noise()
+    _, _, _, _, enc, acc = _trajectory(1500, DT, 0.01, n, seed=5)
+    rng = np.random.default_rng(11)
+    a = JointKalman(n, DT, theta0=enc[0], engine="floats")
+    b = JointKalman(n, DT, theta0=enc[0], engine="filterpy")
+    paths = set()
+    for k in range(1, len(enc)):
+        dt, z0, z1 = DT, enc[k], acc[k]
+        u = rng.random() * 2.0  # one step in 25 goes wrong, in one of seven ways
+        if u < 0.015:
+            dt = DT * rng.integers(2, 5)
+        elif u < 0.03:
+            dt = DT * (1 + rng.uniform(-0.3, 0.3))
+        elif u < 0.04:
+            z0 = math.nan
+        elif u < 0.05:
+            z1 = math.inf
+        elif u < 0.06:
+            z0 += 300 * n.encoder_step
+        elif u < 0.07:
+            z1 += 40.0
+        elif u < 0.08:
+            z0, z1 = z0 + 300 * n.encoder_step, z1 + 40.0
+        if 900 <= k < 910:
+            z0 += 2000 * n.encoder_step  # the joint is elsewhere for a while: the recovery
+        a.step(dt, z0, z1)
+        b.step(dt, z0, z1)
+        paths.add(a.fast)
+        assert a.fast == b.fast, k
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-12, err_msg=f"step {k}")
+        np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-18, err_msg=f"step {k}")
+    assert paths == {True, False}
+    sa, sb = a.stats.to_dict(), b.stats.to_dict()
+    assert sa == pytest.approx(sb, rel=1e-9)
+    assert sa["gated"] > 10 and sa["recoveries"] >= 1 and sa["full_steps"] > 100
+
+
+def test_an_unknown_engine_is_refused():
+    with pytest.raises(ValueError, match="unknown Kalman engine 'numba'"):
+        JointKalman(_noise(), DT, engine="numba")
