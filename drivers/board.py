@@ -284,9 +284,13 @@ class BoardDriver:
                 parts.append(f"board reports {Fault(self._board_faults & 0xFFFF)!r}")
         return "; ".join(parts)
 
-    def latest(self) -> P.State | None:
-        """The newest state report (None before the first). Non-blocking; updates faults."""
-        self._pump()
+    def latest(self, read: bool = True) -> P.State | None:
+        """The newest state report (None before the first). Non-blocking; updates faults.
+
+        ``read=False`` skips reading the port: the caller has just taken in what came
+        (:meth:`receive`), and the empty read would cost a system call."""
+        if read:
+            self._pump()
         now = self.clock.now_ns()
         self._update_faults(now)
         if now >= self._next_hb:

@@ -535,6 +535,7 @@ class ControlLoop:
         shown: Any = None  # the controller's last screen object written to the status
         st["screen_on"] = 0
         tick = 0
+        got = False  # a new state came while the loop spun before this tick's deadline
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -557,6 +558,7 @@ class ControlLoop:
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = now
+                got = False
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
                         got = receive()
@@ -607,6 +609,8 @@ class ControlLoop:
             # ---- newest board state -----------------------------------------------------------
             if virtual and tick > 0:
                 s = board.wait_state(timeout_s=self.wait_timeout_s, for_cmd=board.last_sent[0])
+            elif got:  # this period's state came while spinning: no second read
+                s = board.latest(read=False)
             else:
                 s = board.latest()
             if prof:
