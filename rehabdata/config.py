@@ -139,6 +139,11 @@ class ControlConfig:
         "of the period, 300 us at least, to sleep); a long spin keeps the tick's caches warm "
         "and costs most of one CPU core",
     )
+    phase_lock: bool = spec(
+        True,
+        doc="shift the deadlines onto the phase of the board's state stream, so that each "
+        "state arrives a margin before the tick that uses it (rehabdata.phaselock)",
+    )
     ramp_s: float = spec(0.5, lo=0.0, hi=10.0, unit="s", doc="torque ramp-in at start")
     stale_ms: float = spec(
         20.0, lo=1.0, hi=1000.0, unit="ms", doc="board state older than this is stale: zero torque"

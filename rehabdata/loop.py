@@ -56,6 +56,7 @@ from rehabdata import rt
 from rehabdata.config import Config
 from rehabdata.errors import RehabError
 from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias
+from rehabdata.phaselock import PhaseLock
 from rehabdata.ring import ESTOP, PAUSE, STOP, LoopPhase, LoopShm, RtGranted, frame_struct
 from rehabdata.schema import EventKind, Fault, Safety
 
@@ -238,6 +239,8 @@ class LoopResult:
     overruns: int = 0
     skipped_deadlines: int = 0
     missed_samples: int = 0
+    #: deadline-grid shifts onto the board's stream (rehabdata.phaselock) and the last check
+    phase_lock: dict[str, Any] = field(default_factory=dict)
     ring_overflows: int = 0
     faults_seen: int = 0
     rt: dict[str, Any] = field(default_factory=dict)
@@ -353,6 +356,8 @@ class ControlLoop:
         self.axis = cfg.estimator.imu_axis
         self.accel_range = cfg.sensors.accel_range
         self.max_tau = cfg.robot.motor_torque_max * cfg.robot.gear_ratio
+        self.phase_lock = cfg.control.phase_lock
+        self._lock: PhaseLock | None = None
 
     # -- control from outside --------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -482,6 +487,13 @@ class ControlLoop:
         min_sleep_ns = int(MIN_SLEEP_FRACTION * self.period_ns)
         state.kin = hand
         virtual = self.virtual_time
+        # the grid follows the phase of the board's stream (wall clock, a board that is polled)
+        lock = (
+            PhaseLock(self.period_ns)
+            if self.phase_lock and not virtual and receive is not None
+            else None
+        )
+        self._lock = lock
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
         late_ns = int(LATE_FRACTION * period_ns)
@@ -546,6 +558,18 @@ class ControlLoop:
                 lateness = 0
             else:
                 now = monotonic_ns()
+                if lock is not None and lock.ready:  # once a window: off the tick, before the wait
+                    d = lock.shift(t_next, now, poll_guard_ns + POLL_EVERY_NS)
+                    if d:
+                        t_next += d
+                        self._event(
+                            EventKind.NOTE,
+                            "deadlines shifted onto the board's state stream",
+                            shift_us=d * 1e-3,
+                            lead_us=lock.lead_ns * 1e-3,
+                            margin_us=lock.margin_ns * 1e-3,
+                            jitter_us=lock.jitter_ns * 1e-3,
+                        )
                 rest_ns = t_next - spin_ns - now
                 if rest_ns < min_sleep_ns:  # however long the tick took, sleep a little
                     rest_ns = min(min_sleep_ns, t_next - now - WAKE_MARGIN_NS)
@@ -554,19 +578,19 @@ class ControlLoop:
                 now = monotonic_ns()
                 # while spinning, take in what the board sends, so that the tick finds the
                 # newest state decoded; never in the last stretch before the deadline (twice
-                # the longest recent receive, 80 to 400 us)
+                # the longest recent receive, 80 to 400 us). After a state came, go on: a state
+                # read late (it arrived during the last tick) must not hide this period's.
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = now
                 got = False
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
-                        got = receive()
+                        if receive():
+                            got = True
                         took = monotonic_ns() - now
                         if 2 * took > poll_guard_ns:
                             poll_guard_ns = min(2 * took, POLL_GUARD_MAX_NS)
-                        if got:
-                            last_poll = 0  # this period's state is in: no more reads
                         next_poll = now + POLL_EVERY_NS
                     now = monotonic_ns()
                 lateness = now - t_next
@@ -637,6 +661,8 @@ class ControlLoop:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
                 last_sample_ns = now
+                if lock is not None:
+                    lock.observe(s.rx_ns, bt)
                 sq[0], sq[1], sqd[0], sqd[1] = est.q1, est.q2, est.qd1, est.qd2
                 sqdd[0], sqdd[1] = est.qdd1, est.qdd2
                 # raw sensors into the frame
@@ -833,6 +859,8 @@ class ControlLoop:
                 marks.append((p0, p1, p2, p3, p4, p5, p6, pc()))
         self._phase(LoopPhase.STOPPING)
         st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
+        if lock is not None:
+            res.phase_lock = lock.summary()
         self._link_status()
         if prof and marks:
             res.sections = section_summary(np.array(marks, dtype=np.int64))

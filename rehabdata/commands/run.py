@@ -249,6 +249,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             "tick_compute_max_us": timing.get("tick_compute_max_us"),
             "skipped_deadlines": res.get("skipped_deadlines", 0),
             "missed_samples": res.get("missed_samples", 0),
+            "phase_lock": res.get("phase_lock", {}),
             "reason": res.get("reason", ""),
             "error": res.get("error", ""),
             "realtime": res.get("rt", {}),
@@ -293,6 +294,14 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
         f"p99 {g('tick_compute_p99_us', '.1f')} us"
     )
     print(f"  ring overflows     {result['ring_overflows']}")
+    print(f"  missed samples     {result.get('missed_samples', 0)} ticks without a new state")
+    pl = result.get("phase_lock") or {}
+    if pl:
+        print(
+            f"  phase lock         {pl['shifts']} shift(s) of {pl['shifted_us']:.0f} us in all; "
+            f"states arrive {pl['lead_us']:.0f} us before the deadline (margin "
+            f"{pl['margin_us']:.0f} us, jitter {pl['jitter_us']:.0f} us)"
+        )
     rtd = result.get("realtime") or {}
     if rtd:
         refused = rtd.get("refused") or {}
