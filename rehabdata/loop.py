@@ -526,6 +526,7 @@ class ControlLoop:
         rest = np.full((rest_ticks, 2), np.nan)
         tau = np.zeros(2)
         sq, sqd, sqdd = state.q, state.qd, state.qdd
+        q1 = q2 = w1 = w2 = al1 = al2 = 0.0  # the joint estimate of the tick, as floats
         sp, sv, sa, sj = state.hand_pos, state.hand_vel, state.hand_acc, state.jacobian
 
         monotonic_ns = time.monotonic_ns
@@ -663,8 +664,7 @@ class ControlLoop:
                 last_sample_ns = now
                 if lock is not None:
                     lock.observe(s.rx_ns, bt)
-                sq[0], sq[1], sqd[0], sqd[1] = est.q1, est.q2, est.qd1, est.qd2
-                sqdd[0], sqdd[1] = est.qdd1, est.qdd2
+                q1, q2, w1, w2, al1, al2 = est.q1, est.q2, est.qd1, est.qd2, est.qdd1, est.qdd2
                 # raw sensors into the frame
                 fr[f_btime] = bt
                 fr[f_enc : f_enc + 2] = s.encoder_counts
@@ -681,9 +681,11 @@ class ControlLoop:
             else:
                 res.missed_samples += 1
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
-                sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1] = q1, q2, w1, w2, al1, al2
+            # the arrays of the state, for plug-ins; the loop itself goes on in plain floats
+            # (NumPy scalars out of the arrays would make every later sum a NumPy call)
+            sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1] = q1, q2, w1, w2, al1, al2
             state.fresh = fresh
-            ok = hand.update(sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1])
+            ok = hand.update(q1, q2, w1, w2, al1, al2)
             sp[0], sp[1], sv[0], sv[1], sa[0], sa[1] = (
                 hand.x,
                 hand.y,
@@ -775,9 +777,9 @@ class ControlLoop:
             # ---- the frame ----------------------------------------------------------------------
             fr[f_t] = t_ns
             fr[f_tick] = tick
-            fr[f_q : f_q + 2] = sq.tolist()  # (the extrapolation when no sample came)
-            fr[f_qd : f_qd + 2] = sqd.tolist()
-            fr[f_qdd : f_qdd + 2] = sqdd.tolist()
+            fr[f_q], fr[f_q + 1] = q1, q2  # (the extrapolation when no sample came)
+            fr[f_qd], fr[f_qd + 1] = w1, w2
+            fr[f_qdd], fr[f_qdd + 1] = al1, al2
             fr[f_bias : f_bias + 2] = est.bias1, est.bias2
             fr[f_nis : f_nis + 2] = est.nis1, est.nis2
             fr[f_p : f_p + 2] = hand.x, hand.y
