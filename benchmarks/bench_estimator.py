@@ -24,6 +24,8 @@ def main(argv: list[str]) -> dict:
     )
     print(
         f"step: steady state {r['step_us_steady_state']:.2f} us vs filterpy "
-        f"{r['step_us_filterpy']:.1f} us -> {r['step_speedup']:.1f}x"
+        f"{r['step_us_filterpy']:.1f} us -> {r['step_speedup']:.1f}x; the full filter in "
+        f"floats {r['step_us_full_floats']:.1f} us -> "
+        f"{r['step_us_filterpy'] / r['step_us_full_floats']:.1f}x faster than filterpy"
     )
     return r
