@@ -65,6 +65,8 @@ class PhaseLock:
 
     def observe(self, rx_ns: int, board_time_us: int) -> None:
         i = self.n
+        if i and board_time_us < self._bt[i - 1]:  # the board restarted its clock: start over
+            i = 0
         if i < self.size:
             self._off[i] = rx_ns - board_time_us * 1000
             self._bt[i] = board_time_us

@@ -88,6 +88,21 @@ def test_a_stream_at_another_rate_is_not_locked_to():
     assert not lock.ready  # for good
 
 
+def test_a_board_that_restarts_its_clock_starts_the_window_again():
+    lock = PhaseLock(P, window=40)
+    t0 = 50 * P
+    for k in range(30):  # before the reset: board time k * P, arriving 760 us before deadlines
+        lock.observe(t0 + k * P - 760 * US, k * (P // US))
+    for k in range(lock.size):  # after: board time from 0 again, arriving 50 us after them
+        lock.observe(t0 + (30 + k) * P + 50 * US, k * (P // US))
+    assert lock.ready
+    t_next = t0 + (30 + lock.size + 1) * P
+    d = lock.shift(t_next, t_next - P + 100 * US)
+    # the shift is the one the stream after the reset needs, not a mix of the two clocks
+    assert lock.lead_ns == P - 50 * US
+    assert _lead_after(t_next + d, t0, 50 * US, 0) == MARGIN_MIN_NS
+
+
 # --- the loop on a board streaming at a known phase -----------------------------------------
 class StreamBoard:
     """A board that sends a state every ``period_ns`` by its own clock, the first ``phase_ns``
