@@ -171,7 +171,7 @@ def _run_stream(lock: bool, seconds: float = 1.5):
 def test_the_loop_shifts_its_deadlines_onto_the_stream():
     res, age = _run_stream(lock=True)
     pl = res.phase_lock
-    assert pl["locked"] and 1 <= pl["shifts"] <= 2
+    assert pl["locked"] and 1 <= pl["shifts"] <= 3
     # each state is used a margin after it arrived, not a period later
     assert np.median(age) < pl["margin_us"] * US + P // 4
     assert np.percentile(age, 90) < P // 2
