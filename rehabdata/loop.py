@@ -497,6 +497,7 @@ class ControlLoop:
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
         late_ns = int(LATE_FRACTION * period_ns)
+        half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
         axis = self.axis
         max_tau = self.max_tau
@@ -548,7 +549,7 @@ class ControlLoop:
         shown: Any = None  # the controller's last screen object written to the status
         st["screen_on"] = 0
         tick = 0
-        got = False  # a new state came while the loop spun before this tick's deadline
+        got = False  # this period's state came while the loop spun before the deadline
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -560,7 +561,7 @@ class ControlLoop:
             else:
                 now = monotonic_ns()
                 if lock is not None and lock.ready:  # once a window: off the tick, before the wait
-                    d = lock.shift(t_next, now, poll_guard_ns + POLL_EVERY_NS)
+                    d = lock.shift(t_next, poll_guard_ns + POLL_EVERY_NS)
                     if d:
                         t_next += d
                         self._event(
@@ -584,11 +585,11 @@ class ControlLoop:
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = now
-                got = False
+                got_ns = 0
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
                         if receive():
-                            got = True
+                            got_ns = now
                         took = monotonic_ns() - now
                         if 2 * took > poll_guard_ns:
                             poll_guard_ns = min(2 * took, POLL_GUARD_MAX_NS)
@@ -597,6 +598,10 @@ class ControlLoop:
                 lateness = now - t_next
                 t_ns = now
                 period_meas = now - t_prev
+                # a state in the second half of the spin is this period's: the tick need not
+                # read again. One early in it may be the last period's, come during its tick:
+                # then this period's may be arriving in the last stretch, and the tick reads.
+                got = got_ns > t_next - half_period_ns
             t_prev = now
             if prof:
                 p0 = pc()
@@ -663,7 +668,7 @@ class ControlLoop:
                 last_seq, last_btime = s.seq, bt
                 last_sample_ns = now
                 if lock is not None:
-                    lock.observe(s.rx_ns, bt)
+                    lock.observe(s.rx_ns, bt, s.seq)
                 q1, q2, w1, w2, al1, al2 = est.q1, est.q2, est.qd1, est.qd2, est.qdd1, est.qdd2
                 # raw sensors into the frame
                 fr[f_btime] = bt
@@ -680,6 +685,8 @@ class ControlLoop:
                     fr[f_emg], fr[f_emg + 1] = em[0], em[1] if len(em) > 1 else em[0]
             else:
                 res.missed_samples += 1
+                if lock is not None:
+                    lock.miss()
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
             # the arrays of the state, for plug-ins; the loop itself goes on in plain floats
             # (NumPy scalars out of the arrays would make every later sum a NumPy call)

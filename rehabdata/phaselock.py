@@ -10,20 +10,33 @@ time"); the loop does the same, in software, from the states' own timestamps:
 
 * each new state gives ``o = rx_ns - 1000 * board_time_us``, the host time it was taken in
   minus the board time it was sent at: a constant clock offset plus the transport latency and
-  the delay until the loop read it. Over a window of states the smallest ``o`` is the offset
-  plus the least latency; the spread above it (its 95th percentile) is the jitter;
+  the delay until the loop read it. Over a window of states (:data:`WINDOW_S`) the smallest
+  ``o`` is the offset plus the least latency; the spread above it (its
+  :data:`JITTER_QUANTILE` quantile) is the jitter;
 * the next state then arrives at ``1000 * board_time_us + o_min`` plus up to that jitter, one
   board period after the last;
 * the deadline should follow the arrival by a margin of twice the jitter plus
-  :data:`MARGIN_EXTRA_NS` (at least :data:`MARGIN_MIN_NS`, at most half a period). When the
-  lead of the deadline over the arrival leaves ``[0.75 margin, margin + period / 4]``, the grid
-  shifts once by the difference, at most half a period either way (never to a deadline less
-  than a quarter period away). The grid stays absolute (``t_next += period``) between shifts.
+  :data:`MARGIN_EXTRA_NS` (at least :data:`MARGIN_MIN_NS`, at most
+  :data:`MARGIN_MAX_FRACTION` of a period). When the lead of the deadline over the arrival
+  falls below 0.75 margin, the grid shifts later, once, to a lead of 1.5 margins (at most
+  three quarters of a period). The grid stays absolute (``t_next += period``) between shifts.
+* the loop reads the port every 100 us while it spins, but not in the last stretch before the
+  deadline, and not during its tick: a state is read after it arrived, sometimes much after.
+  States that seem to arrive just after the last deadline may in truth straddle it; when
+  they do, ticks find no new state. A window whose arrivals seem to follow the deadline by
+  less than the margin, with 5 % of its ticks (3 at least) missing a state, shifts too (a
+  board's own late states miss 1-3 % of ticks here, wherever the deadlines are: no shift
+  would help those).
+
+It never shifts earlier: a state that arrives long before the deadline is older when used
+(up to a period), but it is there, and every shift costs its size in the run's rate. A
+shift is therefore small (the lead was below the margin) and rare: at the start when the
+stream's phase fell next to the deadlines, and when the phase drifts there again.
 
 A board whose stream period differs from the loop's by more than :data:`PERIOD_TOLERANCE`
 (streaming at another rate) is not locked to. A crystal's drift against the host clock (tens
 of ppm: a period in minutes) moves the phase slowly; each window re-checks it. Each shift costs
-its size in the run's rate error (a 2 ms shift in 60 s: 0.003 %).
+its size in the run's rate error (a 0.5 ms shift in 60 s: 0.0008 %).
 """
 
 from __future__ import annotations
@@ -35,16 +48,22 @@ MARGIN_MIN_NS = 200_000
 #: the board's stream period (median over the window) must be the loop's within this fraction
 PERIOD_TOLERANCE = 0.01
 #: length of the window of states one check looks at [s]
-WINDOW_S = 0.25
+WINDOW_S = 1.0
+#: the quantile of the arrival delays taken for the jitter (a few states a second held up by a
+#: host stall must not move the grid)
+JITTER_QUANTILE = 0.95
+#: the margin never exceeds this fraction of the period (beyond, a state would arrive during
+#: the tick before and be read at the start of the spin anyway)
+MARGIN_MAX_FRACTION = 0.7
 
 
 class PhaseLock:
     """Deadline shifts that keep the board's states arriving a margin before the deadlines.
 
-    ``observe(rx_ns, board_time_us)`` takes each new state (cheap: two list stores); once a
+    ``observe(rx_ns, board_time_us, seq)`` takes each new state (three list stores); once a
     window is full, ``ready`` is true and :meth:`shift` (called while the loop waits, not in the
-    tick) returns the nanoseconds to move the next deadline by (0: keep it) and starts the
-    next window. ``lead_ns``, ``margin_ns``, ``jitter_ns`` describe the last check.
+    tick) returns the nanoseconds to move the next deadline later by (0: keep it) and starts
+    the next window. ``lead_ns``, ``margin_ns``, ``jitter_ns`` describe the last check.
     """
 
     def __init__(self, period_ns: int, window: int | None = None) -> None:
@@ -53,7 +72,9 @@ class PhaseLock:
         self.size = max(8, int(n))
         self._off = [0] * self.size
         self._bt = [0] * self.size
+        self._seq = [0] * self.size
         self.n = 0
+        self.missed = 0  # ticks in this window that found no new state
         self.shifts = 0
         self.shifted_ns = 0  # the sum of |shift|: what the shifts cost the run's rate
         self.lead_ns = self.margin_ns = self.jitter_ns = -1
@@ -63,13 +84,15 @@ class PhaseLock:
     def ready(self) -> bool:
         return self.n >= self.size and self.locked
 
-    def observe(self, rx_ns: int, board_time_us: int) -> None:
+    def observe(self, rx_ns: int, board_time_us: int, seq: int) -> None:
+        """One new state: the host time it was read, its board time and sequence number."""
         i = self.n
         if i and board_time_us < self._bt[i - 1]:  # the board restarted its clock: start over
             i = 0
         if i < self.size:
             self._off[i] = rx_ns - board_time_us * 1000
             self._bt[i] = board_time_us
+            self._seq[i] = seq
             self.n = i + 1
 
     def summary(self) -> dict[str, float | int | bool]:
@@ -82,41 +105,55 @@ class PhaseLock:
             "jitter_us": self.jitter_ns * 1e-3,
         }
 
-    def shift(self, t_next: int, now: int, min_margin_ns: int = 0) -> int:
-        """How far to move the deadline ``t_next`` (host ns; ``now`` is the time) so that the
-        board's next state arrives a margin before it; 0 when it already does.
+    def miss(self) -> None:
+        """A tick found no new state."""
+        self.missed += 1
+
+    def shift(self, t_next: int, min_margin_ns: int = 0) -> int:
+        """How far to move the deadline ``t_next`` (host ns) later so that the board's next
+        state arrives a margin before it; 0 when it already does.
 
         ``min_margin_ns``: the loop's own floor, the stretch before the deadline in which it no
         longer polls the port (a state arriving there is read by the tick, so its arrival
         time would look late)."""
         n, self.n = self.n, 0
+        missed, self.missed = self.missed, 0
         if n < 2:
             return 0
         period = self.period_ns
-        bt = self._bt[:n]
-        steps = sorted(b - a for a, b in zip(bt, bt[1:], strict=False) if b > a)
+        bt, sq = self._bt[:n], self._seq[:n]
+        # the board's period: board time per sequence number between states read one after
+        # the other (a state the loop did not see in between counts in both)
+        steps = []
+        for i in range(1, n):
+            ds = (sq[i] - sq[i - 1]) & 0xFFFFFFFF
+            if 0 < ds < 1000 and bt[i] > bt[i - 1]:
+                steps.append((bt[i] - bt[i - 1]) / ds)
         if not steps:
             return 0
+        steps.sort()
         board_period = steps[len(steps) // 2] * 1000
         if abs(board_period - period) > PERIOD_TOLERANCE * period:
             self.locked = False  # another rate: arrivals have no fixed phase to the grid
             return 0
         off = sorted(self._off[:n])
         o_min = off[0]
-        jitter = off[int(0.95 * (n - 1))] - o_min
-        margin = min(max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS, min_margin_ns), period // 2)
+        jitter = off[int(JITTER_QUANTILE * (n - 1))] - o_min
+        margin = min(
+            max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS, min_margin_ns),
+            int(MARGIN_MAX_FRACTION * period),
+        )
         arrival = bt[-1] * 1000 + o_min  # the last state's earliest arrival; then every period
         lead = (t_next - arrival) % period
         self.lead_ns, self.margin_ns, self.jitter_ns = lead, margin, jitter
-        if 0.75 * margin <= lead <= margin + period // 4:
-            return 0
-        d = margin - lead
-        if d > period // 2:
-            d -= period
-        elif d <= -(period // 2):
-            d += period
-        if t_next + d < now + period // 4:  # too soon to make it: the later choice
-            d += period
+        # the arrivals are read, not seen: a state read by the tick itself or at the start of
+        # the spin arrived a little or a lot earlier than it was read. Arrivals that look
+        # just after the last deadline, with ticks missing states, straddle it in truth.
+        straddle = lead > period - margin and missed >= max(3, n // 20)
+        if lead >= 0.75 * margin and not straddle:
+            return 0  # the state is in by the deadline (however early: no shift for that)
+        # later, never earlier: to a lead of 1.5 margins over the (earliest read) arrival
+        d = (min(int(1.5 * margin), int(0.75 * period)) - lead) % period
         self.shifts += 1
         self.shifted_ns += abs(d)
         return d

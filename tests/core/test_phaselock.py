@@ -12,7 +12,7 @@ import pytest
 from rehabdata.config import Config
 from rehabdata.drivers.protocol import State
 from rehabdata.loop import ControlLoop
-from rehabdata.phaselock import MARGIN_EXTRA_NS, MARGIN_MIN_NS, PhaseLock
+from rehabdata.phaselock import JITTER_QUANTILE, MARGIN_EXTRA_NS, MARGIN_MIN_NS, PhaseLock
 from rehabdata.ring import LoopShm
 
 P = 4_000_000  # 250 Hz
@@ -25,7 +25,7 @@ def _feed(lock: PhaseLock, t0: int, phase_ns: int, latency, k0: int = 0) -> int:
     arrival = 0
     for k in range(k0, k0 + lock.size):
         arrival = t0 + k * P + phase_ns + int(latency[k - k0])
-        lock.observe(arrival, k * (P // US))
+        lock.observe(arrival, k * (P // US), k)
     return arrival
 
 
@@ -34,28 +34,42 @@ def _lead_after(t_next: int, t0: int, phase_ns: int, lat_min: int) -> int:
     return (t_next - (t0 + phase_ns + lat_min)) % P
 
 
-@pytest.mark.parametrize("phase_us", [10, 400, 1500, 2500, 3990])
-def test_a_shift_puts_the_arrivals_a_margin_before_the_deadlines(phase_us):
-    rng = np.random.default_rng(phase_us)
+def _margin(lat: np.ndarray) -> int:
+    """The margin the lock should pick for these latencies (its jitter rule, written out)."""
+    delays = np.sort(lat.astype(np.int64) - int(lat.min()))
+    jitter = int(delays[int(JITTER_QUANTILE * (len(delays) - 1))])
+    return max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS)
+
+
+@pytest.mark.parametrize("phase_us", [-150, -60, 0, 10, 60, 400, 1500, 2500, 3990])
+def test_a_stream_next_to_the_deadlines_moves_them_later(phase_us):
+    """Arrivals ``phase_us`` after the host's deadlines (negative: before), 30-90 us of
+    latency: the grid shifts later exactly when the earliest arrival leads the deadline by
+    less than 0.75 margins, to a lead of 1.5 margins; otherwise it stays."""
+    rng = np.random.default_rng(abs(phase_us) + 1)
     lock = PhaseLock(P, window=60)
     t0 = 10_000 * P  # the host grid: deadlines at t0 + k P
-    lat = rng.uniform(30 * US, 90 * US, lock.size)  # transport latency, jitter 60 us
+    lat = rng.uniform(30 * US, 90 * US, lock.size)
     last = _feed(lock, t0, phase_us * US, lat)
     t_next = t0 + (lock.size + 1) * P  # the loop's next deadline, after the window
-    now = t_next - P + 150 * US  # the tick just ended
     assert lock.ready
-    d = lock.shift(t_next, now)
+    d = lock.shift(t_next)
     assert not lock.ready  # the next window starts
-    jitter = int(np.percentile(lat - lat.min(), 95))
-    margin = max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS)
-    lead = _lead_after(t_next + d, t0, phase_us * US, int(lat.min()))
-    assert 0.75 * margin - 2 * US <= lead <= margin + P // 4 + 2 * US
-    assert -P // 2 < d <= P // 2  # at most half a period either way
-    assert t_next + d >= now + P // 4  # never a deadline too soon to make
+    margin = _margin(lat)
+    assert lock.margin_ns == margin
+    lead = _lead_after(t_next, t0, phase_us * US, int(lat.min()))
+    assert lock.lead_ns == lead
+    if lead >= 0.75 * margin:
+        assert d == 0
+    else:
+        assert d > 0  # later, never earlier
+        assert _lead_after(t_next + d, t0, phase_us * US, int(lat.min())) == int(1.5 * margin)
+        # the latest arrivals (the jitter above the earliest) are in before the deadline
+        assert lead + d - (lat.max() - lat.min()) > 0
     assert last < t_next + d
-    # a second window of the same stream on the shifted grid: no further shift
+    # the same stream on the (shifted) grid: no further shift
     _feed(lock, t0, phase_us * US, lat, k0=lock.size)
-    assert lock.shift(t_next + d + lock.size * P, now + lock.size * P) == 0
+    assert lock.shift(t_next + d + lock.size * P) == 0
     assert lock.summary()["shifts"] == (1 if d else 0)
 
 
@@ -64,57 +78,78 @@ def test_a_stream_already_a_margin_ahead_is_left_alone():
     t0 = 50 * P
     _feed(lock, t0, -800 * US, np.full(lock.size, 40 * US))  # arrives 760 us before each deadline
     t_next = t0 + (lock.size + 1) * P
-    assert lock.shift(t_next, t_next - P + 100 * US) == 0
+    assert lock.shift(t_next) == 0
     assert lock.lead_ns == 760 * US and lock.margin_ns == MARGIN_MIN_NS
 
 
 def test_the_loops_own_floor_raises_the_margin():
     lock = PhaseLock(P, window=40)
     t0 = 50 * P
-    _feed(lock, t0, 5 * US, np.full(lock.size, 20 * US))
+    _feed(lock, t0, -40 * US, np.full(lock.size, 20 * US))  # 20 us before each deadline
     t_next = t0 + (lock.size + 1) * P
-    d = lock.shift(t_next, t_next - P + 100 * US, min_margin_ns=700 * US)
+    d = lock.shift(t_next, min_margin_ns=700 * US)
     assert lock.margin_ns == 700 * US
-    assert _lead_after(t_next + d, t0, 5 * US, 20 * US) == 700 * US
+    assert _lead_after(t_next + d, t0, -40 * US, 20 * US) == 1050 * US
 
 
 def test_a_stream_at_another_rate_is_not_locked_to():
     lock = PhaseLock(P, window=40)  # the loop at 250 Hz, the board streams at 1 kHz
-    for k in range(lock.size):
-        lock.observe(7 * P + k * 1_000_000 + 30 * US, k * 1000)
-    assert lock.shift(7 * P + 50 * P, 7 * P + 49 * P) == 0
+    for j in range(lock.size):  # the loop reads every fourth state, the newest at its tick
+        lock.observe(7 * P + j * P + 30 * US, j * (P // US), 4 * j)
+    assert lock.shift(7 * P + 50 * P) == 0
     assert not lock.locked and not lock.ready
-    lock.observe(0, 0)
+    lock.observe(0, 0, 0)
     assert not lock.ready  # for good
+
+
+def test_missed_states_do_not_look_like_another_rate():
+    """Half the states missed (the loop read every other one): the board's period is still
+    the loop's, told by the sequence numbers, and the lock acts."""
+    lock = PhaseLock(P, window=40)
+    t0 = 50 * P
+    for j in range(lock.size):
+        k = 2 * j + (j % 3 == 0)  # gaps of one and two states
+        lock.observe(t0 + k * P - 20 * US, k * (P // US), k)
+    t_next = t0 + (2 * lock.size + 3) * P
+    assert lock.shift(t_next) > 0
+    assert lock.locked and lock.lead_ns == 20 * US
 
 
 def test_a_board_that_restarts_its_clock_starts_the_window_again():
     lock = PhaseLock(P, window=40)
     t0 = 50 * P
     for k in range(30):  # before the reset: board time k * P, arriving 760 us before deadlines
-        lock.observe(t0 + k * P - 760 * US, k * (P // US))
-    for k in range(lock.size):  # after: board time from 0 again, arriving 50 us after them
-        lock.observe(t0 + (30 + k) * P + 50 * US, k * (P // US))
+        lock.observe(t0 + k * P - 760 * US, k * (P // US), k)
+    for k in range(lock.size):  # after: board time from 0 again, arriving 50 us before them
+        lock.observe(t0 + (30 + k) * P - 50 * US, k * (P // US), k)
     assert lock.ready
     t_next = t0 + (30 + lock.size + 1) * P
-    d = lock.shift(t_next, t_next - P + 100 * US)
+    d = lock.shift(t_next)
     # the shift is the one the stream after the reset needs, not a mix of the two clocks
-    assert lock.lead_ns == P - 50 * US
-    assert _lead_after(t_next + d, t0, 50 * US, 0) == MARGIN_MIN_NS
+    assert lock.lead_ns == 50 * US
+    assert _lead_after(t_next + d, t0, -50 * US, 0) == int(1.5 * MARGIN_MIN_NS)
 
 
 # --- the loop on a board streaming at a known phase -----------------------------------------
 class StreamBoard:
-    """A board that sends a state every ``period_ns`` by its own clock, the first ``phase_ns``
-    after the loop's first look (its first tick): the loop's deadlines and the arrivals are
-    ``phase_ns`` apart, give or take the loop's own microseconds."""
+    """A board that sends a state every ``period_ns`` by its own clock: state ``k`` arrives at
+    ``t0 + phase_ns + k period + jitter_k`` (``jitter_k`` in ``[0, jitter_ns)``, fixed per
+    ``k``). ``t0`` is the loop's grid as this board sees it: the earliest time of the loop's
+    read in its ticks 10 to 39 (the board sends nothing before), less ``k`` periods. With
+    ``phase_ns`` a little negative the arrivals straddle the loop's reads."""
 
-    def __init__(self, period_ns: int, phase_ns: int) -> None:
-        self.period_ns, self.phase_ns = period_ns, phase_ns
+    def __init__(self, period_ns: int, phase_ns: int, jitter_ns: int) -> None:
+        self.period_ns, self.phase_ns, self.jitter_ns = period_ns, phase_ns, jitter_ns
         self.t0: int | None = None
+        self._reads: list[int] = []
         self._state: State | None = None
         self.faults = 0
         self.last_sent = (0, False, 0.0, 0.0)
+
+    def arrival(self, k: int) -> int:
+        assert self.t0 is not None
+        jitter = (k * 7919) % 97 * self.jitter_ns // 97
+        return self.t0 + self.phase_ns + k * self.period_ns + jitter
 
     def open(self) -> dict:
         return {}
@@ -123,17 +158,24 @@ class StreamBoard:
         return (0.0, 0.0)
 
     def receive(self) -> bool:
-        now = time.monotonic_ns()
         if self.t0 is None:
-            self.t0 = now
+            return False
+        now = time.monotonic_ns()
         k = (now - self.t0 - self.phase_ns) // self.period_ns
+        if k >= 0 and self.arrival(k) > now:
+            k -= 1
         if k < 0 or (self._state is not None and self._state.seq == k):
             return False
         self._state = State(seq=k, board_time_us=k * self.period_ns // 1000, rx_ns=now)
         return True
 
     def latest(self, read: bool = True) -> State | None:
-        if read or self.t0 is None:
+        if self.t0 is None:  # one call a tick: learn the loop's grid from ticks 10-39
+            self._reads.append(time.monotonic_ns())
+            if len(self._reads) == 40:
+                p = self.period_ns
+                self.t0 = min(t - i * p for i, t in enumerate(self._reads) if i >= 10) + 40 * p
+        elif read:
             self.receive()
         return self._state
 
@@ -148,38 +190,48 @@ class StreamBoard:
         pass
 
 
-def _run_stream(lock: bool, seconds: float = 1.5):
+def _run_stream(lock: bool, seconds: float = 3.0):
+    """The loop over a stream arriving from 40 us before to 40 us after each deadline; the
+    ticks after the lock's shift (without it: after the first second) are looked at."""
     c = Config()
     cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=lock))
-    board = StreamBoard(P, 30 * US)  # each state arrives just after a deadline
+    board = StreamBoard(P, -40 * US, 80 * US)
     shm = LoopShm.create(4096)
     try:
         loop = ControlLoop(cfg, board, shm=shm, seconds=seconds, zero=False)
         res = loop.run()
         frames = shm.frames.read()
+        events = shm.events.pop_json()
     finally:
         shm.close()
         shm.unlink()
     assert res.error == "", res.error
-    # the age of the state each tick used, from its nominal arrival
-    arrival = board.t0 + board.phase_ns + frames["board_time_us"].astype(np.int64) * 1000
-    age = frames["t_ns"].astype(np.int64) - arrival
-    return res, age[len(age) // 2 :]  # the second half: after the lock's first window
+    shifts = [e for e in events if e["message"].startswith("deadlines shifted")]
+    start = shifts[-1]["tick"] + 2 if shifts else 250
+    after = frames[frames["tick"] >= start]
+    assert len(after) > 200, len(after)
+    # ticks that found no new state (the same board time as the tick before)
+    missed = int(np.count_nonzero(np.diff(after["board_time_us"].astype(np.int64)) == 0))
+    # how long before each tick its state arrived
+    k = after["board_time_us"].astype(np.int64) * 1000 // P
+    lead = after["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
+    return res, shifts, missed, lead, len(after)
 
 
 @pytest.mark.timeout(60)
-def test_the_loop_shifts_its_deadlines_onto_the_stream():
-    res, age = _run_stream(lock=True)
+def test_the_loop_shifts_its_deadlines_later_onto_the_stream():
+    res, shifts, missed, lead, n = _run_stream(lock=True)
     pl = res.phase_lock
-    assert pl["locked"] and 1 <= pl["shifts"] <= 3
-    # each state is used a margin after it arrived, not a period later
-    assert np.median(age) < pl["margin_us"] * US + P // 4
-    assert np.percentile(age, 90) < P // 2
-    assert (age > 0).all()
+    assert pl["locked"] and pl["shifts"] == len(shifts) == 1
+    assert 0 < shifts[0]["data"]["shift_us"] < 0.75 * P / US
+    assert missed == 0
+    # each state in a margin before its tick (the jitter of the loop's wake-up aside)
+    assert np.percentile(lead, 1) > 0.5 * pl["margin_us"] * US
+    assert np.median(lead) < 0.75 * P
 
 
 @pytest.mark.timeout(60)
-def test_without_the_lock_each_state_waits_almost_a_period():
-    res, age = _run_stream(lock=False)
-    assert res.phase_lock == {}
-    assert np.median(age) > 0.9 * P
+def test_without_the_lock_the_ticks_straddling_the_stream_miss_states():
+    res, shifts, missed, lead, n = _run_stream(lock=False)
+    assert res.phase_lock == {} and shifts == []
+    assert missed > 0.2 * n  # about half the states come just after their tick
