@@ -165,8 +165,12 @@ def test_wall_clock_mode_streams_at_the_control_rate() -> None:
         b.latest()
         time.sleep(PERIOD)
     n = b.stats.states - n0
-    assert 0.85 * CFG.control.rate_hz < n < 1.1 * CFG.control.rate_hz
-    assert abs(emu.board_s_total() - (time.monotonic() - t0)) < 0.3
+    board_s = emu.board_s_total()
+    # one state per period of the board's own time (a host stall of more than 100 ms makes
+    # the emulator resynchronise, and that stretch has neither board time nor states)
+    assert 0.9 * CFG.control.rate_hz * board_s - 3 < n < 1.1 * CFG.control.rate_hz * board_s + 3
+    assert board_s > 0.5
+    assert abs(board_s - (time.monotonic() - t0)) < 0.3
     b.close()
     emu.stop()
 
