@@ -873,7 +873,6 @@ class ControlLoop:
         self._link_status()
         if prof and marks:
             res.sections = section_summary(np.array(marks, dtype=np.int64))
-            np.save("/tmp/p/marks.npy", np.array(marks, dtype=np.int64))
 
 
 def _push_cast(ring: Any, index: dict[str, int], values: list) -> bool:
