@@ -25,8 +25,9 @@ Two paths compute the same filter:
   takes over from the fast path. Its engine is ``filterpy.kalman.KalmanFilter``
   (``estimator.full_filter = "filterpy"``), or by default the same predict and update written
   out in plain floats for this model (``"floats"``): filterpy's NumPy calls on 4 x 4 matrices
-  cost about 28 us per joint and step, the floats 7 us, and the loop runs the full filter for
-  about 12 steps after each lost sample. The tests hold the floats to filterpy to 1e-9;
+  cost about 18 us per joint and step (28 us with the conversions around them), the floats
+  5 us (``rehab bench estimator``), and the loop runs the full filter for about 12 steps
+  after each lost sample. The tests hold the floats to filterpy to 1e-9;
 * the steady-state fast path: the constant gain ``K = P H^T (H P H^T + R)^-1`` where ``P`` solves
   the discrete algebraic Riccati equation ``P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + Q``
   (``scipy.linalg.solve_discrete_are``), written out in plain floats. The filter returns to it
@@ -219,8 +220,9 @@ class JointKalman:
     The full filter is one of two engines computing the same equations (``engine``):
     ``"filterpy"`` is ``filterpy.kalman.KalmanFilter``'s predict and update; ``"floats"`` (the
     default) writes them out for this model in plain floats on the ten distinct covariance
-    elements, 5 to 10 times faster, because the real-time loop runs it after every missed sample
-    (tests/core/test_estimation.py holds it to filterpy to 1e-9 on the same inputs).
+    elements, 3 to 5 times faster (see the module docstring), because the real-time loop runs
+    it after every missed sample (tests/core/test_estimation.py holds it to filterpy to 1e-9
+    on the same inputs).
     """
 
     def __init__(

@@ -584,7 +584,7 @@ class ControlLoop:
                 # read late (it arrived during the last tick) must not hide this period's.
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
-                next_poll = now
+                next_poll = spin_from = now
                 got_ns = 0
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
@@ -598,10 +598,11 @@ class ControlLoop:
                 lateness = now - t_next
                 t_ns = now
                 period_meas = now - t_prev
-                # a state in the second half of the spin is this period's: the tick need not
-                # read again. One early in it may be the last period's, come during its tick:
-                # then this period's may be arriving in the last stretch, and the tick reads.
-                got = got_ns > t_next - half_period_ns
+                # a state read in the spin's later polls, in the period's second half, is this
+                # period's: the tick need not read again. One read by the first poll (it came
+                # during the last tick or the sleep) or early may be the last period's: then
+                # this period's may be arriving in the last stretch, and the tick reads.
+                got = got_ns > spin_from and got_ns > t_next - half_period_ns
             t_prev = now
             if prof:
                 p0 = pc()
@@ -667,8 +668,8 @@ class ControlLoop:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
                 last_sample_ns = now
-                if lock is not None:
-                    lock.observe(s.rx_ns, bt, s.seq)
+                if lock is not None:  # (read at the tick: decoded after the wake-up)
+                    lock.observe(s.rx_ns, bt, s.seq, s.rx_ns >= t_ns)
                 q1, q2, w1, w2, al1, al2 = est.q1, est.q2, est.qd1, est.qd2, est.qdd1, est.qdd2
                 # raw sensors into the frame
                 fr[f_btime] = bt
@@ -685,8 +686,6 @@ class ControlLoop:
                     fr[f_emg], fr[f_emg + 1] = em[0], em[1] if len(em) > 1 else em[0]
             else:
                 res.missed_samples += 1
-                if lock is not None:
-                    lock.miss()
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
             # the arrays of the state, for plug-ins; the loop itself goes on in plain floats
             # (NumPy scalars out of the arrays would make every later sum a NumPy call)

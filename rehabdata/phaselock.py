@@ -19,14 +19,15 @@ time"); the loop does the same, in software, from the states' own timestamps:
   :data:`MARGIN_EXTRA_NS` (at least :data:`MARGIN_MIN_NS`, at most
   :data:`MARGIN_MAX_FRACTION` of a period). When the lead of the deadline over the arrival
   falls below 0.75 margin, the grid shifts later, once, to a lead of 1.5 margins (at most
-  three quarters of a period). The grid stays absolute (``t_next += period``) between shifts.
+  :data:`TARGET_MAX_FRACTION` of a period). The grid stays absolute (``t_next += period``)
+  between shifts.
 * the loop reads the port every 100 us while it spins, but not in the last stretch before the
   deadline, and not during its tick: a state is read after it arrived, sometimes much after.
-  States that seem to arrive just after the last deadline may in truth straddle it; when
-  they do, ticks find no new state. A window whose arrivals seem to follow the deadline by
-  less than the margin, with 5 % of its ticks (3 at least) missing a state, shifts too (a
-  board's own late states miss 1-3 % of ticks here, wherever the deadlines are: no shift
-  would help those).
+  A state the tick's own read finds arrived in that last stretch or just after the deadline:
+  when 5 % of a window's states (3 at least) are found so, the arrivals straddle the
+  deadline, and the grid shifts too, by the same rule from the read times (which puts those
+  arrivals at 1.5 margins or more). Missing states alone do not shift it: a board's own late
+  states miss 1-3 % of ticks here wherever the deadlines are.
 
 It never shifts earlier: a state that arrives long before the deadline is older when used
 (up to a period), but it is there, and every shift costs its size in the run's rate. A
@@ -43,18 +44,21 @@ from __future__ import annotations
 
 #: the deadline's margin over the expected arrival: twice the jitter plus this much...
 MARGIN_EXTRA_NS = 100_000
-#: ... and at least this much (at most half a period)
+#: ... and at least this much (at most MARGIN_MAX_FRACTION of a period)
 MARGIN_MIN_NS = 200_000
-#: the board's stream period (median over the window) must be the loop's within this fraction
-PERIOD_TOLERANCE = 0.01
+#: the margin never exceeds this fraction of the period: a shift's target (1.5 margins, at most
+#: TARGET_MAX_FRACTION) then stays clear of the zone just after the last deadline, where
+#: arrivals may straddle it (a margin wide), so that a shift cannot call for the next one
+MARGIN_MAX_FRACTION = 0.4
+TARGET_MAX_FRACTION = 0.6
+#: the board's stream period (median over the window) must be the loop's within this fraction:
+#: 200 ppm, 0.2 ms of phase drift over a one-second window at most (a crystal: tens of ppm)
+PERIOD_TOLERANCE = 2e-4
 #: length of the window of states one check looks at [s]
 WINDOW_S = 1.0
 #: the quantile of the arrival delays taken for the jitter (a few states a second held up by a
 #: host stall must not move the grid)
 JITTER_QUANTILE = 0.95
-#: the margin never exceeds this fraction of the period (beyond, a state would arrive during
-#: the tick before and be read at the start of the spin anyway)
-MARGIN_MAX_FRACTION = 0.7
 
 
 class PhaseLock:
@@ -74,9 +78,9 @@ class PhaseLock:
         self._bt = [0] * self.size
         self._seq = [0] * self.size
         self.n = 0
-        self.missed = 0  # ticks in this window that found no new state
+        self.tick_reads = 0  # states of this window read by the tick itself, not the spin
         self.shifts = 0
-        self.shifted_ns = 0  # the sum of |shift|: what the shifts cost the run's rate
+        self.shifted_ns = 0  # the sum of the shifts: what they cost the run's rate
         self.lead_ns = self.margin_ns = self.jitter_ns = -1
         self.locked = True  # False once the stream turned out to run at another period
 
@@ -84,12 +88,17 @@ class PhaseLock:
     def ready(self) -> bool:
         return self.n >= self.size and self.locked
 
-    def observe(self, rx_ns: int, board_time_us: int, seq: int) -> None:
-        """One new state: the host time it was read, its board time and sequence number."""
+    def observe(self, rx_ns: int, board_time_us: int, seq: int, at_tick: bool = False) -> None:
+        """One new state: the host time it was read, its board time and sequence number, and
+        whether the tick's own read found it (it arrived in the last stretch before the
+        deadline, where the spin no longer polls, or just after)."""
         i = self.n
         if i and board_time_us < self._bt[i - 1]:  # the board restarted its clock: start over
             i = 0
+            self.tick_reads = 0
         if i < self.size:
+            if at_tick:
+                self.tick_reads += 1
             self._off[i] = rx_ns - board_time_us * 1000
             self._bt[i] = board_time_us
             self._seq[i] = seq
@@ -105,10 +114,6 @@ class PhaseLock:
             "jitter_us": self.jitter_ns * 1e-3,
         }
 
-    def miss(self) -> None:
-        """A tick found no new state."""
-        self.missed += 1
-
     def shift(self, t_next: int, min_margin_ns: int = 0) -> int:
         """How far to move the deadline ``t_next`` (host ns) later so that the board's next
         state arrives a margin before it; 0 when it already does.
@@ -117,7 +122,7 @@ class PhaseLock:
         longer polls the port (a state arriving there is read by the tick, so its arrival
         time would look late)."""
         n, self.n = self.n, 0
-        missed, self.missed = self.missed, 0
+        tick_reads, self.tick_reads = self.tick_reads, 0
         if n < 2:
             return 0
         period = self.period_ns
@@ -136,9 +141,11 @@ class PhaseLock:
         if abs(board_period - period) > PERIOD_TOLERANCE * period:
             self.locked = False  # another rate: arrivals have no fixed phase to the grid
             return 0
-        off = sorted(self._off[:n])
+        # offset and jitter from the window's second half: the recent arrivals (a drift of the
+        # board's clock moves the offset across the window)
+        off = sorted(self._off[n // 2 : n])
         o_min = off[0]
-        jitter = off[int(JITTER_QUANTILE * (n - 1))] - o_min
+        jitter = off[int(JITTER_QUANTILE * (len(off) - 1))] - o_min
         margin = min(
             max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS, min_margin_ns),
             int(MARGIN_MAX_FRACTION * period),
@@ -146,14 +153,16 @@ class PhaseLock:
         arrival = bt[-1] * 1000 + o_min  # the last state's earliest arrival; then every period
         lead = (t_next - arrival) % period
         self.lead_ns, self.margin_ns, self.jitter_ns = lead, margin, jitter
-        # the arrivals are read, not seen: a state read by the tick itself or at the start of
-        # the spin arrived a little or a lot earlier than it was read. Arrivals that look
-        # just after the last deadline, with ticks missing states, straddle it in truth.
-        straddle = lead > period - margin and missed >= max(3, n // 20)
+        # the arrivals are read, not seen: one read by the tick itself arrived in the last
+        # stretch before the deadline or just after it, and its read time says no more than
+        # that. When many are, the arrivals straddle the deadline: ticks miss states.
+        straddle = tick_reads >= max(3, n // 20)
         if lead >= 0.75 * margin and not straddle:
             return 0  # the state is in by the deadline (however early: no shift for that)
         # later, never earlier: to a lead of 1.5 margins over the (earliest read) arrival
-        d = (min(int(1.5 * margin), int(0.75 * period)) - lead) % period
+        d = (min(int(1.5 * margin), int(TARGET_MAX_FRACTION * period)) - lead) % period
+        if d == 0:
+            return 0
         self.shifts += 1
-        self.shifted_ns += abs(d)
+        self.shifted_ns += d
         return d

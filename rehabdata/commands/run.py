@@ -296,12 +296,16 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
     print(f"  ring overflows     {result['ring_overflows']}")
     print(f"  missed samples     {result.get('missed_samples', 0)} ticks without a new state")
     pl = result.get("phase_lock") or {}
-    if pl:
+    if pl and not pl.get("locked", True):
+        print("  phase lock         off: the board streams at another rate than the loop")
+    elif pl and pl.get("lead_us", -1) >= 0:
         print(
             f"  phase lock         {pl['shifts']} shift(s) of {pl['shifted_us']:.0f} us in all; "
             f"states arrive {pl['lead_us']:.0f} us before the deadline (margin "
             f"{pl['margin_us']:.0f} us, jitter {pl['jitter_us']:.0f} us)"
         )
+    elif pl:
+        print("  phase lock         no check yet (it looks at one second of states)")
     rtd = result.get("realtime") or {}
     if rtd:
         refused = rtd.get("refused") or {}

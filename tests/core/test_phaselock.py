@@ -12,7 +12,13 @@ import pytest
 from rehabdata.config import Config
 from rehabdata.drivers.protocol import State
 from rehabdata.loop import ControlLoop
-from rehabdata.phaselock import JITTER_QUANTILE, MARGIN_EXTRA_NS, MARGIN_MIN_NS, PhaseLock
+from rehabdata.phaselock import (
+    JITTER_QUANTILE,
+    MARGIN_EXTRA_NS,
+    MARGIN_MAX_FRACTION,
+    MARGIN_MIN_NS,
+    PhaseLock,
+)
 from rehabdata.ring import LoopShm
 
 P = 4_000_000  # 250 Hz
@@ -55,15 +61,16 @@ def test_a_stream_next_to_the_deadlines_moves_them_later(phase_us):
     assert lock.ready
     d = lock.shift(t_next)
     assert not lock.ready  # the next window starts
-    margin = _margin(lat)
+    recent = lat[lock.size // 2 :]  # the lock looks at the window's recent half
+    margin = _margin(recent)
     assert lock.margin_ns == margin
-    lead = _lead_after(t_next, t0, phase_us * US, int(lat.min()))
+    lead = _lead_after(t_next, t0, phase_us * US, int(recent.min()))
     assert lock.lead_ns == lead
     if lead >= 0.75 * margin:
         assert d == 0
     else:
         assert d > 0  # later, never earlier
-        assert _lead_after(t_next + d, t0, phase_us * US, int(lat.min())) == int(1.5 * margin)
+        assert _lead_after(t_next + d, t0, phase_us * US, int(recent.min())) == int(1.5 * margin)
         # the latest arrivals (the jitter above the earliest) are in before the deadline
         assert lead + d - (lat.max() - lat.min()) > 0
     assert last < t_next + d
@@ -130,13 +137,50 @@ def test_a_board_that_restarts_its_clock_starts_the_window_again():
     assert _lead_after(t_next + d, t0, -50 * US, 0) == int(1.5 * MARGIN_MIN_NS)
 
 
+def test_states_the_tick_reads_itself_mean_the_arrivals_straddle_the_deadline():
+    """Arrivals read at the tick look just after the deadline (their read time): with 30 % of
+    the states found by the tick's own read the grid shifts later past them; the same read
+    times from the spin do not shift it."""
+    for at_tick in (False, True):
+        lock = PhaseLock(P, window=60)
+        t0 = 50 * P
+        for k in range(lock.size):
+            lock.observe(t0 + k * P + 20 * US, k * (P // US), k, at_tick=at_tick and k % 3 == 0)
+        t_next = t0 + (lock.size + 1) * P
+        d = lock.shift(t_next)
+        assert lock.lead_ns == P - 20 * US
+        if not at_tick:
+            assert d == 0
+        else:
+            assert d == int(1.5 * MARGIN_MIN_NS) + 20 * US  # the read arrivals 1.5 margins ahead
+            # the next window, read in the spin at the new phase: no further shift
+            for k in range(lock.size, 2 * lock.size):
+                lock.observe(t0 + d + k * P - 300 * US, k * (P // US), k)
+            assert lock.shift(t_next + d + lock.size * P) == 0
+
+
+def test_no_hunting_at_1khz_with_a_wide_floor():
+    """1 kHz, the loop's floor at half a period, states read early in the spin (760 us before
+    the deadline) window after window: never a shift (the target of a shift stays out of the
+    zone where arrivals could straddle the deadline)."""
+    p1k = 1_000_000
+    lock = PhaseLock(p1k, window=100)
+    t0 = 1000 * p1k
+    rng = np.random.default_rng(3)
+    for w in range(5):
+        for k in range(w * lock.size, (w + 1) * lock.size):
+            lock.observe(t0 + k * p1k - 760 * US + int(rng.uniform(0, 40 * US)), k * 1000, k)
+        assert lock.shift(t0 + ((w + 1) * lock.size + 1) * p1k, min_margin_ns=500 * US) == 0
+    assert lock.margin_ns == int(MARGIN_MAX_FRACTION * p1k) and lock.shifts == 0
+
+
 # --- the loop on a board streaming at a known phase -----------------------------------------
 class StreamBoard:
     """A board that sends a state every ``period_ns`` by its own clock: state ``k`` arrives at
     ``t0 + phase_ns + k period + jitter_k`` (``jitter_k`` in ``[0, jitter_ns)``, fixed per
-    ``k``). ``t0`` is the loop's grid as this board sees it: the earliest time of the loop's
+    ``k``). ``t0`` is the loop's grid as this board sees it: the median time of the loop's
     read in its ticks 10 to 39 (the board sends nothing before), less ``k`` periods. With
-    ``phase_ns`` a little negative the arrivals straddle the loop's reads."""
+    ``phase_ns`` minus half ``jitter_ns`` the arrivals straddle the loop's reads."""
 
     def __init__(self, period_ns: int, phase_ns: int, jitter_ns: int) -> None:
         self.period_ns, self.phase_ns, self.jitter_ns = period_ns, phase_ns, jitter_ns
@@ -174,7 +218,8 @@ class StreamBoard:
             self._reads.append(time.monotonic_ns())
             if len(self._reads) == 40:
                 p = self.period_ns
-                self.t0 = min(t - i * p for i, t in enumerate(self._reads) if i >= 10) + 40 * p
+                phases = sorted(t - i * p for i, t in enumerate(self._reads) if i >= 10)
+                self.t0 = phases[len(phases) // 2] + 40 * p
         elif read:
             self.receive()
         return self._state
@@ -191,11 +236,12 @@ class StreamBoard:
 
 
 def _run_stream(lock: bool, seconds: float = 3.0):
-    """The loop over a stream arriving from 40 us before to 40 us after each deadline; the
-    ticks after the lock's shift (without it: after the first second) are looked at."""
+    """The loop over a stream arriving from 100 us before to 100 us after the loop's read in
+    each tick; the ticks after the lock's shift (without it: after the first second) are
+    looked at."""
     c = Config()
     cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=lock))
-    board = StreamBoard(P, -40 * US, 80 * US)
+    board = StreamBoard(P, -100 * US, 200 * US)
     shm = LoopShm.create(4096)
     try:
         loop = ControlLoop(cfg, board, shm=shm, seconds=seconds, zero=False)
