@@ -35,8 +35,11 @@ shift is therefore small (the lead was below the margin) and rare: at the start 
 stream's phase fell next to the deadlines, and when the phase drifts there again.
 
 A board whose stream period differs from the loop's by more than :data:`PERIOD_TOLERANCE`
-(streaming at another rate) is not locked to. A crystal's drift against the host clock (tens
-of ppm: a period in minutes) moves the phase slowly; each window re-checks it. Each shift costs
+(streaming at another rate: board time per sequence number) is not locked to. A crystal's
+drift against the host clock (tens of ppm: a period in a minute or two) moves the phase slowly;
+each window re-checks it. A clock further off (an MCU's RC oscillator, 1 %) turns the phase
+faster than a window can follow: a window whose arrival offset moved more than
+:data:`DRIFT_MAX_NS` between its halves is not acted on. Each shift costs
 its size in the run's rate error (a 0.5 ms shift in 60 s: 0.0008 %).
 """
 
@@ -56,6 +59,8 @@ TARGET_MAX_FRACTION = 0.6
 PERIOD_TOLERANCE = 2e-4
 #: length of the window of states one check looks at [s]
 WINDOW_S = 1.0
+#: a window whose arrival offset moved more than this between its halves is not acted on
+DRIFT_MAX_NS = 100_000
 #: the quantile of the arrival delays taken for the jitter (a few states a second held up by a
 #: host stall must not move the grid)
 JITTER_QUANTILE = 0.95
@@ -83,6 +88,7 @@ class PhaseLock:
         self.shifted_ns = 0  # the sum of the shifts: what they cost the run's rate
         self.lead_ns = self.margin_ns = self.jitter_ns = -1
         self.locked = True  # False once the stream turned out to run at another period
+        self.drifting = 0  # windows not acted on: the board's clock ran off the host's
 
     @property
     def ready(self) -> bool:
@@ -107,6 +113,7 @@ class PhaseLock:
     def summary(self) -> dict[str, float | int | bool]:
         return {
             "locked": self.locked,
+            "drifting_windows": self.drifting,
             "shifts": self.shifts,
             "shifted_us": self.shifted_ns * 1e-3,
             "lead_us": self.lead_ns * 1e-3,
@@ -141,10 +148,15 @@ class PhaseLock:
         if abs(board_period - period) > PERIOD_TOLERANCE * period:
             self.locked = False  # another rate: arrivals have no fixed phase to the grid
             return 0
-        # offset and jitter from the window's second half: the recent arrivals (a drift of the
-        # board's clock moves the offset across the window)
+        # offset and jitter from the window's second half, the recent arrivals. A board clock
+        # that runs at another rate than the host's moves the offset across the window: by
+        # more than DRIFT_MAX_NS between the halves, the phase turns too fast to lock to (a
+        # crystal's 50 ppm move it 25 us in half a second)
         off = sorted(self._off[n // 2 : n])
         o_min = off[0]
+        if abs(o_min - min(self._off[: n // 2])) > DRIFT_MAX_NS:
+            self.drifting += 1
+            return 0
         jitter = off[int(JITTER_QUANTILE * (len(off) - 1))] - o_min
         margin = min(
             max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS, min_margin_ns),

@@ -109,6 +109,21 @@ def test_a_stream_at_another_rate_is_not_locked_to():
     assert not lock.ready  # for good
 
 
+def test_a_board_clock_half_a_percent_off_is_not_acted_on():
+    """The board's clock 0.5 % fast against the host's (its states say 4 ms apart, they come
+    3.98 ms apart): the phase turns through more than a period in a window, no lead means
+    anything, and the lock shifts nothing; a crystal's 50 ppm it follows."""
+    for ppm, acted in ((-5000, False), (50, True)):
+        lock = PhaseLock(P, window=250)
+        pb = P * (1 + ppm * 1e-6)  # the board's period on the host clock
+        for k in range(lock.size):  # arriving 120 us before the host's deadlines, at first
+            lock.observe(int(9 * P - 120 * US + k * pb), k * (P // US), k)
+        d = lock.shift(9 * P + (lock.size + 1) * P)
+        assert lock.locked  # its own period is the loop's
+        assert (lock.drifting == 0) is acted
+        assert (d > 0) is acted  # 50 ppm: still next to the deadline, so it shifts
+
+
 def test_missed_states_do_not_look_like_another_rate():
     """Half the states missed (the loop read every other one): the board's period is still
     the loop's, told by the sequence numbers, and the lock acts."""
