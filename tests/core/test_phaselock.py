@@ -197,8 +197,11 @@ class StreamBoard:
     read in its ticks 10 to 39 (the board sends nothing before), less ``k`` periods. With
     ``phase_ns`` minus half ``jitter_ns`` the arrivals straddle the loop's reads."""
 
-    def __init__(self, period_ns: int, phase_ns: int, jitter_ns: int) -> None:
+    def __init__(
+        self, period_ns: int, phase_ns: int, jitter_ns: int, late_every: int = 0, late_ns: int = 0
+    ) -> None:
         self.period_ns, self.phase_ns, self.jitter_ns = period_ns, phase_ns, jitter_ns
+        self.late_every, self.late_ns = late_every, late_ns  # every n-th state comes late
         self.t0: int | None = None
         self._reads: list[int] = []
         self._state: State | None = None
@@ -208,6 +211,8 @@ class StreamBoard:
     def arrival(self, k: int) -> int:
         assert self.t0 is not None
         jitter = (k * 7919) % 97 * self.jitter_ns // 97
+        if self.late_every and k % self.late_every == 0:
+            jitter += self.late_ns
         return self.t0 + self.phase_ns + k * self.period_ns + jitter
 
     def open(self) -> dict:
@@ -296,3 +301,35 @@ def test_without_the_lock_the_ticks_straddling_the_stream_miss_states():
     res, shifts, missed, lead, n = _run_stream(lock=False)
     assert res.phase_lock == {} and shifts == []
     assert missed > 0.2 * n  # about half the states come just after their tick
+
+
+@pytest.mark.timeout(60)
+def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
+    """A short spin (1 ms at 250 Hz: its first poll is in the period's second half), states
+    arriving 50 us before each deadline (where the spin no longer polls: the tick reads them),
+    and every fifth one 150 us late, during the sleep after the tick. The first poll of the
+    next spin reads that late state; the tick must still read the port, or it would miss the
+    state of its own period, and from then on every tick would use one a period old."""
+    c = Config()
+    cfg = dataclasses.replace(
+        c, control=dataclasses.replace(c.control, phase_lock=False, spin_us=1000.0)
+    )
+    board = StreamBoard(P, -50 * US, 0, late_every=5, late_ns=150 * US)
+    shm = LoopShm.create(4096)
+    try:
+        res = ControlLoop(cfg, board, shm=shm, seconds=2.0, zero=False).run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+    assert res.error == "", res.error
+    f = frames[frames["board_time_us"] > 0][50:]
+    k = f["board_time_us"].astype(np.int64) * 1000 // P
+    age = f["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
+    # each on-time state is used first at its own tick, 50 us after it came (plus the wake-up);
+    # (the tick whose state comes late uses the one before once more)
+    first = np.r_[True, np.diff(k) != 0]
+    on_time = first & (k % 5 != 0)
+    assert on_time.sum() > 200
+    assert np.median(age[on_time]) < P // 4
+    assert np.mean(age[on_time] < P // 2) > 0.95
