@@ -10,9 +10,9 @@ time"); the loop does the same, in software, from the states' own timestamps:
 
 * each new state gives ``o = rx_ns - 1000 * board_time_us``, the host time it was taken in
   minus the board time it was sent at: a constant clock offset plus the transport latency and
-  the delay until the loop read it. Over a window of states (:data:`WINDOW_S`) the smallest
-  ``o`` is the offset plus the least latency; the spread above it (its
-  :data:`JITTER_QUANTILE` quantile) is the jitter;
+  the delay until the loop read it. Over the recent half of a window of states
+  (:data:`WINDOW_S`) the smallest ``o`` is the offset plus the least latency; the spread above
+  it (its :data:`JITTER_QUANTILE` quantile) is the jitter;
 * the next state then arrives at ``1000 * board_time_us + o_min`` plus up to that jitter, one
   board period after the last;
 * the deadline should follow the arrival by a margin of twice the jitter plus
