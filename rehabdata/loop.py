@@ -357,7 +357,6 @@ class ControlLoop:
         self.accel_range = cfg.sensors.accel_range
         self.max_tau = cfg.robot.motor_torque_max * cfg.robot.gear_ratio
         self.phase_lock = cfg.control.phase_lock
-        self._lock: PhaseLock | None = None
 
     # -- control from outside --------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -493,7 +492,6 @@ class ControlLoop:
             if self.phase_lock and not virtual and receive is not None
             else None
         )
-        self._lock = lock
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
         late_ns = int(LATE_FRACTION * period_ns)

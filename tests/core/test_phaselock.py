@@ -255,23 +255,29 @@ class StreamBoard:
         pass
 
 
-def _run_stream(lock: bool, seconds: float = 3.0):
-    """The loop over a stream arriving from 100 us before to 100 us after the loop's read in
-    each tick; the ticks after the lock's shift (without it: after the first second) are
-    looked at."""
+def _run_loop(board: StreamBoard, seconds: float, **control):
+    """The in-process loop (hold controller, no zeroing) over ``board`` with these control
+    settings; returns its result, frames and events."""
     c = Config()
-    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=lock))
-    board = StreamBoard(P, -100 * US, 200 * US)
+    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, **control))
     shm = LoopShm.create(4096)
     try:
-        loop = ControlLoop(cfg, board, shm=shm, seconds=seconds, zero=False)
-        res = loop.run()
+        res = ControlLoop(cfg, board, shm=shm, seconds=seconds, zero=False).run()
         frames = shm.frames.read()
         events = shm.events.pop_json()
     finally:
         shm.close()
         shm.unlink()
     assert res.error == "", res.error
+    return res, frames, events
+
+
+def _run_stream(lock: bool, seconds: float = 3.0):
+    """The loop over a stream arriving from 100 us before to 100 us after the loop's read in
+    each tick; the ticks after the lock's shift (without it: after the first second) are
+    looked at."""
+    board = StreamBoard(P, -100 * US, 200 * US)
+    res, frames, events = _run_loop(board, seconds, phase_lock=lock)
     shifts = [e for e in events if e["message"].startswith("deadlines shifted")]
     start = shifts[-1]["tick"] + 2 if shifts else 250
     after = frames[frames["tick"] >= start]
@@ -310,19 +316,8 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
     and every fifth one 150 us late, during the sleep after the tick. The first poll of the
     next spin reads that late state; the tick must still read the port, or it would miss the
     state of its own period, and from then on every tick would use one a period old."""
-    c = Config()
-    cfg = dataclasses.replace(
-        c, control=dataclasses.replace(c.control, phase_lock=False, spin_us=1000.0)
-    )
     board = StreamBoard(P, -50 * US, 0, late_every=5, late_ns=150 * US)
-    shm = LoopShm.create(4096)
-    try:
-        res = ControlLoop(cfg, board, shm=shm, seconds=2.0, zero=False).run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-    assert res.error == "", res.error
+    _, frames, _ = _run_loop(board, 2.0, phase_lock=False, spin_us=1000.0)
     f = frames[frames["board_time_us"] > 0][50:]
     k = f["board_time_us"].astype(np.int64) * 1000 // P
     age = f["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
