@@ -166,10 +166,14 @@ def test_sigterm_mid_run_ends_cleanly_with_zero_torque():
     proc = start_control_process(spec, shm)
     try:
         deadline = time.monotonic() + 60
-        while shm.status["tick"] < 300 and time.monotonic() < deadline and proc.alive:
+
+        def running() -> bool:  # (a host stall can fault the link and restart the ramp)
+            return shm.status["tick"] >= 300 and emu.enable and np.abs(emu.tau).max() > 0.3
+
+        while not running() and time.monotonic() < deadline and proc.alive:
             shm.frames.read()
             time.sleep(0.01)
-        assert shm.status["tick"] >= 300 and emu.enable and np.abs(emu.tau).max() > 0.3
+        assert running()
         os.kill(proc.process.pid, signal.SIGTERM)
         result = proc.join(30)
     finally:

@@ -159,13 +159,14 @@ def test_wall_clock_mode_streams_at_the_control_rate() -> None:
     b = BoardDriver(emu.start(), CFG)
     b.open()
     n0 = b.stats.states
+    b0 = emu.board_s_total()  # (the handshake took board time too)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 1.0:
         b.send_torque((0.0, 0.0))
         b.latest()
         time.sleep(PERIOD)
     n = b.stats.states - n0
-    board_s = emu.board_s_total()
+    board_s = emu.board_s_total() - b0
     # one state per period of the board's own time (a host stall of more than 100 ms makes
     # the emulator resynchronise, and that stretch has neither board time nor states)
     assert 0.9 * CFG.control.rate_hz * board_s - 3 < n < 1.1 * CFG.control.rate_hz * board_s + 3
