@@ -28,6 +28,7 @@ the runner is built (out-of-workspace targets, unsafe gains, unknown keys): a
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from collections.abc import Callable, Iterator
@@ -536,9 +537,10 @@ class PlanRunner:
         if self.on_screen is not None:
             self.on_screen(self.screen)
 
-    @property
+    @functools.cached_property
     def expected_duration(self) -> float:
-        """Rough plan duration in seconds (for progress bars and run time limits)."""
+        """Rough plan duration in seconds (for progress bars and run time limits). Computed once:
+        it generates every block's first trial (the app's page asks for it 50 times a second)."""
         total = 0.0
         for i, b in enumerate(self.plan.blocks):
             g = generate(b.exercise, self.params[i], self.ws, self.dt_ref, self._rng(i))

@@ -212,6 +212,18 @@ def acquire(
     return rep
 
 
+def thread_fifo(priority: int) -> str | None:
+    """Put the calling thread (only) under SCHED_FIFO at ``priority``; None when granted, else
+    why not. With SCHED_RESET_ON_FORK: the threads and processes it starts get the normal
+    policy. Needs CAP_SYS_NICE or an rtprio rlimit."""
+    try:
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except (AttributeError, OSError) as e:
+        return _why(e)
+    return None
+
+
 def release(rep: RtReport) -> None:
     """Undo what :func:`acquire` changed in this process (gc, scheduler, memory lock, CPU
     affinity)."""

@@ -28,11 +28,16 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from rehabdata import rt
 from rehabdata.errors import UserError
 
 STATIC = resources.files("rehabdata.app") / "static"
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 SPECIALIST_COMMANDS = {"select", "set_preset", "set_plan"}
+#: the real-time priority of the server's thread, where the OS allows it: STOP comes in there,
+#: and must not wait behind the browser's drawing or the recorder. Below the simulated board's
+#: (40) and the control loop's (50); what the thread starts gets the normal policy.
+SERVER_PRIORITY = 20
 
 
 class AppError(UserError):
@@ -80,6 +85,7 @@ class AppServer:
         self._error: BaseException | None = None
         self.sent_states = 0
         self._pump_error = ""  # the last error of the state pump (reported once)
+        self.priority_refused: str | None = None  # why the server thread kept its nice value
 
     # --- HTTP ----------------------------------------------------------------------------
     def _authorised(self, path: str) -> bool:
@@ -224,6 +230,7 @@ class AppServer:
                 self.port,
                 process_request=self._process_request,
                 max_size=2**16,
+                compression=None,  # small messages, 50 a second: deflate costs more than it saves
             )
         except OSError as e:
             self._error = AppError(f"cannot listen on {self.host}:{self.port}: {e.strerror}")
@@ -244,12 +251,28 @@ class AppServer:
         q = f"?token={self.token}" if self.token else ""
         return f"http://{host}:{self.port}/{q}"
 
+    def _realtime(self) -> bool:
+        """Real-time priority for the server thread: as the backend's sessions get it."""
+        on = getattr(self.backend, "realtime", None)
+        if on is None:
+            cfg = getattr(self.backend, "cfg", None)
+            on = bool(cfg.control.realtime) if cfg is not None else False
+        return bool(on)
+
     def start(self) -> str:
         """Start in a background thread; returns the URL (with the token when needed)."""
 
         def run() -> None:
-            self._loop = asyncio.new_event_loop()
-            self._loop.run_until_complete(self._main())
+            try:
+                if self._realtime():
+                    self.priority_refused = rt.thread_fifo(SERVER_PRIORITY)
+                self._loop = asyncio.new_event_loop()
+                self._loop.run_until_complete(self._main())
+            except BaseException as e:  # noqa: BLE001 - start() raises it, never waits 10 s
+                if not self._ready.is_set():
+                    self._error = e
+                    self._ready.set()
+                raise
 
         self._thread = threading.Thread(target=run, name="rehab-app", daemon=True)
         self._thread.start()

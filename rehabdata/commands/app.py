@@ -39,6 +39,9 @@ def _app(args: argparse.Namespace) -> dict:
     )  # fmt: skip
     url = server.start()
     print(f"rehab app for {args.patient}: open {url}", file=sys.stderr, flush=True)
+    if server.priority_refused:
+        print(f"  note: the server runs at normal priority ({server.priority_refused}): under load "
+              "STOP may take longer to reach the robot", file=sys.stderr)  # fmt: skip
     if not server.local:
         print("  LAN address: the token in this URL is needed to open the app.", file=sys.stderr)
     if args.open:

@@ -111,3 +111,38 @@ def test_a_narrowed_thread_still_names_the_loop_cpu_and_restore_widens_its_offsp
         th.join(5)
     finally:
         os.sched_setaffinity(0, base)
+
+
+def test_thread_fifo_applies_to_the_calling_thread_only_and_not_to_what_it_starts():
+    """The app's server thread: SCHED_FIFO for itself; the threads and processes it starts get
+    the normal policy (SCHED_RESET_ON_FORK), and the test's own thread keeps its policy."""
+    import subprocess
+    import sys
+
+    seen: dict[str, object] = {}
+
+    def child_thread() -> None:
+        seen["thread"] = os.sched_getscheduler(0)
+
+    def run() -> None:
+        seen["refused"] = rt.thread_fifo(20)
+        seen["self"] = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+        seen["prio"] = os.sched_getparam(0).sched_priority
+        th = threading.Thread(target=child_thread)
+        th.start()
+        th.join(5)
+        out = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                             capture_output=True, text=True, timeout=30)  # fmt: skip
+        seen["process"] = int(out.stdout)
+
+    mine = os.sched_getscheduler(0)
+    th = threading.Thread(target=run)
+    th.start()
+    th.join(30)
+    assert os.sched_getscheduler(0) == mine
+    if seen["refused"] is not None:  # without CAP_SYS_NICE: said why, nothing changed
+        assert isinstance(seen["refused"], str) and seen["self"] == mine
+        return
+    assert seen["self"] == os.SCHED_FIFO and seen["prio"] == 20
+    assert seen["thread"] == os.SCHED_OTHER
+    assert seen["process"] == os.SCHED_OTHER
