@@ -169,7 +169,7 @@ def test_heartbeat_gives_rtt() -> None:
         b.heartbeat()
         time.sleep(0.01)
         b.latest()
-    assert b.stats.rtt_samples >= 2 and 0 <= b.stats.rtt_ms < 50
+    assert b.stats.rtt_samples >= 2 and 0 < b.stats.rtt_ms < 500  # ms, not us or s
     b.close()
     emu.stop()
 

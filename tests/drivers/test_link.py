@@ -148,30 +148,30 @@ def test_pty_reconnects_after_device_comes_back(tmp_path) -> None:
     tr.down()
 
 
-def test_poll_is_non_blocking_and_cheap() -> None:
+def test_poll_is_non_blocking_and_decodes_every_state() -> None:
+    """poll() on a quiet port returns at once (a blocking read would wait for bytes that never
+    come: the polls run in a thread with a generous deadline), and one frame written before each
+    poll comes out of it. What a poll costs is measured by ``python -m benchmarks link``."""
     m, s = os.openpty()
     tty.setraw(m)
     link = SerialLink(os.ttyname(s))
     link.open()
-    frame = P.encode(P.State(seq=1))
+    n = 2000
+    empty: list[list] = []
+    th = threading.Thread(target=lambda: empty.extend(link.poll() for _ in range(n)), daemon=True)
     try:
-        n = 2000
-        t0 = time.perf_counter()
-        for _ in range(n):
-            assert link.poll() == []
-        empty_us = (time.perf_counter() - t0) / n * 1e6
-        total = 0
-        spent = 0.0
+        th.start()
+        th.join(60.0)
+        assert not th.is_alive(), "poll() blocked on a quiet port"
+        assert len(empty) == n and not any(empty)
+        seqs = []
         for i in range(n):
-            os.write(m, P.encode(P.State(seq=i + 2)) if i else frame)
-            t0 = time.perf_counter()
-            total += len(link.poll())
-            spent += time.perf_counter() - t0
-        assert total >= n - 5  # a pty may split a frame across two reads
-        state_us = spent / n * 1e6
+            os.write(m, P.encode(P.State(seq=i + 1)))
+            seqs += [x.seq for x in link.poll()]
+        if len(seqs) < n:  # a pty may split a frame across two reads: the rest comes next
+            seqs += [x.seq for x in _poll_until(link, n - len(seqs))]
     finally:
         link.close()
         os.close(m)
         os.close(s)
-    assert empty_us < 50, empty_us
-    assert state_us < 50, state_us
+    assert seqs == list(range(1, n + 1))
