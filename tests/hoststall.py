@@ -1,10 +1,11 @@
 """Host stalls: the VM the tests run on is frozen by its host now and then. Measured here
-(2026-12-16): 16-36 ms at a time, about once a second, on both vCPUs at once. A latency measured
-across such a stall says nothing of our code.
+(2026-12-16): 5-36 ms at a time, up to about twice a second, on both vCPUs at once. A latency
+measured across such a stall says nothing of our code.
 
 :class:`HostStalls` runs a small process at SCHED_FIFO 90 that wakes every millisecond and keeps
 each wake-up more than ``min_ms`` late (at that priority nothing of ours can delay it: only the
-host, or the kernel). A test may repeat a measurement whose window overlaps one, and must say so::
+host, or the kernel; it keeps off the last CPU, the control loop's). A test may repeat a
+measurement whose window overlaps one, and must say so::
 
     with HostStalls() as stalls:
         ...                                     # measure from t0 to t1 (monotonic ns)
@@ -22,6 +23,9 @@ import sys
 
 _CODE = r"""
 import json, os, select, sys, time
+cpus = sorted(os.sched_getaffinity(0))
+if len(cpus) > 1:  # the stalls freeze every vCPU at once: one is enough to watch
+    os.sched_setaffinity(0, cpus[:-1])
 try:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(90))
 except (AttributeError, OSError):
@@ -66,8 +70,14 @@ class HostStalls:
         p = self._proc
         if p is None:
             return
-        out, _ = p.communicate(input="", timeout=30)
-        self.stalls = [tuple(s) for s in json.loads(out.strip().splitlines()[-1] or "[]")]
+        try:
+            out, _ = p.communicate(input="", timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, _ = p.communicate()
+        lines = (out or "").strip().splitlines()
+        self.stalls = [tuple(s) for s in json.loads(lines[-1])] if lines else []
+        self.able = self.able and bool(lines)
         self._proc = None
 
     def overlapping(self, t0_ns: int, t1_ns: int) -> list[float]:

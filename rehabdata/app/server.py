@@ -132,7 +132,13 @@ class AppServer:
             async for raw in ws:
                 try:
                     msg = json.loads(raw)
-                    reply = self._command(ws, msg)
+                    if msg.get("cmd") in SPECIALIST_COMMANDS:  # (they build plans: slow work)
+                        # off this thread (real-time priority): a worker at the normal policy
+                        reply = await asyncio.get_running_loop().run_in_executor(
+                            None, self._command, ws, msg
+                        )
+                    else:
+                        reply = self._command(ws, msg)
                 except (ValueError, TypeError, KeyError) as e:
                     reply = {"type": "result", "ok": False, "message": f"bad request: {e}"}
                 if reply:

@@ -189,12 +189,14 @@ def test_session_from_the_page(app, chromium):
         playwright_ms = zero_torque_latency_ms(last["torque_log"], t_click)
         pressed_ns = last["stop_ns"] - int(page_ms * 1e6)
         frozen = stalls.overlapping(pressed_ns, pressed_ns + int(total_ms * 1e6))
+        seen = f"{[round(x, 1) for x in frozen]} ms" if stalls.able else "not watched"
         report = (f"STOP pressed -> zero torque: {total_ms:.1f} ms ({page_ms:.1f} ms page -> app, "
                   f"{server_ms:.1f} ms app -> emulator; {playwright_ms:.1f} ms from Playwright's "
-                  "click call, which includes its own round trips); host stalls in it: "
-                  f"{[round(x, 1) for x in frozen]} ms")  # fmt: skip
+                  "click call, which includes its own round trips); "
+                  f"host stalls in it: {seen}")  # fmt: skip
         print(report)
-        if total_ms <= 20.0 or not frozen:
+        # pressed again only when the stalls explain the excess
+        if total_ms <= 20.0 or total_ms - sum(frozen) > 20.0:
             break
     assert server_ms <= 20.0, report
     assert total_ms <= 20.0, report
