@@ -85,7 +85,7 @@ class AppServer:
         self._error: BaseException | None = None
         self.sent_states = 0
         self._pump_error = ""  # the last error of the state pump (reported once)
-        self.priority_refused: str | None = None  # why the server thread kept its nice value
+        self.priority_refused: str | None = None  # why the server thread kept the normal policy
 
     # --- HTTP ----------------------------------------------------------------------------
     def _authorised(self, path: str) -> bool:
