@@ -174,36 +174,37 @@ def test_heartbeat_gives_rtt() -> None:
     emu.stop()
 
 
-def test_latest_and_send_torque_cost_under_50us() -> None:
-    """The hot path over a pty, with the emulator thread paused (only the driver is timed)."""
+def test_latest_returns_each_new_state_and_send_torque_reaches_the_board() -> None:
+    """The hot path over a pty, with the emulator thread paused: after each state written,
+    latest() returns it (a pty may split a frame: then the one before, never an older one), and
+    every torque command arrives whole and in order. What the two calls cost is measured by
+    ``python -m benchmarks link`` (latest_plus_send_us, beside a raw pty read and write)."""
     emu, b = make(transport="pty")
     b = BoardDriver(emu.url, Config())
     b.open()
     emu.pause()
     master = emu.transport.master
-    frames = [P.encode(P.State(seq=i + 100, board_time_us=10 * i)) for i in range(2000)]
-    t_latest = np.empty(len(frames))
-    t_send = np.empty(len(frames))
-    for i, fr in enumerate(frames):
-        os.write(master, fr)
-        t0 = time.perf_counter()
-        s = b.latest()
-        t1 = time.perf_counter()
-        b.send_torque((0.1, 0.1))
-        t2 = time.perf_counter()
-        t_latest[i] = t1 - t0
-        t_send[i] = t2 - t1
+    n = 2000
+    got = []
+    sent = bytearray()
+    for i in range(n):
+        os.write(master, P.encode(P.State(seq=i + 100, board_time_us=10 * i)))
+        got.append(b.latest().seq - 100)
+        b.send_torque((0.1, -0.2 + i * 1e-4))
         if i % 100 == 0:  # keep the pty's buffer towards the emulator from filling
-            while emu.transport.read():
-                pass
-    n = len(frames)
-    assert s is not None and s.seq >= 100 + n - 5
-    # medians: robust to preemption by other processes on a shared machine
-    lat, snd = np.median(t_latest) * 1e6, np.median(t_send) * 1e6
-    print(f"latest {lat:.1f} us, send_torque {snd:.1f} us (medians)")
-    assert lat < 50 and snd < 50
+            while chunk := emu.transport.read():
+                sent += chunk
+    time.sleep(0.05)
+    while chunk := emu.transport.read():
+        sent += chunk
     b.close()
     emu.stop()
+    lag = np.arange(n) - np.array(got)
+    assert lag.min() >= 0 and lag.max() <= 1 and np.count_nonzero(lag) < n // 20, np.unique(lag)
+    cmds = [m for m in P.FrameDecoder().feed(bytes(sent)) if m.TYPE == P.MsgType.TORQUE]
+    taus = [m.tau2 for m in cmds if m.tau1 == pytest.approx(0.1, abs=1e-6)]
+    assert len(taus) >= n
+    np.testing.assert_allclose(taus[-n:], -0.2 + np.arange(n) * 1e-4, atol=1e-6)
 
 
 def test_receive_takes_in_new_states_and_latest_returns_the_newest() -> None:
