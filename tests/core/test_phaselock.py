@@ -282,8 +282,10 @@ def _run_stream(lock: bool, seconds: float = 3.0):
     start = shifts[-1]["tick"] + 2 if shifts else 250
     after = frames[frames["tick"] >= start]
     assert len(after) > 200, len(after)
-    # ticks that found no new state (the same board time as the tick before)
-    missed = int(np.count_nonzero(np.diff(after["board_time_us"].astype(np.int64)) == 0))
+    # ticks that found no new state (the same board time as the tick before), but not after a
+    # late tick: a tick a host stall held up past the next arrival took the next period's state
+    same = np.diff(after["board_time_us"].astype(np.int64)) == 0
+    missed = int(np.count_nonzero(same & (after["overrun"][:-1] == 0)))
     # how long before each tick its state arrived
     k = after["board_time_us"].astype(np.int64) * 1000 // P
     lead = after["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
