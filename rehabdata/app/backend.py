@@ -671,12 +671,17 @@ class SessionBackend:
                 self._ended.wait(0.1)
         return self.last
 
+    @property
+    def wants_realtime(self) -> bool:
+        """Real-time requests on (``realtime`` given, else the patient's ``control.realtime``)."""
+        return bool(self.cfg.control.realtime if self.realtime is None else self.realtime)
+
     def reserve_control_cpu(self) -> int | None:
         """Keep this process off the control loop's CPU until :meth:`close`, and so what it
         starts from now on: the recorder, the simulated board, a browser opened by
         ``rehab app --open`` (a child inherits the mask). ``rehab app`` calls it at start.
         Returns the CPU (None on one CPU, or without real-time)."""
-        on = self.cfg.control.realtime if self.realtime is None else self.realtime
+        on = self.wants_realtime
         if on and self.control_cpu is None:
             self.control_cpu = rt.control_cpu(-1)
             if self.control_cpu is not None:

@@ -257,20 +257,12 @@ class AppServer:
         q = f"?token={self.token}" if self.token else ""
         return f"http://{host}:{self.port}/{q}"
 
-    def _realtime(self) -> bool:
-        """Real-time priority for the server thread: as the backend's sessions get it."""
-        on = getattr(self.backend, "realtime", None)
-        if on is None:
-            cfg = getattr(self.backend, "cfg", None)
-            on = bool(cfg.control.realtime) if cfg is not None else False
-        return bool(on)
-
     def start(self) -> str:
         """Start in a background thread; returns the URL (with the token when needed)."""
 
         def run() -> None:
             try:
-                if self._realtime():
+                if getattr(self.backend, "wants_realtime", False):  # (a test's stub: no)
                     self.priority_refused = rt.thread_fifo(SERVER_PRIORITY)
                 self._loop = asyncio.new_event_loop()
                 self._loop.run_until_complete(self._main())

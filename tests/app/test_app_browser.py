@@ -21,16 +21,19 @@ from rehabdata.app.backend import SessionBackend, zero_torque_latency_ms
 from rehabdata.app.server import AppServer
 from rehabdata.config import Config
 
-_spec = importlib.util.spec_from_file_location(
-    "rehab_test_browser", Path(__file__).parents[1] / "browser.py"
-)
-browser = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(browser)
-_spec = importlib.util.spec_from_file_location(
-    "rehab_test_hoststall", Path(__file__).parents[1] / "hoststall.py"
-)
-hoststall = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(hoststall)
+
+def _helper(name: str):
+    """tests/<name>.py (tests/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(
+        f"rehab_test_{name}", Path(__file__).parents[1] / f"{name}.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+browser = _helper("browser")
+hoststall = _helper("hoststall")
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, browser.needs_chromium]
 chromium = browser.chromium_fixture()

@@ -294,9 +294,8 @@ def _run_stream(lock: bool, seconds: float = 3.0):
 
 @pytest.mark.timeout(60)
 def test_the_loop_shifts_its_deadlines_later_onto_the_stream():
-    res, shifts, missed, lead, n = _run_stream(
-        lock=True, seconds=5.0
-    )  # room for windows a host stall spoils
+    # 5 s: room for the windows a host stall spoils (the lock acts on none of them)
+    res, shifts, missed, lead, n = _run_stream(lock=True, seconds=5.0)
     pl = res.phase_lock
     assert pl["locked"] and pl["shifts"] == len(shifts) == 1
     assert 0 < shifts[0]["data"]["shift_us"] < 0.75 * P / US
