@@ -479,6 +479,7 @@ class ControlLoop:
         ctl = shm.control
         ctl_word = shm._control_word
         commands = shm.commands
+        write_status = shm.status_writer("tick", "t_ns", "fault_flags", "safety_flags")
         controller, limiter = self.controller, self.limiter
         limit_xy = getattr(limiter, "apply_xy", None)  # plain floats in and out, if it has it
         receive = getattr(board, "receive", None)  # decodes input while the loop spins
@@ -548,6 +549,7 @@ class ControlLoop:
         st["screen_on"] = 0
         tick = 0
         got = False  # this period's state came while the loop spun before the deadline
+        clear = False  # the phase lock has the states arriving well before the last stretch
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -560,6 +562,7 @@ class ControlLoop:
                 now = monotonic_ns()
                 if lock is not None and lock.ready:  # once a window: off the tick, before the wait
                     d = lock.shift(t_next, poll_guard_ns + POLL_EVERY_NS)
+                    clear = lock.clear_of(POLL_GUARD_MAX_NS)
                     if d:
                         t_next += d
                         self._event(
@@ -599,8 +602,12 @@ class ControlLoop:
                 # a state read in the spin's later polls, in the period's second half, is this
                 # period's: the tick need not read again. One read by the first poll (it came
                 # during the last tick or the sleep) or early may be the last period's: then
-                # this period's may be arriving in the last stretch, and the tick reads.
-                got = got_ns > spin_from and got_ns > t_next - half_period_ns
+                # this period's may be arriving in the last stretch, and the tick reads;
+                # unless the phase lock has the arrivals well clear of that stretch, where any
+                # state that came since the last tick is this period's
+                got = got_ns > 0 and (
+                    clear or (got_ns > spin_from and got_ns > t_next - half_period_ns)
+                )
             t_prev = now
             if prof:
                 p0 = pc()
@@ -835,12 +842,7 @@ class ControlLoop:
                 pushed = _push_cast(ring, ix, fr)
             if not pushed:
                 st["ring_overflows"] = ring.overflows
-            st["tick"], st["t_ns"], st["fault_flags"], st["safety_flags"] = (
-                tick,
-                t_ns,
-                faults,
-                safety,
-            )
+            write_status(tick, t_ns, faults, safety)
             if tick % 250 == 0:
                 self._link_status()
                 st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples

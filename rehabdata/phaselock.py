@@ -87,6 +87,9 @@ class PhaseLock:
         self.shifts = 0
         self.shifted_ns = 0  # the sum of the shifts: what they cost the run's rate
         self.lead_ns = self.margin_ns = self.jitter_ns = -1
+        #: the lead the deadlines have over the arrivals after the last check's shift (-1: the
+        #: last window gave no estimate)
+        self.lead_after_ns = -1
         self.locked = True  # False once the stream turned out to run at another period
         self.drifting = 0  # windows not acted on: the board's clock ran off the host's
 
@@ -121,6 +124,15 @@ class PhaseLock:
             "jitter_us": self.jitter_ns * 1e-3,
         }
 
+    def clear_of(self, guard_ns: int) -> bool:
+        """True when the last window put the arrivals, their margin included, more than
+        ``guard_ns`` before the deadlines: a period's state is then in, and read by the loop's
+        polls, before the last stretch in which it stops polling (``guard_ns``), and the tick
+        need not read the port again. (A state later than its margin, rare, is read a
+        period late, as one arriving in that stretch always is.)"""
+        a = self.lead_after_ns
+        return a >= 0 and a - self.margin_ns >= guard_ns
+
     def shift(self, t_next: int, min_margin_ns: int = 0) -> int:
         """How far to move the deadline ``t_next`` (host ns) later so that the board's next
         state arrives a margin before it; 0 when it already does.
@@ -130,6 +142,7 @@ class PhaseLock:
         time would look late)."""
         n, self.n = self.n, 0
         tick_reads, self.tick_reads = self.tick_reads, 0
+        self.lead_after_ns = -1
         if n < 2:
             return 0
         period = self.period_ns
@@ -170,9 +183,11 @@ class PhaseLock:
         # that. When many are, the arrivals straddle the deadline: ticks miss states.
         straddle = tick_reads >= max(3, n // 20)
         if lead >= 0.75 * margin and not straddle:
+            self.lead_after_ns = lead
             return 0  # the state is in by the deadline (however early: no shift for that)
         # later, never earlier: to a lead of 1.5 margins over the (earliest read) arrival
         d = (min(int(1.5 * margin), int(TARGET_MAX_FRACTION * period)) - lead) % period
+        self.lead_after_ns = (lead + d) % period
         if d == 0:
             return 0
         self.shifts += 1

@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+from collections.abc import Callable
 from enum import IntEnum, IntFlag
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
@@ -341,12 +342,36 @@ class LoopShm:
         self._control_word = np.ndarray((1,), np.uint32, buf, off)
         off += _ALIGN
         self._status = np.ndarray((1,), STATUS_DTYPE, buf, off)
+        self._status_offset = off
         off += _up(STATUS_DTYPE.itemsize)
         self.frames = FrameRing(buf, off, n_frames)
         off += FrameRing.nbytes(n_frames)
         self.events = MessageRing(buf, off, n_ev, ev_b)
         off += MessageRing.nbytes(n_ev, ev_b)
         self.commands = MessageRing(buf, off, n_cmd, cmd_b)
+
+    def status_writer(self, *names: str) -> Callable[..., None]:
+        """A function that writes the status fields ``names`` (adjacent, in this order) in one
+        ``struct.pack_into``: ``write(v1, v2, ...)``. Four NumPy item assignments cost the
+        tick about 3.5 us; this one call a tenth of that."""
+        fields = STATUS_DTYPE.fields
+        fmt, pos = ["<"], None
+        for name in names:
+            ft, off = fields[name][:2]
+            if pos is not None and off != pos:
+                raise ValueError(f"status field {name!r} does not follow the one before it")
+            key = f"{ft.kind}{ft.itemsize}"
+            if ft.subdtype or key not in _STRUCT_CODES:
+                raise TypeError(f"status field {name}: {ft} has no struct code")
+            fmt.append(_STRUCT_CODES[key])
+            pos = off + ft.itemsize
+        pack_into = struct.Struct("".join(fmt)).pack_into
+        buf, base = self.shm.buf, self._status_offset + fields[names[0]][1]
+
+        def write(*values: Any) -> None:
+            pack_into(buf, base, *values)
+
+        return write
 
     @staticmethod
     def _size(n_frames: int, n_ev: int, ev_b: int, n_cmd: int, cmd_b: int) -> int:

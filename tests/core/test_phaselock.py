@@ -89,6 +89,31 @@ def test_a_stream_already_a_margin_ahead_is_left_alone():
     assert lock.lead_ns == 760 * US and lock.margin_ns == MARGIN_MIN_NS
 
 
+def test_clear_of_tells_arrivals_well_before_the_last_stretch():
+    """``clear_of(guard)``: the arrivals after the last check (and its shift), less their
+    margin, lead the deadlines by at least ``guard``; never before a check, nor after a
+    window that gave no estimate."""
+    lock = PhaseLock(P, window=40)
+    t0 = 50 * P
+    assert not lock.clear_of(0)  # no window yet
+    _feed(lock, t0, -3300 * US, np.full(lock.size, 20 * US))  # 3.28 ms before each deadline
+    t_next = t0 + (lock.size + 1) * P
+    assert lock.shift(t_next) == 0
+    assert lock.lead_after_ns == 3280 * US and lock.margin_ns == MARGIN_MIN_NS
+    assert lock.clear_of(3080 * US) and not lock.clear_of(3081 * US)
+    # 20 us before the deadlines: shifted to a lead of 1.5 margins, which is what counts
+    lock = PhaseLock(P, window=40)
+    _feed(lock, t0, -40 * US, np.full(lock.size, 20 * US))
+    d = lock.shift(t_next)
+    assert d > 0 and lock.lead_after_ns == int(1.5 * MARGIN_MIN_NS)
+    assert lock.clear_of(int(0.5 * MARGIN_MIN_NS)) and not lock.clear_of(MARGIN_MIN_NS)
+    # a window with a board clock running off the host's gives no estimate: not clear
+    for k in range(lock.size):
+        lock.observe(int(t_next + k * P * 0.995), k * (P // US), k)
+    assert lock.shift(t_next + lock.size * P) == 0 and lock.drifting == 1
+    assert not lock.clear_of(0)
+
+
 def test_the_loops_own_floor_raises_the_margin():
     lock = PhaseLock(P, window=40)
     t0 = 50 * P
@@ -204,6 +229,7 @@ class StreamBoard:
         self.late_every, self.late_ns = late_every, late_ns  # every n-th state comes late
         self.t0: int | None = None
         self._reads: list[int] = []
+        self.port_reads = 0  # the tick's own reads of the port, once the stream runs
         self._state: State | None = None
         self.faults = 0
         self.last_sent = (0, False, 0.0, 0.0)
@@ -241,6 +267,7 @@ class StreamBoard:
                 phases = sorted(t - i * p for i, t in enumerate(self._reads) if i >= 10)
                 self.t0 = phases[len(phases) // 2] + 40 * p
         elif read:
+            self.port_reads += 1
             self.receive()
         return self._state
 
@@ -331,3 +358,25 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
     assert on_time.sum() > 200
     assert np.median(age[on_time]) < P // 4
     assert np.mean(age[on_time] < P // 2) > 0.95
+
+
+@pytest.mark.timeout(60)
+def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again():
+    """States arriving 3.3 ms before each deadline (0.7 ms after the tick before: the
+    emulator's phase here), the spin reads each; once the lock has checked a window, the tick
+    no longer reads the port (a system call, 20-30 us on a slow host), and it still finds a
+    new state every period. Without the lock it reads it every tick."""
+    for lock in (True, False):
+        board = StreamBoard(P, -3300 * US, 100 * US)
+        res, frames, _ = _run_loop(board, 3.0, phase_lock=lock)
+        f = frames[frames["board_time_us"] > 0]
+        n = len(f)
+        assert n > 500
+        same = np.diff(f["board_time_us"].astype(np.int64)) == 0
+        assert int(np.count_nonzero(same & (f["overrun"][:-1] == 0))) <= 0.01 * n
+        if lock:
+            assert res.phase_lock["shifts"] == 0
+            # the first second (the lock's first window) and a few ticks a stall delayed
+            assert board.port_reads < 0.5 * n, (board.port_reads, n)
+        else:
+            assert board.port_reads >= n - 5, (board.port_reads, n)

@@ -181,3 +181,24 @@ def test_frame_struct_packs_what_numpy_stores():
     finally:
         shm.close()
         shm.unlink()
+
+
+def test_status_writer_writes_what_the_fields_read_back():
+    """The loop's one-call status write lands in the named fields, as another process reads
+    them, and leaves the fields around them alone; fields that are not adjacent, or not
+    scalars, are refused."""
+    with LoopShm.create(8) as shm:
+        other = LoopShm.attach(shm.name)
+        shm.status["rate_hz"] = 250.0
+        shm.status["overruns"] = 7
+        write = shm.status_writer("tick", "t_ns", "fault_flags", "safety_flags")
+        write(123_456, 9_876_543_210_123, 0x201, 0x800)
+        st = other.status
+        assert int(st["tick"]) == 123_456 and int(st["t_ns"]) == 9_876_543_210_123
+        assert int(st["fault_flags"]) == 0x201 and int(st["safety_flags"]) == 0x800
+        assert float(st["rate_hz"]) == 250.0 and int(st["overruns"]) == 7
+        with pytest.raises(ValueError, match="fault_flags"):
+            shm.status_writer("tick", "fault_flags")  # t_ns lies between them
+        with pytest.raises(TypeError, match="screen"):
+            shm.status_writer("screen_on", "screen")
+        other.close()
