@@ -90,6 +90,7 @@ class PhaseLock:
         #: the lead the deadlines have over the arrivals after the last check's shift (-1: the
         #: last window gave no estimate)
         self.lead_after_ns = -1
+        self._o_min_before: int | None = None  # the last window's earliest offset
         self.locked = True  # False once the stream turned out to run at another period
         self.drifting = 0  # windows not acted on: the board's clock ran off the host's
 
@@ -129,7 +130,10 @@ class PhaseLock:
         ``guard_ns`` before the deadlines: a period's state is then in, and read by the loop's
         polls, before the last stretch in which it stops polling (``guard_ns``), and the tick
         need not read the port again. (A state later than its margin, rare, is read a
-        period late, as one arriving in that stretch always is.)"""
+        period late, as one arriving in that stretch always is.) Only when that window's
+        earliest arrival offset is the one before's, within :data:`DRIFT_MAX_NS`: a stream
+        that moved next to the deadlines is read late, at the spin's first poll, and its read
+        times alone would look clear."""
         a = self.lead_after_ns
         return a >= 0 and a - self.margin_ns >= guard_ns
 
@@ -171,6 +175,10 @@ class PhaseLock:
             self.drifting += 1
             return 0
         jitter = off[int(JITTER_QUANTILE * (len(off) - 1))] - o_min
+        # the stream moved since the last window (or this is the first): its states may now be
+        # read late, at the spin's first poll, and look early; not clear until it holds still
+        steady = self._o_min_before is not None and abs(o_min - self._o_min_before) <= DRIFT_MAX_NS
+        self._o_min_before = o_min
         margin = min(
             max(2 * jitter + MARGIN_EXTRA_NS, MARGIN_MIN_NS, min_margin_ns),
             int(MARGIN_MAX_FRACTION * period),
@@ -183,11 +191,11 @@ class PhaseLock:
         # that. When many are, the arrivals straddle the deadline: ticks miss states.
         straddle = tick_reads >= max(3, n // 20)
         if lead >= 0.75 * margin and not straddle:
-            self.lead_after_ns = lead
+            self.lead_after_ns = lead if steady else -1
             return 0  # the state is in by the deadline (however early: no shift for that)
         # later, never earlier: to a lead of 1.5 margins over the (earliest read) arrival
         d = (min(int(1.5 * margin), int(TARGET_MAX_FRACTION * period)) - lead) % period
-        self.lead_after_ns = (lead + d) % period
+        self.lead_after_ns = (lead + d) % period if steady else -1
         if d == 0:
             return 0
         self.shifts += 1

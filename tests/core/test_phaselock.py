@@ -95,22 +95,33 @@ def test_clear_of_tells_arrivals_well_before_the_last_stretch():
     window that gave no estimate."""
     lock = PhaseLock(P, window=40)
     t0 = 50 * P
+    n = lock.size
     assert not lock.clear_of(0)  # no window yet
-    _feed(lock, t0, -3300 * US, np.full(lock.size, 20 * US))  # 3.28 ms before each deadline
-    t_next = t0 + (lock.size + 1) * P
+    lat = np.full(n, 20 * US)
+    _feed(lock, t0, -3300 * US, lat)  # 3.28 ms before each deadline
+    t_next = t0 + (n + 1) * P
     assert lock.shift(t_next) == 0
+    assert not lock.clear_of(0)  # one window: not known to hold still yet
+    _feed(lock, t0, -3300 * US, lat, k0=n)
+    assert lock.shift(t_next + n * P) == 0
     assert lock.lead_after_ns == 3280 * US and lock.margin_ns == MARGIN_MIN_NS
     assert lock.clear_of(3080 * US) and not lock.clear_of(3081 * US)
+    # the stream moved 3.2 ms later between two windows: not clear
+    _feed(lock, t0, -100 * US, lat, k0=2 * n)
+    lock.shift(t_next + 2 * n * P)
+    assert not lock.clear_of(0)
     # 20 us before the deadlines: shifted to a lead of 1.5 margins, which is what counts
     lock = PhaseLock(P, window=40)
-    _feed(lock, t0, -40 * US, np.full(lock.size, 20 * US))
+    _feed(lock, t0, -40 * US, lat)
     d = lock.shift(t_next)
-    assert d > 0 and lock.lead_after_ns == int(1.5 * MARGIN_MIN_NS)
+    _feed(lock, t0, -40 * US, lat, k0=n)  # the same stream, on the shifted grid
+    assert lock.shift(t_next + d + n * P) == 0
+    assert lock.lead_after_ns == int(1.5 * MARGIN_MIN_NS)
     assert lock.clear_of(int(0.5 * MARGIN_MIN_NS)) and not lock.clear_of(MARGIN_MIN_NS)
     # a window with a board clock running off the host's gives no estimate: not clear
-    for k in range(lock.size):
+    for k in range(n):
         lock.observe(int(t_next + k * P * 0.995), k * (P // US), k)
-    assert lock.shift(t_next + lock.size * P) == 0 and lock.drifting == 1
+    assert lock.shift(t_next + n * P) == 0 and lock.drifting == 1
     assert not lock.clear_of(0)
 
 
@@ -363,12 +374,12 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
 @pytest.mark.timeout(60)
 def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again():
     """States arriving 3.3 ms before each deadline (0.7 ms after the tick before: the
-    emulator's phase here), the spin reads each; once the lock has checked a window, the tick
-    no longer reads the port (a system call, 20-30 us on a slow host), and it still finds a
-    new state every period. Without the lock it reads it every tick."""
+    emulator's phase here), the spin reads each; once the lock has checked two windows that
+    agree, the tick no longer reads the port (a system call, 20-30 us on a slow host), and it
+    still finds a new state every period. Without the lock it reads it every tick."""
     for lock in (True, False):
         board = StreamBoard(P, -3300 * US, 100 * US)
-        res, frames, _ = _run_loop(board, 3.0, phase_lock=lock)
+        res, frames, _ = _run_loop(board, 4.0, phase_lock=lock)
         f = frames[frames["board_time_us"] > 0]
         n = len(f)
         assert n > 500
@@ -376,7 +387,7 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again():
         assert int(np.count_nonzero(same & (f["overrun"][:-1] == 0))) <= 0.01 * n
         if lock:
             assert res.phase_lock["shifts"] == 0
-            # the first second (the lock's first window) and a few ticks a stall delayed
-            assert board.port_reads < 0.5 * n, (board.port_reads, n)
+            # the first two seconds (the lock's first windows) and a few ticks a stall delayed
+            assert board.port_reads < 0.8 * n, (board.port_reads, n)
         else:
             assert board.port_reads >= n - 5, (board.port_reads, n)
