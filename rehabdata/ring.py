@@ -28,6 +28,7 @@ attaching processes do not (Python 3.11 would otherwise unlink it when any of th
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import struct
@@ -352,8 +353,8 @@ class LoopShm:
 
     def status_writer(self, *names: str) -> Callable[..., None]:
         """A function that writes the status fields ``names`` (adjacent, in this order) in one
-        ``struct.pack_into``: ``write(v1, v2, ...)``. Four NumPy item assignments cost the
-        tick about 3.5 us; this one call a tenth of that."""
+        ``struct.pack_into``: ``write(v1, v2, ...)``. The tick's four fields as NumPy item
+        assignments cost 3.6 us in a tight loop; this call 0.3 us."""
         fields = STATUS_DTYPE.fields
         fmt, pos = ["<"], None
         for name in names:
@@ -365,13 +366,8 @@ class LoopShm:
                 raise TypeError(f"status field {name}: {ft} has no struct code")
             fmt.append(_STRUCT_CODES[key])
             pos = off + ft.itemsize
-        pack_into = struct.Struct("".join(fmt)).pack_into
-        buf, base = self.shm.buf, self._status_offset + fields[names[0]][1]
-
-        def write(*values: Any) -> None:
-            pack_into(buf, base, *values)
-
-        return write
+        base = self._status_offset + fields[names[0]][1]
+        return functools.partial(struct.Struct("".join(fmt)).pack_into, self.shm.buf, base)
 
     @staticmethod
     def _size(n_frames: int, n_ev: int, ev_b: int, n_cmd: int, cmd_b: int) -> int:
