@@ -184,6 +184,13 @@ def test_latest_returns_each_new_state_and_send_torque_reaches_the_board() -> No
     b.open()
     emu.pause()
     master = emu.transport.master
+    # States the emulator sent before it paused may still be on the wire: take them in, then
+    # a state numbered just below the test's, so that "the one before" exists from i = 0.
+    os.write(master, P.encode(P.State(seq=99, board_time_us=0)))
+    t_end = time.monotonic() + 2.0
+    while (s := b.latest()) is None or s.seq != 99:
+        assert time.monotonic() < t_end, "the drained state never arrived"
+        time.sleep(0.001)
     n = 2000
     got = []
     sent = bytearray()
