@@ -210,7 +210,7 @@ class BoardDriver:
             t = m.TYPE
             if t == _T_STATE:
                 if m.board_time_us < self._last_board_us:
-                    self._board_reset("board clock went backwards")
+                    self._board_reset("its clock went backwards")
                 self._last_board_us = m.board_time_us
                 m.rx_ns = now
                 self._state = m
@@ -218,7 +218,7 @@ class BoardDriver:
                 self._board_faults = m.faults
             elif t == P.MsgType.HELLO_REPLY:
                 if m.reason == P.HelloReason.BOOT and self.info is not None:
-                    self._board_reset("board announced a reset")
+                    self._board_reset("it announced so")
                 elif m.protocol != P.PROTOCOL_VERSION and self.info is not None:
                     self._latch(
                         Fault.BOARD_FAULT, f"board at {self.url} now speaks protocol {m.protocol}"
@@ -236,7 +236,7 @@ class BoardDriver:
         self.offsets = None
         self._last_board_us = -1
         self.link.forget_sequence()
-        self._latch(Fault.BOARD_FAULT, f"{why}: zeroing lost, call zero() again")
+        self._latch(Fault.BOARD_FAULT, f"board reset ({why}): zeroing lost, call zero() again")
 
     def _latch(self, bit: int, reason: str) -> None:
         self._latched |= int(bit)

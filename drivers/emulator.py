@@ -29,6 +29,7 @@ Faults are injected from a SPEC such as ``bitflip=1e-3,drop=1e-3,delay=1e-3,disc
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 import select
@@ -148,6 +149,34 @@ def parse_faults(spec: str | None) -> FaultSpec:
 
 
 # -- transports ------------------------------------------------------------------------------
+_FRAME_FINISH_S = 0.05  # how long a write waits for room to finish a frame it began
+
+
+def _write_whole(fd: Any, write: Any, data: bytes) -> bool:
+    """Write one frame whole, as a board's UART sends it, or drop it whole when the host has
+    stopped reading (no room at all): half a frame would also spoil the next one on the wire.
+    ``write`` is a non-blocking write to ``fd`` that returns the bytes taken."""
+    try:
+        n = write(data)
+    except OSError:  # BlockingIOError too: no room at all
+        return False
+    if n == len(data):
+        return True
+    rest = memoryview(data)[n:]  # there was room for part of it: finish it
+    deadline = time.monotonic() + _FRAME_FINISH_S
+    while rest:
+        if time.monotonic() > deadline:
+            return False
+        select.select([], [fd], [], 0.005)
+        try:
+            rest = rest[write(rest) :]
+        except BlockingIOError:
+            continue
+        except OSError:
+            return False
+    return True
+
+
 class _PtyTransport:
     """Pseudo-terminal with a stable symlink the driver opens."""
 
@@ -195,10 +224,7 @@ class _PtyTransport:
     def write(self, data: bytes) -> bool:
         if self.master < 0:
             return False
-        try:
-            return os.write(self.master, data) == len(data)
-        except (BlockingIOError, OSError):
-            return False
+        return _write_whole(self.master, functools.partial(os.write, self.master), data)
 
 
 class _SocketTransport:
@@ -263,11 +289,7 @@ class _SocketTransport:
     def write(self, data: bytes) -> bool:
         if self.client is None:
             return False
-        try:
-            self.client.sendall(data)
-            return True
-        except OSError:
-            return False
+        return _write_whole(self.client, self.client.send, data)
 
 
 class DirectPort:

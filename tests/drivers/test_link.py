@@ -175,3 +175,49 @@ def test_poll_is_non_blocking_and_decodes_every_state() -> None:
         os.close(m)
         os.close(s)
     assert seqs == list(range(1, n + 1))
+
+
+def test_pty_write_sends_frames_whole_when_the_buffer_is_nearly_full(tmp_path) -> None:
+    """A host that reads slowly fills the pty: a frame that finds room for only part of it is
+    finished (as a UART sends a frame), or dropped whole; never half a frame, which would also
+    spoil the next one on the wire."""
+    tr = _PtyTransport(str(tmp_path / "ttyEMU0"))
+    tr.up()
+    tty.setraw(tr.slave)
+    os.set_blocking(tr.slave, False)
+    while tr.write(b"\x00" * 97):  # fill the pty with empty frames (COBS delimiters)
+        pass
+    got = bytearray()
+    done = threading.Event()
+
+    def slow_reader() -> None:  # takes 64 bytes a millisecond: room comes in small pieces
+        while not done.is_set():
+            try:
+                got.extend(os.read(tr.slave, 64))
+            except BlockingIOError:
+                pass
+            time.sleep(0.001)
+
+    th = threading.Thread(target=slow_reader, daemon=True)
+    th.start()
+    sent = []
+    for s in range(1, 301):  # a frame a millisecond, a little less than the reader takes
+        if tr.write(P.encode(P.State(seq=s))):
+            sent.append(s)
+        time.sleep(0.001)
+    time.sleep(0.1)
+    done.set()
+    th.join()
+    while True:
+        try:
+            chunk = os.read(tr.slave, 65536)
+        except BlockingIOError:
+            break
+        if not chunk:
+            break
+        got.extend(chunk)
+    tr.down()
+    dec = P.FrameDecoder()
+    seqs = [m.seq for m in dec.feed(bytes(got)) if m.TYPE == P.MsgType.STATE]
+    assert seqs == sent and dec.n_bad == 0, (dec.n_bad, len(seqs), len(sent))
+    assert len(sent) > 250, len(sent)  # the reader keeps up on average: nearly all go out
