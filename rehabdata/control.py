@@ -34,6 +34,7 @@ from rehabdata.exercises.trajectory import nearest_on_polyline
 from rehabdata.schema import Safety
 
 Array = np.ndarray
+Pair = tuple[float, float] | Array  # (2,): two floats, or an array
 G = 9.80665
 
 
@@ -59,12 +60,16 @@ class ControlState:
 
 @dataclass
 class ControlOutput:
-    """What the controller returns each tick (before the limiter)."""
+    """What the controller returns each tick (before the limiter).
 
-    tau: Array  # (2,) N m joint torques
-    force: Array  # (2,) N handle force commanded
-    target_pos: Array  # (2,)
-    target_vel: Array  # (2,)
+    The four pairs may be tuples of two floats or (2,) arrays; the plan runner returns tuples
+    (four small arrays cost 2.4 us more in a tight loop).
+    """
+
+    tau: Pair  # N m joint torques
+    force: Pair  # N handle force commanded
+    target_pos: Pair  # m
+    target_vel: Pair  # m/s
     assist_level: int = 0
     stiffness: float = 0.0
     damping: float = 0.0

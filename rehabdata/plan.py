@@ -439,7 +439,7 @@ class PlanRunner:
         if self.done or self.seg is None:
             self._show(None)
             return ControlOutput(
-                np.zeros(2), np.zeros(2), np.array([x0, x1]), np.zeros(2), events=events, done=True
+                (0.0, 0.0), (0.0, 0.0), (x0, x1), (0.0, 0.0), events=events, done=True
             )
         seg, b, lp = self.seg, self.block, self.lp
         tr = seg.trial
@@ -506,8 +506,8 @@ class PlanRunner:
         elif self.screen is not None:
             self._show(None)
         return ControlOutput(
-            tau=np.array([t0, t1]), force=np.array([f0, f1]), target_pos=np.array([xd0, xd1]),
-            target_vel=np.array([vd0, vd1]), assist_level=b.level, stiffness=float(k),
+            tau=(t0, t1), force=(f0, f1), target_pos=(xd0, xd1),
+            target_vel=(vd0, vd1), assist_level=b.level, stiffness=float(k),
             damping=float(bd), exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
             phase=rows.phase[i], flags=flags, events=events, screen=self.screen,
         )  # fmt: skip

@@ -60,7 +60,7 @@ def test_runner_sequences_trials_and_events_without_hardware():
         if out.done:
             break
         trials.add(out.trial_index)
-        x = out.target_pos.copy()
+        x = np.array(out.target_pos)
     kinds = [e["kind"] for e in events]
     assert kinds[0] == "SESSION_START" and kinds[-1] == "SESSION_END"
     assert kinds.count("TRIAL_START") == kinds.count("TRIAL_END") == 3
