@@ -155,7 +155,8 @@ _FRAME_FINISH_S = 0.05  # how long a write waits for room to finish a frame it b
 def _write_whole(fd: Any, write: Any, data: bytes) -> bool:
     """Write one frame whole, as a board's UART sends it, or drop it whole when the host has
     stopped reading (no room at all): half a frame would also spoil the next one on the wire.
-    ``write`` is a non-blocking write to ``fd`` that returns the bytes taken."""
+    A frame begun and not finished within ``_FRAME_FINISH_S`` stays torn (the receiver counts
+    one bad frame). ``write`` is a non-blocking write to ``fd`` that returns the bytes taken."""
     try:
         n = write(data)
     except OSError:  # BlockingIOError too: no room at all
@@ -167,12 +168,12 @@ def _write_whole(fd: Any, write: Any, data: bytes) -> bool:
     while rest:
         if time.monotonic() > deadline:
             return False
-        select.select([], [fd], [], 0.005)
         try:
+            select.select([], [fd], [], 0.005)
             rest = rest[write(rest) :]
         except BlockingIOError:
             continue
-        except OSError:
+        except (OSError, ValueError):  # closed meanwhile (the link went down)
             return False
     return True
 
