@@ -550,6 +550,7 @@ class ControlLoop:
         tick = 0
         got = False  # this period's state came while the loop spun before the deadline
         clear = False  # the phase lock has the states arriving well before the last stretch
+        timed = False  # the tick began on time after a spin that polled up to its last stretch
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -586,9 +587,10 @@ class ControlLoop:
                 last_poll = t_next - poll_guard_ns if receive is not None else 0
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = spin_from = now
-                got_ns = 0
+                got_ns = polled_ns = 0
                 while now < t_next:
                     if now >= next_poll and now < last_poll:
+                        polled_ns = now
                         if receive():
                             got_ns = now
                         took = monotonic_ns() - now
@@ -597,6 +599,13 @@ class ControlLoop:
                         next_poll = now + POLL_EVERY_NS
                     now = monotonic_ns()
                 lateness = now - t_next
+                # only then does the time a state was read tell when it arrived: one the loop
+                # read late because it was not running (a host stall, a busy CPU, a late
+                # wake-up) tells of nothing but that, and must not move the grid
+                timed = lateness <= late_ns and (
+                    polled_ns >= last_poll - 2 * POLL_EVERY_NS
+                    or last_poll - POLL_EVERY_NS <= t_next - spin_ns  # no room to poll, by design
+                )
                 t_ns = now
                 period_meas = now - t_prev
                 # a state read in the spin's later polls, in the period's second half, is this
@@ -673,7 +682,7 @@ class ControlLoop:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
                 last_sample_ns = now
-                if lock is not None:  # (read at the tick: decoded after the wake-up)
+                if lock is not None and timed:  # (read at the tick: decoded after the wake-up)
                     lock.observe(s.rx_ns, bt, s.seq, s.rx_ns >= t_ns)
                 q1, q2, w1, w2, al1, al2 = est.q1, est.q2, est.qd1, est.qd2, est.qdd1, est.qdd2
                 # raw sensors into the frame

@@ -194,7 +194,14 @@ class PhaseLock:
             self.lead_after_ns = lead if steady else -1
             return 0  # the state is in by the deadline (however early: no shift for that)
         # later, never earlier: to a lead of 1.5 margins over the (earliest read) arrival
-        d = (min(int(1.5 * margin), int(TARGET_MAX_FRACTION * period)) - lead) % period
+        target = min(int(1.5 * margin), int(TARGET_MAX_FRACTION * period))
+        if target <= lead < period - margin:
+            # the tick's reads say the arrivals straddle the deadline, their earliest times say
+            # they come well clear of it on both sides: the reads were late (the loop was not
+            # running); a shift, nearly a period later, would only drop a tick
+            self.lead_after_ns = -1
+            return 0
+        d = (target - lead) % period  # an arrival just after the deadline: a period's lead less
         self.lead_after_ns = (lead + d) % period if steady else -1
         if d == 0:
             return 0

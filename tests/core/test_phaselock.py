@@ -11,7 +11,7 @@ import pytest
 
 from rehabdata.config import Config
 from rehabdata.drivers.protocol import State
-from rehabdata.loop import ControlLoop
+from rehabdata.loop import ControllerOutput, ControlLoop
 from rehabdata.phaselock import (
     JITTER_QUANTILE,
     MARGIN_EXTRA_NS,
@@ -210,6 +210,19 @@ def test_states_the_tick_reads_itself_mean_the_arrivals_straddle_the_deadline():
             assert lock.shift(t_next + d + lock.size * P) == 0
 
 
+def test_tick_reads_of_arrivals_well_clear_of_the_deadline_do_not_shift():
+    """Arrivals 2 ms before the deadline, a third of them found by the tick's own read (the
+    loop was held up past them): the read times contradict the arrivals, and a shift (nearly a
+    period later) would only drop a tick. Arrivals 20 us after the deadline, read the same
+    way, are a straddle: those shift (the test above)."""
+    lock = PhaseLock(P, window=60)
+    t0 = 50 * P
+    for k in range(lock.size):
+        lock.observe(t0 + k * P - 2000 * US, k * (P // US), k, at_tick=k % 3 == 0)
+    assert lock.shift(t0 + (lock.size + 1) * P) == 0
+    assert lock.lead_ns == 2000 * US and lock.shifts == 0 and lock.lead_after_ns == -1
+
+
 def test_no_hunting_at_1khz_with_a_wide_floor():
     """1 kHz, the loop's floor at half a period, states read early in the spin (760 us before
     the deadline) window after window: never a shift (the target of a shift stays out of the
@@ -391,3 +404,43 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again():
             assert board.port_reads < 0.8 * n, (board.port_reads, n)
         else:
             assert board.port_reads >= n - 5, (board.port_reads, n)
+
+
+class StallingController:
+    """Holds the loop up for ``stall_ns`` every ``every`` ticks (as a host stall does)."""
+
+    def __init__(self, every: int, stall_ns: int) -> None:
+        self.every, self.stall_ns, self.n = every, stall_ns, 0
+        self.out = ControllerOutput()
+
+    def step(self, state, dt: float) -> ControllerOutput:
+        self.n += 1
+        if self.n % self.every == 0:
+            end = time.monotonic_ns() + self.stall_ns
+            while time.monotonic_ns() < end:
+                pass
+        return self.out
+
+
+@pytest.mark.timeout(60)
+def test_states_read_late_in_held_up_ticks_do_not_move_the_grid():
+    """States arriving 3.3 ms before each deadline, and the loop held up 6 ms every tenth
+    tick: the tick after each hold-up is late and finds a state that came while it was held,
+    by its own read. That says when the loop ran, not when the state came: the lock must not
+    take it for a stream straddling the deadline (25 such reads a window, twice the straddle
+    rule's) and shift."""
+    board = StreamBoard(P, -3300 * US, 100 * US)
+    c = Config()
+    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=True))
+    shm = LoopShm.create(4096)
+    try:
+        res = ControlLoop(
+            cfg, board, shm=shm, seconds=4.0, zero=False,
+            controller=StallingController(10, 6_000_000),
+        ).run()  # fmt: skip
+    finally:
+        shm.close()
+        shm.unlink()
+    assert res.error == "", res.error
+    assert res.overruns >= 50  # the hold-ups happened
+    assert res.phase_lock["shifts"] == 0, res.phase_lock
