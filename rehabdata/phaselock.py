@@ -201,7 +201,7 @@ class PhaseLock:
             # running); a shift, nearly a period later, would only drop a tick
             self.lead_after_ns = -1
             return 0
-        d = (target - lead) % period  # an arrival just after the deadline: a period's lead less
+        d = (target - lead) % period  # (a lead near a period: arrivals just after the deadline)
         self.lead_after_ns = (lead + d) % period if steady else -1
         if d == 0:
             return 0
