@@ -136,8 +136,10 @@ def run_sim(
     seed: int = 0,
     cpu: int | None = -1,
     progress: bool = False,
+    sections: bool = False,
 ) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any]]:
-    """Run the loop process against the emulator over a pty; returns (frames, events, info)."""
+    """Run the loop process against the emulator over a pty; returns (frames, events, info).
+    ``sections``: time each section of the tick too (``info["result"]["sections"]``)."""
     from rehabdata.drivers.emulator import emulator_for
 
     if seconds <= 0:
@@ -165,6 +167,7 @@ def run_sim(
             realtime=cfg.control.realtime if realtime is None else realtime,
             rt_kwargs={"cpu": cpu},
             virtual_time=virtual,
+            sections=sections,
         )
         proc = start_control_process(spec, shm)
         st = shm.status
@@ -230,6 +233,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         seed=args.seed,
         cpu=None if args.cpu is None or args.cpu < -1 else args.cpu,
         progress=not args.json,
+        sections=args.sections,
     )
     res = info["result"]
     out: dict[str, Any] = {
@@ -261,6 +265,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             },
         }
     )
+    if args.sections:
+        out["sections"] = res.get("sections", {})
     est = res.get("estimator", {})
     if est:
         out["estimator"] = {
@@ -293,6 +299,8 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
         f"  tick compute       median {g('tick_compute_median_us', '.1f')} us, "
         f"p99 {g('tick_compute_p99_us', '.1f')} us"
     )
+    for name, d in (result.get("sections") or {}).items():
+        print(f"    {name:<16} median {d['median_us']:6.1f} us, p99 {d['p99_us']:6.1f} us")
     print(f"  ring overflows     {result['ring_overflows']}")
     print(f"  missed samples     {result.get('missed_samples', 0)} ticks without a new state")
     pl = result.get("phase_lock") or {}
@@ -338,6 +346,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--faults", metavar="SPEC", help="emulator fault injection, e.g. drop=1e-3")
     p.add_argument("--seed", type=int, default=0, help="simulator and patient seed")
+    p.add_argument(
+        "--sections",
+        action="store_true",
+        help="time each section of the tick too (read, estimate, controller, limiter, send, "
+        "frame, post; the timing itself adds to the tick's compute time)",
+    )
     add_controller_options(p)
     add_json(p)
     p.set_defaults(func=_run, render=_render)

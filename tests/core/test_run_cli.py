@@ -37,3 +37,24 @@ def test_run_rejects_a_bad_exercise_before_starting():
     assert out.returncode == 2
     assert "juggling" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert out.stdout == ""
+
+
+def test_run_sections_times_each_part_of_the_tick():
+    """``--sections``: median, p99 and mean of each section of the tick, in order, and the
+    whole tick; the parts add up to the whole (the medians of parts need not, their means do)."""
+    from rehabdata.loop import SECTIONS
+
+    base = [sys.executable, "-m", "rehabdata", "run", "--sim", "--virtual", "--seconds", "2",
+            "--exercise", "centre_out", "--level", "2", "--json"]  # fmt: skip
+    d = json.loads(subprocess.run(base + ["--sections"], capture_output=True, text=True,
+                                  timeout=120, check=True).stdout)  # fmt: skip
+    sec = d["sections"]
+    assert list(sec) == [*SECTIONS, "total"]
+    for name, v in sec.items():
+        assert 0 < v["median_us"] <= v["p99_us"], (name, v)
+    parts = sum(v["mean_us"] for k, v in sec.items() if k != "total")
+    assert parts == pytest.approx(sec["total"]["mean_us"], rel=1e-6)
+    assert sec["controller"]["median_us"] > 0 and d["ticks"] >= 400
+    plain = json.loads(subprocess.run(base, capture_output=True, text=True, timeout=120,
+                                      check=True).stdout)  # fmt: skip
+    assert "sections" not in plain
