@@ -218,7 +218,7 @@ class BoardDriver:
                 self._board_faults = m.faults
             elif t == P.MsgType.HELLO_REPLY:
                 if m.reason == P.HelloReason.BOOT and self.info is not None:
-                    self._board_reset("it announced so")
+                    self._board_reset("the board announced it")
                 elif m.protocol != P.PROTOCOL_VERSION and self.info is not None:
                     self._latch(
                         Fault.BOARD_FAULT, f"board at {self.url} now speaks protocol {m.protocol}"
