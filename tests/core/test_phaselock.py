@@ -337,10 +337,11 @@ def _run_stream(lock: bool, seconds: float = 3.0):
     # late tick: a tick a host stall held up past the next arrival took the next period's state
     same = np.diff(after["board_time_us"].astype(np.int64)) == 0
     missed = int(np.count_nonzero(same & (after["overrun"][:-1] == 0)))
-    # how long before each tick its state arrived
+    # how long before each tick its state arrived; not in late ticks: a tick a stall held up
+    # past the next arrival took that state, just arrived
     k = after["board_time_us"].astype(np.int64) * 1000 // P
     lead = after["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
-    return res, shifts, missed, lead, len(after)
+    return res, shifts, missed, lead[after["overrun"] == 0], len(after)
 
 
 @pytest.mark.timeout(60)
