@@ -191,6 +191,7 @@ class _PtyTransport:
 
     def up(self) -> None:
         self.master, self.slave = os.openpty()
+        self._write = functools.partial(os.write, self.master)  # (a new master each time)
         tty.setraw(self.master)
         os.set_blocking(self.master, False)
         tmp = f"{self.url}.tmp{os.getpid()}"
@@ -225,7 +226,7 @@ class _PtyTransport:
     def write(self, data: bytes) -> bool:
         if self.master < 0:
             return False
-        return _write_whole(self.master, functools.partial(os.write, self.master), data)
+        return _write_whole(self.master, self._write, data)
 
 
 class _SocketTransport:

@@ -199,8 +199,7 @@ class PhaseLock:
             # the tick's reads say the arrivals straddle the deadline, their earliest times say
             # they come well clear of it on both sides: the reads were late (the loop was not
             # running); a shift, nearly a period later, would only drop a tick
-            self.lead_after_ns = -1
-            return 0
+            return 0  # (lead_after_ns stays -1: no estimate)
         d = (target - lead) % period  # (a lead near a period: arrivals just after the deadline)
         self.lead_after_ns = (lead + d) % period if steady else -1
         if d == 0:
