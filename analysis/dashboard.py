@@ -118,7 +118,7 @@ def session_detail(session: Mapping[str, Any], cat, robot_boundary: list) -> dic
 
     s = load_session(session["path"])
     fr = s.frames
-    fs = float(s.meta.get("fs") or 250.0)
+    fs = _num(s.meta.get("fs")) or 250.0  # nan for a session cut off before two frames
     t_ns = fr["t_ns_ns"].to_numpy()
     t = (t_ns - t_ns[0]) * 1e-9 if len(t_ns) else t_ns
     trial = fr["trial_index"].to_numpy()

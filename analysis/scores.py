@@ -390,6 +390,8 @@ def analyze_trials(
     cols = _columns(frames)
     cohort = cohort or default_cohort()
     ti = cols["trial_index"]
+    if ti.size == 0:  # a recording cut off before its first frame
+        return []
     change = np.flatnonzero(np.diff(ti) != 0) + 1
     bounds = np.concatenate(([0], change, [ti.size]))
     out = []

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,29 @@ class RecoverError(UserError):
     """A session cannot be recovered."""
 
 
-def rewrite_mcap(src: Path, dst: Path) -> dict[str, Any]:
-    """Stream the readable records of ``src`` into a new complete MCAP ``dst``."""
+def _session_metadata(manifest: dict[str, Any]) -> dict[str, str]:
+    """The ``rehabdata.session`` metadata record, rebuilt from the manifest for a recording
+    cut off before its own reached the disk."""
+    info = {
+        "session_id": manifest.get("session_id"),
+        "patient_id": manifest.get("patient_id"),
+        "robot": (manifest.get("robot") or {}).get("model"),
+        "config_digest": manifest.get("config_digest"),
+        "software_version": manifest.get("software_version"),
+        "plan": manifest.get("plan", {}),
+        "started_utc": manifest.get("started_utc"),
+        "schema_version": manifest.get("schema_version"),
+        "rebuilt_from": "manifest.json",
+    }
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in info.items()}
+
+
+def rewrite_mcap(src: Path, dst: Path, manifest: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Stream the readable records of ``src`` into a new complete MCAP ``dst``.
+
+    When ``src`` holds no session metadata (cut off in its first instant) and ``manifest`` is
+    given, the metadata record is rebuilt from the manifest, so the new file is a readable
+    session with no frames."""
     s = read_mcap(src, keep_records=True)
     with open(dst, "xb") as fh:
         w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=4 << 20)
@@ -38,6 +60,9 @@ def rewrite_mcap(src: Path, dst: Path) -> dict[str, Any]:
         channel_ids: dict[int, int] = {}
         schemas = {r.id: r for k, r in s.raw if k == "schema"}
         messages = 0
+        rebuilt = "rehabdata.session" not in s.metadata and manifest is not None
+        if rebuilt:
+            w.add_metadata("rehabdata.session", _session_metadata(manifest))
         for kind, r in s.raw:
             if kind == "channel" and r.id not in channel_ids:
                 sid = 0
@@ -66,6 +91,7 @@ def rewrite_mcap(src: Path, dst: Path) -> dict[str, Any]:
         "messages": messages,
         "events": len(s.events),
         "was_complete": s.complete,
+        "metadata_rebuilt": rebuilt,
         "last_t_ns": int(s.frames["t_ns"][-1]) if len(s.frames) else None,
     }
 
@@ -84,7 +110,7 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     else:
         tmp = folder / ".session.mcap.recovering"
         tmp.unlink(missing_ok=True)
-        info = rewrite_mcap(mcap, tmp)
+        info = rewrite_mcap(mcap, tmp, manifest)
         damaged = folder / "session.mcap.damaged"
         os.replace(mcap, damaged)
         os.replace(tmp, mcap)

@@ -22,15 +22,25 @@ import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
 from mcap.stream_reader import StreamReader
 
 from rehabdata import schema
 from rehabdata.errors import UserError
 
-from .mcap_writer import BLOCKS_TOPIC, EVENTS_TOPIC, FRAMES_TOPIC, SESSION_TOPIC
+from .mcap_writer import BLOCKS_TOPIC, EVENTS_TOPIC, FRAMES_TOPIC, PROFILE, SESSION_TOPIC
 
 _LE_DTYPE = schema.FRAME_DTYPE.newbyteorder("<")
+_MAGIC = b"\x89MCAP0\r\n"
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
 _HDR = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
@@ -143,8 +153,11 @@ def read_mcap(
 ) -> McapSession:
     """Read a session MCAP (complete or truncated) into memory.
 
-    Raises :class:`McapFileError` (one line) for a missing, empty or foreign file and
-    :class:`schema.SchemaVersionError` for an unknown frame schema version.
+    Raises :class:`McapFileError` (one line) for a missing or foreign file and
+    :class:`schema.SchemaVersionError` for an unknown frame schema version. A file cut off
+    before its session metadata (a recording killed in its first instant: 0 bytes, part of
+    the magic, or the magic and part of a rehabdata header) reads as an empty truncated
+    session: no frames, ``info == {}``, ``complete`` False.
     ``keep_records`` also returns the schema, channel, message, metadata and attachment
     records in order (for :mod:`rehabdata.datasets.recover`).
     """
@@ -160,9 +173,12 @@ def read_mcap(
     attachments: dict[str, bytes] = {}
     complete = False
     chunks = 0
+    profile: str | None = None  # None: the file ends before its header record
     with open(path, "rb") as fh:
         head = fh.read(8)
-        if head != b"\x89MCAP0\r\n":
+        if head != _MAGIC:
+            if _MAGIC.startswith(head):  # cut off inside the magic
+                return _empty_session(raw)
             raise McapFileError(f"{path}: not an MCAP file (bad magic bytes)")
         fh.seek(0)
         reader = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 30)
@@ -190,6 +206,8 @@ def read_mcap(
                     attachments[rec.name] = bytes(rec.data)
                     if raw is not None:
                         raw.append(("attachment", rec))
+                elif isinstance(rec, Header):
+                    profile = rec.profile
                 elif isinstance(rec, Footer):
                     complete = True
         except schema.SchemaVersionError:
@@ -200,6 +218,8 @@ def read_mcap(
             complete = False
     meta = metadata.get("rehabdata.session")
     if meta is None and not st.session and not st.blocks:
+        if not complete and profile in (None, PROFILE):
+            return _empty_session(raw)  # cut off before its metadata reached the disk
         raise McapFileError(f"{path}: not a rehabdata session MCAP (no session metadata)")
     if meta is not None:
         schema.check_schema_version(meta.get("schema_version"), str(path))
@@ -224,6 +244,11 @@ def read_mcap(
         chunks=chunks,
         raw=raw or [],
     )
+
+
+def _empty_session(raw: list[tuple[str, Any]] | None) -> McapSession:
+    """A recording cut off before anything but (part of) its header reached the disk."""
+    return McapSession(frames=schema.empty_frames(0), events=[], info={}, end=None, raw=raw or [])
 
 
 def _json_to_frames(rows: list[bytes]) -> np.ndarray:

@@ -111,3 +111,31 @@ def test_server_binds_loopback_only(built):
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_a_session_cut_off_before_its_first_frame_is_listed_not_fatal(tmp_path, capsys):
+    """A recording killed in its first instant (an empty session.mcap, manifest 'recording')
+    sits beside a normal session: `rehab analyze` reports no trials and the dashboard builds."""
+    import shutil
+
+    from rehabdata.config import Config
+    from rehabdata.recorders.manifest import read_manifest, write_manifest
+    from rehabdata.recorders.synthetic import synthetic_frames
+    from rehabdata.session import write_session_from_frames
+
+    data = tmp_path / "DATA"
+    plan = {"exercise": "centre_out", "level": 1, "seconds": 5}
+    for sid in ("a", "b"):
+        fr, ev = synthetic_frames(n_trials=3, trial_s=1.0, rest_s=0.3)
+        folder = write_session_from_frames(data, "P001", fr, ev, Config(), plan, session_id=sid)
+    (folder / "session.mcap").write_bytes(b"")
+    shutil.rmtree(folder / "lerobot")
+    write_manifest(folder, {**read_manifest(folder), "status": "recording"})
+    assert cli.main(["analyze", str(folder), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["trials"] == [] and res["summary"]["dose"]["repetitions"] == 0
+    out = tmp_path / "site"
+    assert cli.main(["dashboard", "--data", str(data), "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["sessions"] == 2
+    assert (out / "sessions" / "a.html").exists() and (out / "sessions" / "b.html").exists()

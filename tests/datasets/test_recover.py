@@ -16,7 +16,7 @@ import pytest
 
 from rehabdata.config import Config
 from rehabdata.datasets.recover import recover_session
-from rehabdata.recorders.manifest import finish_manifest, read_manifest
+from rehabdata.recorders.manifest import finish_manifest, read_manifest, write_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.synthetic import synthetic_frames
 from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
@@ -86,6 +86,64 @@ def test_recover_truncated_file(tmp_path):
     assert 0 < len(s.frames) < len(fr)
     assert (folder / "session.mcap.damaged").exists()
     assert s.info["patient_id"] == "P001" and "config.json" in s.attachments
+
+
+def _header_end(data: bytes) -> int:
+    """Where the MCAP header record ends (magic, then opcode u8, length u64, body)."""
+    assert data[8] == 0x01  # the header's opcode (MCAP spec)
+    return 8 + 9 + int.from_bytes(data[9:17], "little")
+
+
+@pytest.mark.parametrize("cut", ["empty", "part_of_magic", "magic", "part_of_header", "header"])
+def test_a_recording_killed_before_its_metadata_reads_as_empty_and_recovers(tmp_path, cut):
+    """A kill just after `rehab record` created session.mcap leaves it with at most its header.
+    `rehab info` says interrupted with no frames; recover makes it a complete empty session."""
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.2, rest_s=0.1)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="k")
+    data = (folder / "session.mcap").read_bytes()
+    end = _header_end(data)
+    n = {"empty": 0, "part_of_magic": 5, "magic": 8, "part_of_header": end - 3, "header": end}
+    (folder / "session.mcap").write_bytes(data[: n[cut]])
+    import shutil
+
+    shutil.rmtree(folder / "lerobot")
+    m = read_manifest(folder)
+    write_manifest(folder, {**m, "status": "recording", "counts": {}, "files": {}})
+    rehab = [sys.executable, "-m", "rehabdata"]
+    r = subprocess.run([*rehab, "info", str(folder), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert (got["status"], got["frames"], got["events"], got["mcap_complete"]) == (
+        "interrupted",
+        0,
+        0,
+        False,
+    )
+    out = recover_session(folder)
+    assert out["status"] == "recovered" and out["mcap"]["metadata_rebuilt"]
+    s = read_mcap(folder / "session.mcap")
+    assert s.complete and len(s.frames) == 0
+    assert s.info["session_id"] == "k" and s.info["patient_id"] == "P001"
+    assert (folder / "session.mcap.damaged").read_bytes() == data[: n[cut]]
+    after = read_manifest(folder)
+    assert after["status"] == "recovered" and after["counts"]["frames"] == 0
+
+
+def test_a_foreign_file_cut_off_early_is_still_refused(tmp_path):
+    from mcap.writer import Writer
+
+    from rehabdata.recorders.mcap_reader import McapFileError
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2", library="someone else")
+        fh.flush()  # killed here: magic and a header of another profile, nothing more
+    with pytest.raises(McapFileError, match="no session metadata"):
+        read_mcap(path)
+    path.write_bytes(b"\x89MCAX")
+    with pytest.raises(McapFileError, match="bad magic"):
+        read_mcap(path)
 
 
 def test_existing_session_refused(tmp_path):
