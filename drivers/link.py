@@ -211,10 +211,14 @@ class SerialLink:
                 return b""
             if not data:  # VMIN=0: no data, or a hang-up (then select says readable)
                 try:
-                    hung = bool(select.select([fd], [], [], 0)[0]) and not os.read(fd, 65536)
+                    if select.select([fd], [], [], 0)[0]:
+                        # readable: a hang-up reads b"", bytes that came meanwhile are kept
+                        data = os.read(fd, 65536)
+                        if not data:
+                            self._lost("device closed (hang-up)")
+                except BlockingIOError:
+                    pass
                 except OSError:
-                    hung = True
-                if hung:
                     self._lost("device closed (hang-up)")
             return data
         try:

@@ -173,13 +173,14 @@ def read_mcap(
     attachments: dict[str, bytes] = {}
     complete = False
     chunks = 0
-    profile: str | None = None  # None: the file ends before its header record
+    profile: str | None = None  # the header record's, once read
     with open(path, "rb") as fh:
         head = fh.read(8)
         if head != _MAGIC:
             if _MAGIC.startswith(head):  # cut off inside the magic
                 return _empty_session(raw)
             raise McapFileError(f"{path}: not an MCAP file (bad magic bytes)")
+        cut_in_header = _ends_in_header(fh.read(9), path.stat().st_size)
         fh.seek(0)
         reader = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 30)
         try:
@@ -218,7 +219,7 @@ def read_mcap(
             complete = False
     meta = metadata.get("rehabdata.session")
     if meta is None and not st.session and not st.blocks:
-        if not complete and profile in (None, PROFILE):
+        if not complete and (profile == PROFILE or (profile is None and cut_in_header)):
             return _empty_session(raw)  # cut off before its metadata reached the disk
         raise McapFileError(f"{path}: not a rehabdata session MCAP (no session metadata)")
     if meta is not None:
@@ -244,6 +245,16 @@ def read_mcap(
         chunks=chunks,
         raw=raw or [],
     )
+
+
+def _ends_in_header(rec: bytes, size: int) -> bool:
+    """Whether a file of ``size`` bytes whose magic is followed by ``rec`` (up to 9 bytes) ends
+    before the end of its first record, the header (MCAP spec: opcode 0x01, length u64)."""
+    if not rec:
+        return True
+    if rec[0] != 0x01:
+        return False
+    return len(rec) < 9 or size < 8 + 9 + int.from_bytes(rec[1:9], "little")
 
 
 def _empty_session(raw: list[tuple[str, Any]] | None) -> McapSession:

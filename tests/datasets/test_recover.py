@@ -141,6 +141,9 @@ def test_a_foreign_file_cut_off_early_is_still_refused(tmp_path):
         fh.flush()  # killed here: magic and a header of another profile, nothing more
     with pytest.raises(McapFileError, match="no session metadata"):
         read_mcap(path)
+    path.write_bytes(b"\x89MCAP0\r\n garbage")  # not a header record after the magic
+    with pytest.raises(McapFileError, match="no session metadata"):
+        read_mcap(path)
     path.write_bytes(b"\x89MCAX")
     with pytest.raises(McapFileError, match="bad magic"):
         read_mcap(path)

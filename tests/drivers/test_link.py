@@ -177,6 +177,40 @@ def test_poll_is_non_blocking_and_decodes_every_state() -> None:
     assert seqs == list(range(1, n + 1))
 
 
+def test_a_frame_that_comes_between_the_empty_read_and_the_hang_up_check_is_kept(
+    monkeypatch,
+) -> None:
+    """On a pty an empty read is either a quiet port or a hang-up; poll() asks select() which.
+    A frame that arrives in between makes the port readable and is read by that check: it must
+    come out of poll(), not be thrown away (link-test saw such states lost on a slow host)."""
+    from rehabdata.drivers import link as link_mod
+
+    m, s = os.openpty()
+    tty.setraw(m)
+    link = SerialLink(os.ttyname(s))
+    link.open()
+    real_select = link_mod.select.select
+    arrived = []
+
+    def select_after_a_frame_came(r, w, x, timeout=None):
+        if not arrived:  # the first check of a quiet port: a frame lands just before it
+            arrived.append(os.write(m, P.encode(P.State(seq=7))))
+            time.sleep(0.01)  # let the pty move it to the slave side
+        return real_select(r, w, x, timeout)
+
+    monkeypatch.setattr(link_mod.select, "select", select_after_a_frame_came)
+    try:
+        got = [x.seq for x in link.poll()]
+        monkeypatch.setattr(link_mod.select, "select", real_select)
+        got += [x.seq for x in _poll_until(link, 1 - len(got))]
+        assert arrived and got == [7]
+        assert link.connected and link.stats.frames_in == 1
+    finally:
+        link.close()
+        os.close(m)
+        os.close(s)
+
+
 def test_pty_write_sends_frames_whole_when_the_buffer_is_nearly_full(tmp_path) -> None:
     """A host that reads slowly fills the pty: a frame that finds room for only part of it is
     finished (as a UART sends a frame), or dropped whole; never half a frame, which would also
