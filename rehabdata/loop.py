@@ -9,8 +9,11 @@ until ``spin_us`` before the deadline, then spin. The spin leaves at least a ten
 (300 us at the least) to sleep, for the kernel's SCHED_FIFO throttling. A long spin is what
 keeps the tick fast: a CPU that slept for milliseconds (on a VM: whose host ran something else)
 computes the next tick about twice as slowly, from cold caches. A tick that
-ends after the next deadline is an overrun: the skipped deadlines are counted and the loop
-resynchronises to the grid ``t0 + k period`` instead of catching up with a burst. Each frame
+ends after the next deadline is an overrun: the loop resynchronises to the grid
+``t0 + k period`` instead of catching up with a burst. The latest deadline passed is still
+served, late, when less than :data:`SERVE_LATE_FRACTION` of a period ago and the tick that
+overran was not itself served late; the older ones (and that one, otherwise) are skipped and
+counted. Each frame
 holds the measured period, the compute time and an overrun flag (the tick began more than
 :data:`LATE_FRACTION` of a period after its deadline, or deadlines were skipped before it).
 
@@ -62,10 +65,15 @@ from rehabdata.schema import EventKind, Fault, Safety
 
 #: a tick that begins later than this fraction of the period after its deadline missed it
 LATE_FRACTION = 0.10
+#: a tick that ends past the next deadline: that deadline is still served (late, counted as
+#: missed) when less than this fraction of a period has passed since it; otherwise it is
+#: skipped, with any older ones, and the loop waits for the next on the grid
+SERVE_LATE_FRACTION = 0.5
 #: the least of each period the loop leaves to sleep, whatever ``control.spin_us`` asks
 MIN_IDLE_NS = 300_000
 #: every tick sleeps at least this share of the period, however long it took (a run of long
-#: ticks would otherwise spin the SCHED_FIFO budget away), waking this long before the deadline
+#: ticks would otherwise spin the SCHED_FIFO budget away), waking this long before the deadline;
+#: a deadline already passed (one served late) is not slept for
 MIN_SLEEP_FRACTION, WAKE_MARGIN_NS = 0.08, 100_000
 #: while spinning, the loop takes in board input this often, but not in the last stretch
 #: before the deadline (a decode there could make the tick start late)
@@ -496,6 +504,7 @@ class ControlLoop:
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
         late_ns = int(LATE_FRACTION * period_ns)
+        serve_late_ns = int(SERVE_LATE_FRACTION * period_ns)
         half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
         axis = self.axis
@@ -544,6 +553,7 @@ class ControlLoop:
         ramp_start = rest_ticks
         prev_faults = 0
         pending_skip = 0
+        serving_late = False  # the next tick serves a deadline already passed
         paused = False
         shown: Any = None  # the controller's last screen object written to the status
         st["screen_on"] = 0
@@ -867,11 +877,23 @@ class ControlLoop:
             if not virtual:
                 t_next += period_ns
                 end = monotonic_ns()
-                if end > t_next:
-                    skip = (end - t_next) // period_ns + 1
-                    t_next += skip * period_ns
-                    res.skipped_deadlines += skip
-                    pending_skip = skip
+                if end > t_next:  # an overrun: resynchronise, never a burst to catch up
+                    behind = end - t_next
+                    skip = behind // period_ns  # the deadlines a whole period ago or more
+                    # and the last one too, unless it passed only just, and the tick that
+                    # overran was not itself served late: a run of long ticks back to back
+                    # would leave the CPU no rest (SCHED_FIFO throttling freezes the loop)
+                    if serving_late or behind - skip * period_ns > serve_late_ns:
+                        skip += 1
+                        serving_late = False
+                    else:
+                        serving_late = True
+                    if skip:
+                        t_next += skip * period_ns
+                        res.skipped_deadlines += skip
+                        pending_skip = skip
+                else:
+                    serving_late = False
             if prof:
                 marks.append((p0, p1, p2, p3, p4, p5, p6, pc()))
         self._phase(LoopPhase.STOPPING)

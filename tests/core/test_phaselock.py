@@ -445,3 +445,57 @@ def test_states_read_late_in_held_up_ticks_do_not_move_the_grid():
     assert res.error == "", res.error
     assert res.overruns >= 50  # the hold-ups happened
     assert res.phase_lock["shifts"] == 0, res.phase_lock
+
+
+@pytest.mark.timeout(60)
+def test_a_tick_that_ends_a_little_past_the_next_deadline_does_not_cost_that_deadline():
+    """Held up 4.5 ms every tenth tick at 250 Hz, a tick ends about 0.6 ms past the next
+    deadline. That deadline is served late (the tick is flagged), not skipped: skipping it
+    would lose a tick of the rate for a delay of a seventh of a period. A hold-up of 6.5 ms
+    (2.6 ms past, more than half a period) still skips it, so there is never a burst."""
+    c = Config()
+    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=False))
+    got = {}
+    for stall_ms in (4.5, 6.5):
+        shm = LoopShm.create(4096)
+        ctl = StallingController(10, int(stall_ms * 1e6))
+        try:
+            res = ControlLoop(
+                cfg, StreamBoard(P, -2000 * US, 100 * US), shm=shm, seconds=4.0, zero=False,
+                controller=ctl,
+            ).run()  # fmt: skip
+            f = shm.frames.read()
+        finally:
+            shm.close()
+            shm.unlink()
+        assert res.error == "", res.error
+        held = ctl.n // ctl.every
+        got[stall_ms] = held, res.skipped_deadlines, int(np.count_nonzero(f["overrun"]))
+    held, skipped, flagged = got[4.5]
+    # every hold-up skipped its next deadline before; host stalls (about 8 a second on a bad
+    # day, up to 7 ms) still skip some on their own
+    assert held >= 80 and skipped < held // 3 and flagged >= held, got
+    held, skipped, flagged = got[6.5]
+    assert held >= 80 and skipped >= held - 2, got  # (a last hold-up may end the run)
+
+
+@pytest.mark.timeout(60)
+def test_long_ticks_back_to_back_still_skip_every_other_deadline():
+    """Every tick held up 4.2 ms at 250 Hz: serving each passed deadline late would run the
+    ticks back to back with no rest (SCHED_FIFO throttling would then freeze the loop). A tick
+    that was itself served late skips the next passed deadline, so at least every other one
+    is skipped and the loop sleeps between."""
+    c = Config()
+    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=False))
+    shm = LoopShm.create(4096)
+    ctl = StallingController(1, 4_200_000)
+    try:
+        res = ControlLoop(
+            cfg, StreamBoard(P, -2000 * US, 100 * US), shm=shm, seconds=2.0, zero=False,
+            controller=ctl,
+        ).run()  # fmt: skip
+    finally:
+        shm.close()
+        shm.unlink()
+    assert res.error == "", res.error
+    assert ctl.n >= 100 and res.skipped_deadlines >= 0.45 * ctl.n, (ctl.n, res.skipped_deadlines)
