@@ -144,6 +144,15 @@ class ControlConfig:
         doc="shift the deadlines onto the phase of the board's state stream, so that each "
         "state arrives a margin before the tick that uses it (rehabdata.phaselock)",
     )
+    serve_late: float = spec(
+        0.5,
+        lo=0.0,
+        hi=0.9,
+        unit="period",
+        doc="a tick that ends past the next deadline: that deadline is still served, late, "
+        "when it passed less than this share of a period ago (never twice in a row); 0 skips "
+        "every deadline an overrun passed",
+    )
     ramp_s: float = spec(0.5, lo=0.0, hi=10.0, unit="s", doc="torque ramp-in at start")
     stale_ms: float = spec(
         20.0, lo=1.0, hi=1000.0, unit="ms", doc="board state older than this is stale: zero torque"

@@ -11,7 +11,7 @@ keeps the tick fast: a CPU that slept for milliseconds (on a VM: whose host ran 
 computes the next tick about twice as slowly, from cold caches. A tick that
 ends after the next deadline is an overrun: the loop resynchronises to the grid
 ``t0 + k period`` instead of catching up with a burst. The latest deadline passed is still
-served, late, when less than :data:`SERVE_LATE_FRACTION` of a period ago and the tick that
+served, late, when less than ``control.serve_late`` of a period ago (0.5) and the tick that
 overran was not itself served late; the older ones (and that one, otherwise) are skipped and
 counted. Each frame
 holds the measured period, the compute time and an overrun flag (the tick began more than
@@ -65,10 +65,6 @@ from rehabdata.schema import EventKind, Fault, Safety
 
 #: a tick that begins later than this fraction of the period after its deadline missed it
 LATE_FRACTION = 0.10
-#: a tick that ends past the next deadline: that deadline is still served (late, counted as
-#: missed) when less than this fraction of a period has passed since it; otherwise it is
-#: skipped, with any older ones, and the loop waits for the next on the grid
-SERVE_LATE_FRACTION = 0.5
 #: the least of each period the loop leaves to sleep, whatever ``control.spin_us`` asks
 MIN_IDLE_NS = 300_000
 #: every tick sleeps at least this share of the period, however long it took (a run of long
@@ -504,7 +500,7 @@ class ControlLoop:
         period_ns = self.period_ns
         nominal_dt = period_ns * 1e-9
         late_ns = int(LATE_FRACTION * period_ns)
-        serve_late_ns = int(SERVE_LATE_FRACTION * period_ns)
+        serve_late_ns = int(self.cfg.control.serve_late * period_ns)
         half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
         axis = self.axis

@@ -452,11 +452,13 @@ def test_a_tick_that_ends_a_little_past_the_next_deadline_does_not_cost_that_dea
     """Held up 4.5 ms every tenth tick at 250 Hz, a tick ends about 0.6 ms past the next
     deadline. That deadline is served late (the tick is flagged), not skipped: skipping it
     would lose a tick of the rate for a delay of a seventh of a period. A hold-up of 6.5 ms
-    (2.6 ms past, more than half a period) still skips it, so there is never a burst."""
+    (2.6 ms past, more than half a period) still skips it, so there is never a burst, and so
+    does every overrun with ``control.serve_late`` 0."""
     c = Config()
-    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, phase_lock=False))
     got = {}
-    for stall_ms in (4.5, 6.5):
+    for stall_ms, serve_late in ((4.5, 0.5), (6.5, 0.5), (4.5, 0.0)):
+        control = dataclasses.replace(c.control, phase_lock=False, serve_late=serve_late)
+        cfg = dataclasses.replace(c, control=control)
         shm = LoopShm.create(4096)
         ctl = StallingController(10, int(stall_ms * 1e6))
         try:
@@ -470,13 +472,15 @@ def test_a_tick_that_ends_a_little_past_the_next_deadline_does_not_cost_that_dea
             shm.unlink()
         assert res.error == "", res.error
         held = ctl.n // ctl.every
-        got[stall_ms] = held, res.skipped_deadlines, int(np.count_nonzero(f["overrun"]))
-    held, skipped, flagged = got[4.5]
-    # every hold-up skipped its next deadline before; host stalls (about 8 a second on a bad
-    # day, up to 7 ms) still skip some on their own
-    assert held >= 80 and skipped < held // 3 and flagged >= held, got
-    held, skipped, flagged = got[6.5]
-    assert held >= 80 and skipped >= held - 2, got  # (a last hold-up may end the run)
+        got[stall_ms, serve_late] = held, res.skipped_deadlines, int(np.count_nonzero(f["overrun"]))
+    held, skipped, flagged = got[4.5, 0.5]
+    # every hold-up skips its next deadline with serve_late 0; host stalls (about 8 a second
+    # on a bad day, up to 7 ms) skip some in both runs: judged against that run
+    assert held >= 80 and flagged >= held, got
+    assert skipped <= got[4.5, 0.0][1] - held // 2, got
+    for key in ((6.5, 0.5), (4.5, 0.0)):  # further behind, or control.serve_late 0: skipped
+        held, skipped, flagged = got[key]
+        assert held >= 80 and skipped >= held - 2, got  # (a last hold-up may end the run)
 
 
 @pytest.mark.timeout(60)
