@@ -170,6 +170,8 @@ def test_session_from_the_page(app, chromium):
 
     # 5. STOP: zero torque at once through the e-stop flag. A press whose path the host froze
     # (tests/hoststall.py) is pressed again in a new session, at most twice; each is reported.
+    # Stalls from 1 ms: on a bad day the host froze the VM 14 % of the time, mostly 2-4 ms at
+    # a time, and a press took 38 ms with only its one stall over 4 ms seen.
     page.click("#tab-patient")
     first = None
     for attempt in range(3):
@@ -178,7 +180,7 @@ def test_session_from_the_page(app, chromium):
             _wait(page, lambda v: v["last"] and v["last"].get("running") and v["last"].get("hand"),
                   30, "the session to run again")  # fmt: skip
             time.sleep(1.0)
-        with hoststall.HostStalls() as stalls:
+        with hoststall.HostStalls(min_ms=1.0) as stalls:
             t_click = time.monotonic_ns()
             page.click("#stop")
             last = backend.wait_ended(30.0)
@@ -192,14 +194,20 @@ def test_session_from_the_page(app, chromium):
         playwright_ms = zero_torque_latency_ms(last["torque_log"], t_click)
         pressed_ns = last["stop_ns"] - int(page_ms * 1e6)
         frozen = stalls.overlapping(pressed_ns, pressed_ns + int(total_ms * 1e6))
-        seen = f"{[round(x, 1) for x in frozen]} ms" if stalls.able else "not watched"
+        # each is the gap between two of the probe's 1 ms wake-ups: at least gap - 1 ms frozen
+        frozen_ms = sum(x - 1.0 for x in frozen)
+        seen = (
+            f"{[round(x, 1) for x in frozen]} ms, {frozen_ms:.1f} ms frozen at least"
+            if stalls.able
+            else "not watched"
+        )
         report = (f"STOP pressed -> zero torque: {total_ms:.1f} ms ({page_ms:.1f} ms page -> app, "
                   f"{server_ms:.1f} ms app -> emulator; {playwright_ms:.1f} ms from Playwright's "
                   "click call, which includes its own round trips); "
                   f"host stalls in it: {seen}")  # fmt: skip
         print(report)
         # pressed again only when the stalls explain the excess
-        if total_ms <= 20.0 or total_ms - sum(frozen) > 20.0:
+        if total_ms <= 20.0 or total_ms - frozen_ms > 20.0:
             break
     assert server_ms <= 20.0, report
     assert total_ms <= 20.0, report
