@@ -390,15 +390,13 @@ def analyze_trials(
     cols = _columns(frames)
     cohort = cohort or default_cohort()
     ti = cols["trial_index"]
-    if ti.size == 0:  # a recording cut off before its first frame
-        return []
     change = np.flatnonzero(np.diff(ti) != 0) + 1
     bounds = np.concatenate(([0], change, [ti.size]))
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        k = int(ti[a])
-        if k < 0 or b - a < 2:
+        if b - a < 2 or ti[a] < 0:  # (no frames at all: one run from 0 to 0)
             continue
+        k = int(ti[a])
         name = _exercise_name(int(np.median(cols["exercise_id"][a:b])))
         kind = EXERCISE_KINDS.get(name, "reach")
         level = int(np.median(cols["assist_level"][a:b]))

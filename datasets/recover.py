@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -20,30 +19,13 @@ from mcap.writer import CompressionType, Writer
 
 from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import reconcile
-from rehabdata.recorders.manifest import finish_manifest, read_manifest
+from rehabdata.recorders.manifest import finish_manifest, read_manifest, session_info
 from rehabdata.recorders.mcap_reader import read_mcap
-from rehabdata.recorders.mcap_writer import PROFILE
+from rehabdata.recorders.mcap_writer import PROFILE, SESSION_METADATA, session_metadata_record
 
 
 class RecoverError(UserError):
     """A session cannot be recovered."""
-
-
-def _session_metadata(manifest: dict[str, Any]) -> dict[str, str]:
-    """The ``rehabdata.session`` metadata record, rebuilt from the manifest for a recording
-    cut off before its own reached the disk."""
-    info = {
-        "session_id": manifest.get("session_id"),
-        "patient_id": manifest.get("patient_id"),
-        "robot": (manifest.get("robot") or {}).get("model"),
-        "config_digest": manifest.get("config_digest"),
-        "software_version": manifest.get("software_version"),
-        "plan": manifest.get("plan", {}),
-        "started_utc": manifest.get("started_utc"),
-        "schema_version": manifest.get("schema_version"),
-        "rebuilt_from": "manifest.json",
-    }
-    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in info.items()}
 
 
 def rewrite_mcap(src: Path, dst: Path, manifest: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -60,9 +42,14 @@ def rewrite_mcap(src: Path, dst: Path, manifest: dict[str, Any] | None = None) -
         channel_ids: dict[int, int] = {}
         schemas = {r.id: r for k, r in s.raw if k == "schema"}
         messages = 0
-        rebuilt = "rehabdata.session" not in s.metadata and manifest is not None
+        rebuilt = SESSION_METADATA not in s.metadata and manifest is not None
         if rebuilt:
-            w.add_metadata("rehabdata.session", _session_metadata(manifest))
+            info = {
+                **session_info(manifest),
+                "schema_version": manifest.get("schema_version"),
+                "rebuilt_from": "manifest.json",
+            }
+            w.add_metadata(SESSION_METADATA, session_metadata_record(info))
         for kind, r in s.raw:
             if kind == "channel" and r.id not in channel_ids:
                 sid = 0

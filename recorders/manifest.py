@@ -127,6 +127,19 @@ def new_manifest(
     }
 
 
+def session_info(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The session information the MCAP carries (``rehabdata.session``), from the manifest."""
+    return {
+        "session_id": manifest.get("session_id"),
+        "patient_id": manifest.get("patient_id"),
+        "robot": (manifest.get("robot") or {}).get("model"),
+        "config_digest": manifest.get("config_digest"),
+        "software_version": manifest.get("software_version"),
+        "plan": manifest.get("plan") or {},
+        "started_utc": manifest.get("started_utc"),
+    }
+
+
 def write_manifest(folder: str | Path, manifest: dict[str, Any]) -> Path:
     """Write ``manifest.json`` atomically."""
     if manifest.get("status") not in STATUSES:

@@ -37,7 +37,14 @@ from mcap.stream_reader import StreamReader
 from rehabdata import schema
 from rehabdata.errors import UserError
 
-from .mcap_writer import BLOCKS_TOPIC, EVENTS_TOPIC, FRAMES_TOPIC, PROFILE, SESSION_TOPIC
+from .mcap_writer import (
+    BLOCKS_TOPIC,
+    EVENTS_TOPIC,
+    FRAMES_TOPIC,
+    PROFILE,
+    SESSION_METADATA,
+    SESSION_TOPIC,
+)
 
 _LE_DTYPE = schema.FRAME_DTYPE.newbyteorder("<")
 _MAGIC = b"\x89MCAP0\r\n"
@@ -217,7 +224,7 @@ def read_mcap(
             complete = False  # truncated: keep what the completed chunks held
         except Exception:  # noqa: BLE001 - the mcap stream reader raises assorted errors at EOF
             complete = False
-    meta = metadata.get("rehabdata.session")
+    meta = metadata.get(SESSION_METADATA)
     if meta is None and not st.session and not st.blocks:
         if not complete and (profile == PROFILE or (profile is None and cut_in_header)):
             return _empty_session(raw)  # cut off before its metadata reached the disk

@@ -44,6 +44,7 @@ BLOCK_SCHEMA_NAME = "rehabdata.FrameBlock"
 BLOCK_SCHEMA_ENCODING = "rehabdata.numpy"  # schema data: JSON {"descr", "schema_version"}
 BLOCK_MESSAGE_ENCODING = "rehabdata.frames"  # message data: FRAME_DTYPE records, little-endian
 PROFILE = "rehabdata"
+SESSION_METADATA = "rehabdata.session"
 MAX_BLOCK_FRAMES = 4096
 
 
@@ -130,6 +131,14 @@ def _jsonable(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def session_metadata_record(info: dict[str, Any]) -> dict[str, str]:
+    """The ``rehabdata.session`` metadata record of ``info``: strings as they are, other
+    values as JSON (MCAP metadata holds strings only)."""
+    return {
+        k: v if isinstance(v, str) else json.dumps(v, default=_jsonable) for k, v in info.items()
+    }
+
+
 def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, default=_jsonable, separators=(",", ":")).encode()
 
@@ -182,13 +191,7 @@ class McapSessionWriter:
         self._ch_session = self._w.register_channel(SESSION_TOPIC, "json", ssid, version)
         now = time.time_ns()
         info = {**session_info, "schema_version": schema.SCHEMA_VERSION}
-        self._w.add_metadata(
-            "rehabdata.session",
-            {
-                k: v if isinstance(v, str) else json.dumps(v, default=_jsonable)
-                for k, v in info.items()
-            },
-        )
+        self._w.add_metadata(SESSION_METADATA, session_metadata_record(info))
         if config is not None:
             self._w.add_attachment(now, now, "config.json", "application/json", _dumps(config))
         if calibration is not None:

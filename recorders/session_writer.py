@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .lerobot_writer import LeRobotFastWriter
-from .manifest import finish_manifest, new_manifest, write_manifest
+from .manifest import finish_manifest, new_manifest, session_info, write_manifest
 from .mcap_writer import McapSessionWriter
 
 MCAP_NAME = "session.mcap"
@@ -122,16 +122,7 @@ class SessionWriter:
         self.folder.mkdir(parents=True, exist_ok=False)
         write_manifest(self.folder, self.manifest)
         rate = float(cfg.control.rate_hz)
-        info = {
-            "session_id": session_id,
-            "patient_id": patient_id,
-            "robot": cfg.robot.model,
-            "config_digest": cfg.digest(),
-            "software_version": self.manifest["software_version"],
-            "rate_hz": rate,
-            "plan": self.plan,
-            "started_utc": self.manifest["started_utc"],
-        }
+        info = {**session_info(self.manifest), "rate_hz": rate}
         self.mcap = McapSessionWriter(
             self.folder / MCAP_NAME,
             info,
