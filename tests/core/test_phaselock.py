@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from rehabdata import phaselock
 from rehabdata.config import Config
 from rehabdata.drivers.protocol import State
 from rehabdata.loop import ControllerOutput, ControlLoop
@@ -239,12 +240,28 @@ def test_no_hunting_at_1khz_with_a_wide_floor():
 
 
 # --- the loop on a board streaming at a known phase -----------------------------------------
+LEARN_TICKS = 90
+
+
+def _grid_phase(reads: list[int], p: int) -> int:
+    """The time of the loop's read in its ticks, modulo the period ``p``: the middle of the
+    densest quarter of the reads' phases (a circular shortest quarter). A host stall only delays
+    reads, and a skipped deadline moves the phase by a whole period; a median of the phases
+    moved by stalls in a few of the ticks put the stream a hundred microseconds off the reads."""
+    ph = sorted(t % p for t in reads)
+    n, h = len(ph), len(ph) // 4
+    ring = ph + [x + p for x in ph]
+    j = min(range(n), key=lambda i: ring[i + h] - ring[i])
+    return reads[0] - reads[0] % p + ring[j + h // 2]
+
+
 class StreamBoard:
     """A board that sends a state every ``period_ns`` by its own clock: state ``k`` arrives at
     ``t0 + phase_ns + k period + jitter_k`` (``jitter_k`` in ``[0, jitter_ns)``, fixed per
-    ``k``). ``t0`` is the loop's grid as this board sees it: the median time of the loop's
-    read in its ticks 10 to 39 (the board sends nothing before), less ``k`` periods. With
-    ``phase_ns`` minus half ``jitter_ns`` the arrivals straddle the loop's reads."""
+    ``k``). ``t0`` is the loop's grid as this board sees it: the usual time of the loop's
+    read (:func:`_grid_phase`) in its ticks 10 to 89 (the board sends nothing before), less
+    ``k`` periods. With ``phase_ns`` minus half ``jitter_ns`` the arrivals straddle the loop's
+    reads."""
 
     def __init__(
         self, period_ns: int, phase_ns: int, jitter_ns: int, late_every: int = 0, late_ns: int = 0
@@ -254,6 +271,7 @@ class StreamBoard:
         self.t0: int | None = None
         self._reads: list[int] = []
         self.port_reads = 0  # the tick's own reads of the port, once the stream runs
+        self.port_read_ns: list[int] = []  # when each was
         self._state: State | None = None
         self.faults = 0
         self.last_sent = (0, False, 0.0, 0.0)
@@ -284,14 +302,14 @@ class StreamBoard:
         return True
 
     def latest(self, read: bool = True) -> State | None:
-        if self.t0 is None:  # one call a tick: learn the loop's grid from ticks 10-39
+        if self.t0 is None:  # one call a tick: learn the loop's grid from ticks 10-89
             self._reads.append(time.monotonic_ns())
-            if len(self._reads) == 40:
+            if len(self._reads) == LEARN_TICKS:
                 p = self.period_ns
-                phases = sorted(t - i * p for i, t in enumerate(self._reads) if i >= 10)
-                self.t0 = phases[len(phases) // 2] + 40 * p
+                self.t0 = _grid_phase(self._reads[10:], p) + LEARN_TICKS * p
         elif read:
             self.port_reads += 1
+            self.port_read_ns.append(time.monotonic_ns())
             self.receive()
         return self._state
 
@@ -323,25 +341,39 @@ def _run_loop(board: StreamBoard, seconds: float, **control):
     return res, frames, events
 
 
+#: a tick of the hold controller takes 50-600 us, even on a slow host; one that took longer
+#: was frozen by the host, maybe between its start and its read of the board
+HELD_UP_US = 1000.0
+
+
+def _held_up(frames: np.ndarray) -> np.ndarray:
+    """For each tick, whether the host held it up: it started late (the overrun flag), or it
+    took longer than :data:`HELD_UP_US`. When such a tick read its state says nothing of the
+    loop's grid (the board's arrivals are computed: a stall does not delay them)."""
+    return (frames["overrun"] != 0) | (frames["compute_us"] > HELD_UP_US)
+
+
 def _run_stream(lock: bool, seconds: float = 3.0):
     """The loop over a stream arriving from 100 us before to 100 us after the loop's read in
     each tick; the ticks after the lock's shift (without it: after the first second) are
-    looked at."""
+    looked at, but not those the host held up, nor the ticks after them."""
     board = StreamBoard(P, -100 * US, 200 * US)
     res, frames, events = _run_loop(board, seconds, phase_lock=lock)
     shifts = [e for e in events if e["message"].startswith("deadlines shifted")]
     start = shifts[-1]["tick"] + 2 if shifts else 250
     after = frames[frames["tick"] >= start]
-    assert len(after) > 200, len(after)
+    held = _held_up(after)
     # ticks that found no new state (the same board time as the tick before), but not after a
-    # late tick: a tick a host stall held up past the next arrival took the next period's state
+    # tick the host held up: held past the next arrival, it took the next period's state
     same = np.diff(after["board_time_us"].astype(np.int64)) == 0
-    missed = int(np.count_nonzero(same & (after["overrun"][:-1] == 0)))
-    # how long before each tick its state arrived; not in late ticks: a tick a stall held up
-    # past the next arrival took that state, just arrived
+    judged = ~held[:-1] & ~held[1:]
+    n = int(np.count_nonzero(judged))
+    assert n > 200, (n, len(after))
+    missed = int(np.count_nonzero(same & judged))
+    # how long before each tick its state arrived; not in held-up ticks
     k = after["board_time_us"].astype(np.int64) * 1000 // P
     lead = after["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
-    return res, shifts, missed, lead[after["overrun"] == 0], len(after)
+    return res, shifts, missed, lead[~held], n
 
 
 @pytest.mark.timeout(60)
@@ -372,39 +404,52 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
     next spin reads that late state; the tick must still read the port, or it would miss the
     state of its own period, and from then on every tick would use one a period old."""
     board = StreamBoard(P, -50 * US, 0, late_every=5, late_ns=150 * US)
-    _, frames, _ = _run_loop(board, 2.0, phase_lock=False, spin_us=1000.0)
+    _, frames, _ = _run_loop(board, 3.0, phase_lock=False, spin_us=1000.0)
     f = frames[frames["board_time_us"] > 0][50:]
     k = f["board_time_us"].astype(np.int64) * 1000 // P
     age = f["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
     # each on-time state is used first at its own tick, 50 us after it came (plus the wake-up);
-    # (the tick whose state comes late uses the one before once more)
+    # (the tick whose state comes late uses the one before once more). Not judged: the ticks
+    # the host held up
     first = np.r_[True, np.diff(k) != 0]
-    on_time = first & (k % 5 != 0)
-    assert on_time.sum() > 200
+    on_time = first & (k % 5 != 0) & ~_held_up(f)
+    assert on_time.sum() > 200, (on_time.sum(), len(f))
     assert np.median(age[on_time]) < P // 4
     assert np.mean(age[on_time] < P // 2) > 0.95
 
 
 @pytest.mark.timeout(60)
-def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again():
+def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(monkeypatch):
     """States arriving 3.3 ms before each deadline (0.7 ms after the tick before: the
     emulator's phase here), the spin reads each; once the lock has checked two windows that
     agree, the tick no longer reads the port (a system call, 20-30 us on a slow host), and it
-    still finds a new state every period. Without the lock it reads it every tick."""
-    for lock in (True, False):
+    still finds a new state every period. Without the lock it reads it every tick. Judged in
+    the last 1.5 s, and not in the ticks the host held up (a tick that wakes up too late to
+    poll reads the port). The lock's windows are 0.4 s of states here: only the states of
+    ticks that started on time after a spin that polled feed it (its window of 1 s took 1.2 to
+    over 5 s of ticks on a slow host)."""
+    monkeypatch.setattr(phaselock, "WINDOW_S", 0.4)
+    for lock, seconds in ((True, 5.0), (False, 3.0)):
         board = StreamBoard(P, -3300 * US, 100 * US)
-        res, frames, _ = _run_loop(board, 4.0, phase_lock=lock)
+        res, frames, _ = _run_loop(board, seconds, phase_lock=lock)
         f = frames[frames["board_time_us"] > 0]
         n = len(f)
         assert n > 500
         same = np.diff(f["board_time_us"].astype(np.int64)) == 0
         assert int(np.count_nonzero(same & (f["overrun"][:-1] == 0))) <= 0.01 * n
-        if lock:
+        t = f["t_ns"].astype(np.int64)
+        # the tick of each port read: the last to start before it
+        read_at = np.searchsorted(t, np.array(board.port_read_ns, np.int64), side="right") - 1
+        read = np.zeros(n, bool)
+        read[read_at[read_at >= 0]] = True
+        judged = (t >= t[-1] - 1_500_000_000) & ~_held_up(f)
+        m, r = int(judged.sum()), int(np.count_nonzero(read & judged))
+        assert m > 150, m
+        if lock:  # (a tick that woke up too late to poll still reads: 2-12 % on a slow host)
             assert res.phase_lock["shifts"] == 0
-            # the first two seconds (the lock's first windows) and a few ticks a stall delayed
-            assert board.port_reads < 0.8 * n, (board.port_reads, n)
-        else:
-            assert board.port_reads >= n - 5, (board.port_reads, n)
+            assert r < 0.3 * m, (r, m, res.phase_lock)
+        else:  # (but for a tick that woke up in the second half of the spin: it got its state)
+            assert r >= 0.95 * m, (r, m)
 
 
 class StallingController:
@@ -476,7 +521,7 @@ def test_a_tick_that_ends_a_little_past_the_next_deadline_does_not_cost_that_dea
     held, skipped, flagged = got[4.5, 0.5]
     # every hold-up skips its next deadline with serve_late 0; host stalls (about 8 a second
     # on a bad day, up to 7 ms) skip some in both runs: judged against that run
-    assert held >= 80 and flagged >= held, got
+    assert held >= 80 and flagged >= held - 1, got  # (the last hold-up may end the run)
     assert skipped <= got[4.5, 0.0][1] - held // 2, got
     for key in ((6.5, 0.5), (4.5, 0.0)):  # further behind, or control.serve_late 0: skipped
         held, skipped, flagged = got[key]
