@@ -158,6 +158,12 @@ class ControlConfig:
         20.0, lo=1.0, hi=1000.0, unit="ms", doc="board state older than this is stale: zero torque"
     )
     realtime: bool = spec(True, doc="ask for SCHED_FIFO, affinity and mlockall when allowed")
+    keep_awake: bool = spec(
+        True,
+        doc="with realtime and a CPU of its own: keep that CPU from going idle while the loop "
+        "sleeps, by a SCHED_IDLE process on it (a halted virtual CPU wakes late on a busy "
+        "host); costs the rest of that core",
+    )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 
 

@@ -427,13 +427,15 @@ class ControlLoop:
         self._phase(LoopPhase.STARTING)
         try:
             if realtime:
-                self.rt_report = rt.acquire(**(rt_kwargs or {}))
+                kw = {"keep_awake": self.cfg.control.keep_awake, **(rt_kwargs or {})}
+                self.rt_report = rt.acquire(**kw)
                 g = RtGranted.NONE
                 r = self.rt_report
                 g |= RtGranted.SCHED_FIFO if r.sched_fifo else 0
                 g |= RtGranted.AFFINITY if r.affinity else 0
                 g |= RtGranted.MLOCKALL if r.mlockall else 0
                 g |= RtGranted.GC_FROZEN if r.gc_frozen else 0
+                g |= RtGranted.KEEP_AWAKE if r.keep_awake else 0
                 st["rt"] = int(g)
                 self.result.rt = r.to_dict()
             self._phase(LoopPhase.HANDSHAKE)

@@ -76,6 +76,7 @@ class RtGranted(IntFlag):
     AFFINITY = 2
     MLOCKALL = 4
     GC_FROZEN = 8
+    KEEP_AWAKE = 16
 
 
 STATUS_DTYPE = np.dtype(

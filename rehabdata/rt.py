@@ -1,4 +1,5 @@
-"""Real-time helpers for the control process: SCHED_FIFO, CPU affinity, mlockall, gc freeze.
+"""Real-time helpers for the control process: SCHED_FIFO, CPU affinity, mlockall, gc freeze,
+and a CPU kept awake.
 
 Each request is tried on its own; what the OS refuses is reported, never fatal, so the loop runs
 anywhere (a laptop without privileges, a container) and says what it could not get.
@@ -7,6 +8,15 @@ Linux calls: ``sched_setscheduler(2)`` with ``SCHED_FIFO`` (needs CAP_SYS_NICE o
 rlimit), ``sched_setaffinity(2)``, ``mlockall(2)`` with ``MCL_CURRENT | MCL_FUTURE`` (needs
 CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK), and CPython's ``gc.freeze()`` (3.7+) followed by
 ``gc.disable()`` so no collector pause lands in a tick.
+
+Keeping the loop's CPU awake (:class:`KeepAwake`) is the user-space form of the kernel's
+``idle=poll``: a process at ``SCHED_IDLE`` pinned to the loop's CPU runs whenever the loop
+sleeps, so that CPU never halts. On a virtual machine a halted vCPU is woken by its host, and a
+busy host does that late: a 1 ms wake-up probe saw 18-35 wake-ups a second more than 1 ms late
+(up to 13 ms) on an idle vCPU, and 3 a second (up to 5 ms) on one kept busy
+(docs/realtime.md). ``SCHED_IDLE`` runs only when nothing else on that CPU wants to, and any
+other thread preempts it at once; on bare metal it keeps the CPU out of its deeper C-states
+too. It costs the rest of that core (the loop's spin already takes most of it).
 """
 
 from __future__ import annotations
@@ -15,6 +25,9 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import select
+import subprocess
+import sys
 import threading
 from dataclasses import dataclass, field
 
@@ -30,10 +43,12 @@ class RtReport:
     affinity: list[int] | None = None
     mlockall: bool = False
     gc_frozen: bool = False
+    keep_awake: bool = False
     refused: dict[str, str] = field(default_factory=dict)
     #: what release() restores: this thread's CPU mask, and the other threads moved off the CPU
     _prev_mask: set[int] | None = field(default=None, repr=False, compare=False)
     _moved: dict[int, set[int]] = field(default_factory=dict, repr=False, compare=False)
+    _awake: KeepAwake | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {
@@ -42,6 +57,7 @@ class RtReport:
             "affinity": self.affinity,
             "mlockall": self.mlockall,
             "gc_frozen": self.gc_frozen,
+            "keep_awake": self.keep_awake,
             "refused": dict(self.refused),
         }
 
@@ -53,6 +69,7 @@ class RtReport:
                 (f"CPU {self.affinity}", self.affinity is not None),
                 ("mlockall", self.mlockall),
                 ("gc frozen", self.gc_frozen),
+                ("CPU kept awake", self.keep_awake),
             )
             if ok
         ]
@@ -163,6 +180,73 @@ def restore_affinity(prev: dict[int, set[int]], cpu: int | None = None) -> None:
             pass
 
 
+#: the companion of KeepAwake: pinned, SCHED_IDLE (else nice 19), killed with its parent
+_AWAKE_CODE = r"""
+import ctypes, os, signal, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG: die with the control process
+    if os.getppid() != parent:
+        raise SystemExit(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        os.nice(19)
+except Exception as e:
+    print("refused", type(e).__name__, e, flush=True)
+    raise SystemExit(0)
+print("ready", flush=True)
+sys.stdout.close()
+while True:
+    pass
+"""
+
+
+class KeepAwake:
+    """A process that keeps ``cpu`` from going idle while the loop sleeps (module docstring).
+    :meth:`start` returns None when it runs, else why not; :meth:`stop` ends it. It dies with
+    the process that started it (``PR_SET_PDEATHSIG``), however that ends."""
+
+    def __init__(self, cpu: int) -> None:
+        self.cpu = cpu
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout_s: float = 10.0) -> str | None:
+        if not sys.platform.startswith("linux"):
+            return "not supported on this OS"
+        try:
+            p = subprocess.Popen(
+                [sys.executable, "-I", "-S", "-c", _AWAKE_CODE, str(self.cpu), str(os.getpid())],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                text=True,
+            )
+        except OSError as e:
+            return _why(e)
+        ready, _, _ = select.select([p.stdout], [], [], timeout_s)
+        line = p.stdout.readline().strip() if ready else "refused: no answer"
+        p.stdout.close()
+        if line != "ready":
+            p.kill()
+            p.wait()
+            return line.removeprefix("refused").strip() or "it did not start"
+        self.proc = p
+        return None
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        p, self.proc = self.proc, None
+        if p is not None:
+            p.kill()
+            p.wait()
+
+
 def acquire(
     *,
     priority: int = 50,
@@ -170,12 +254,26 @@ def acquire(
     lock_memory: bool = True,
     freeze_gc: bool = True,
     fifo: bool = True,
+    keep_awake: bool = False,
 ) -> RtReport:
     """Ask for what a real-time loop wants; return what was granted.
 
-    ``cpu=-1`` pins to :func:`default_cpu`, ``None`` leaves the affinity alone.
+    ``cpu=-1`` pins to :func:`default_cpu`, ``None`` leaves the affinity alone. ``keep_awake``
+    keeps the loop's CPU from going idle (:class:`KeepAwake`; only with a CPU of its own). It
+    starts first, before this process runs SCHED_FIFO on that CPU.
     """
     rep = RtReport()
+    if keep_awake:
+        target = control_cpu(cpu) if cpu is not None else None
+        if target is None:
+            rep.refused["keep_awake"] = "no CPU of its own for the loop"
+        else:
+            awake = KeepAwake(target)
+            err = awake.start()
+            if err is None:
+                rep.keep_awake, rep._awake = True, awake
+            else:
+                rep.refused["keep_awake"] = err
     if fifo:
         try:
             prio = max(os.sched_get_priority_min(os.SCHED_FIFO), priority)
@@ -226,7 +324,11 @@ def thread_fifo(priority: int) -> str | None:
 
 def release(rep: RtReport) -> None:
     """Undo what :func:`acquire` changed in this process (gc, scheduler, memory lock, CPU
-    affinity)."""
+    affinity, the CPU kept awake)."""
+    if rep._awake is not None:
+        rep._awake.stop()
+        rep._awake = None
+        rep.keep_awake = False
     restore_affinity(rep._moved)
     if rep._prev_mask is not None:
         try:

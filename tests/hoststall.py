@@ -12,7 +12,15 @@ measurement whose window overlaps one, and must say so::
     hit = stalls.overlapping(t0, t1)            # [ms, ...]; [] when none, or when not able
 
 Without permission for SCHED_FIFO it sees nothing (``able`` is False): the test then judges every
-measurement as it is. Load this file like ``tests/browser.py`` (importlib), it is not a package.
+measurement as it is.
+
+What it sees is its own vCPU's wake-ups, and that vCPU is mostly idle: a halted vCPU is woken by
+the host, late when the host is busy. On 2026-12-17 it saw 18-35 late wake-ups a second with
+its CPU idle and 3 a second with a SCHED_IDLE spinner keeping that CPU busy. So it overcounts
+what a busy CPU (a spinning control loop's) loses; a stall it reports is a host that was busy
+then, not always a frozen VM.
+
+Load this file like ``tests/browser.py`` (importlib), it is not a package.
 """
 
 from __future__ import annotations

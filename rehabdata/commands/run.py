@@ -319,8 +319,8 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
         refused = rtd.get("refused") or {}
         print(
             f"  real-time          fifo={rtd.get('sched_fifo')} cpu={rtd.get('affinity')} "
-            f"mlock={rtd.get('mlockall')} gc={rtd.get('gc_frozen')}"
-            + (f"  not granted: {refused}" if refused else "")
+            f"mlock={rtd.get('mlockall')} gc={rtd.get('gc_frozen')} "
+            f"awake={rtd.get('keep_awake')}" + (f"  not granted: {refused}" if refused else "")
         )
     if result.get("error"):
         print(f"  error: {result['error']}")

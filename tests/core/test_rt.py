@@ -146,3 +146,68 @@ def test_thread_fifo_applies_to_the_calling_thread_only_and_not_to_what_it_start
     assert seen["self"] == os.SCHED_FIFO and seen["prio"] == 20
     assert seen["thread"] == os.SCHED_OTHER
     assert seen["process"] == os.SCHED_OTHER
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_keep_awake_runs_a_sched_idle_process_on_the_loop_cpu_until_release():
+    before = os.sched_getaffinity(0)
+    cpu = rt.control_cpu(-1)
+    try:
+        rep = rt.acquire(cpu=-1, fifo=False, lock_memory=False, freeze_gc=False, keep_awake=True)
+        assert rep.keep_awake and "keep_awake" not in rep.refused, rep.refused
+        assert rep.to_dict()["keep_awake"] and "CPU kept awake" in rep.summary()
+        pid = rep._awake.proc.pid
+        # pinned to the loop's CPU, at the policy that yields to every other thread there
+        assert os.sched_getaffinity(pid) == {cpu}
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+        rt.release(rep)
+        assert not _alive(pid) and not rep.keep_awake
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def test_keep_awake_without_a_cpu_of_its_own_is_refused_not_fatal():
+    rep = rt.acquire(cpu=None, fifo=False, lock_memory=False, freeze_gc=False, keep_awake=True)
+    try:
+        assert not rep.keep_awake and rep._awake is None
+        assert "keep_awake" in rep.refused
+    finally:
+        rt.release(rep)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_the_cpu_kept_awake_dies_with_a_control_process_killed_outright():
+    """SIGKILL leaves no release(): the companion must not go on burning the CPU."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "from rehabdata import rt\n"
+        "rep = rt.acquire(cpu=-1, fifo=False, lock_memory=False, freeze_gc=False,"
+        " keep_awake=True)\n"
+        "print(rep._awake.proc.pid if rep.keep_awake else -1, flush=True)\n"
+        "import time; time.sleep(60)\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(p.stdout.readline())
+        assert pid > 0 and _alive(pid)
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        end = time.monotonic() + 5
+        while _alive(pid) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not _alive(pid)
+    finally:
+        p.kill()
+        p.wait()
