@@ -381,8 +381,11 @@ def test_the_loop_shifts_its_deadlines_later_onto_the_stream():
     # 5 s: room for the windows a host stall spoils (the lock acts on none of them)
     res, shifts, missed, lead, n = _run_stream(lock=True, seconds=5.0)
     pl = res.phase_lock
-    assert pl["locked"] and pl["shifts"] == len(shifts) == 1
-    assert 0 < shifts[0]["data"]["shift_us"] < 0.75 * P / US
+    # one shift; or two, when the next window's jitter (a slow host's wake-ups) widened the
+    # margin past the lead the first gave: later both times, never back, never hunting
+    assert pl["locked"] and pl["shifts"] == len(shifts) in (1, 2), shifts
+    total = sum(e["data"]["shift_us"] for e in shifts)
+    assert all(e["data"]["shift_us"] > 0 for e in shifts) and total < 0.75 * P / US
     assert missed == 0
     # each state in a margin before its tick (the jitter of the loop's wake-up aside)
     assert np.percentile(lead, 1) > 0.5 * pl["margin_us"] * US
@@ -427,9 +430,9 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(mo
     the last 1.5 s, and not in the ticks the host held up (a tick that wakes up too late to
     poll reads the port). The lock's windows are 0.4 s of states here: only the states of
     ticks that started on time after a spin that polled feed it (its window of 1 s took 1.2 to
-    over 5 s of ticks on a slow host)."""
+    over 5 s of ticks on a slow host, and two windows of 0.4 s once took over 3.5 s)."""
     monkeypatch.setattr(phaselock, "WINDOW_S", 0.4)
-    for lock, seconds in ((True, 5.0), (False, 3.0)):
+    for lock, seconds in ((True, 7.0), (False, 3.0)):
         board = StreamBoard(P, -3300 * US, 100 * US)
         res, frames, _ = _run_loop(board, seconds, phase_lock=lock)
         f = frames[frames["board_time_us"] > 0]
