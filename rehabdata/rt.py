@@ -207,7 +207,8 @@ while True:
 class KeepAwake:
     """A process that keeps ``cpu`` from going idle while the loop sleeps (module docstring).
     :meth:`start` returns None when it runs, else why not; :meth:`stop` ends it. It dies with
-    the process that started it (``PR_SET_PDEATHSIG``), however that ends."""
+    the thread that started it (``PR_SET_PDEATHSIG``; the control process's loop thread), however
+    that ends."""
 
     def __init__(self, cpu: int) -> None:
         self.cpu = cpu
@@ -227,7 +228,7 @@ class KeepAwake:
         except OSError as e:
             return _why(e)
         ready, _, _ = select.select([p.stdout], [], [], timeout_s)
-        line = p.stdout.readline().strip() if ready else "refused: no answer"
+        line = p.stdout.readline().strip() if ready else f"refused no answer in {timeout_s:g} s"
         p.stdout.close()
         if line != "ready":
             p.kill()
@@ -235,10 +236,6 @@ class KeepAwake:
             return line.removeprefix("refused").strip() or "it did not start"
         self.proc = p
         return None
-
-    @property
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
 
     def stop(self) -> None:
         p, self.proc = self.proc, None
@@ -296,6 +293,10 @@ def acquire(
             else:  # this process's other threads (an in-process emulator) go elsewhere
                 me = threading.get_native_id()
                 rep._moved = keep_off(target, [t for t in _threads() if t != me])
+    if rep._awake is not None and rep.affinity is None:  # awake for a loop not on that CPU
+        rep._awake.stop()
+        rep._awake, rep.keep_awake = None, False
+        rep.refused["keep_awake"] = "the loop was not pinned to its CPU"
     if lock_memory:
         err = _mlockall()
         if err is None:

@@ -174,13 +174,16 @@ def test_keep_awake_runs_a_sched_idle_process_on_the_loop_cpu_until_release():
         os.sched_setaffinity(0, before)
 
 
-def test_keep_awake_without_a_cpu_of_its_own_is_refused_not_fatal():
-    rep = rt.acquire(cpu=None, fifo=False, lock_memory=False, freeze_gc=False, keep_awake=True)
+@pytest.mark.parametrize("cpu", [None, 4096], ids=["no cpu", "a cpu not there"])
+def test_keep_awake_without_a_cpu_of_its_own_is_refused_not_fatal(cpu):
+    before = os.sched_getaffinity(0)
+    rep = rt.acquire(cpu=cpu, fifo=False, lock_memory=False, freeze_gc=False, keep_awake=True)
     try:
         assert not rep.keep_awake and rep._awake is None
-        assert "keep_awake" in rep.refused
+        assert rep.refused.get("keep_awake"), rep.refused  # says why
     finally:
         rt.release(rep)
+        os.sched_setaffinity(0, before)
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
