@@ -260,8 +260,8 @@ def acquire(
     starts first, before this process runs SCHED_FIFO on that CPU.
     """
     rep = RtReport()
+    target = control_cpu(cpu)
     if keep_awake:
-        target = control_cpu(cpu) if cpu is not None else None
         if target is None:
             rep.refused["keep_awake"] = "no CPU of its own for the loop"
         else:
@@ -280,7 +280,6 @@ def acquire(
         except (AttributeError, OSError) as e:
             rep.refused["sched_fifo"] = _why(e)
     if cpu is not None:
-        target = control_cpu(cpu)
         if target is None:
             rep.refused["affinity"] = "only one CPU available"
         else:

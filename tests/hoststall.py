@@ -1,6 +1,6 @@
-"""Host stalls: the VM the tests run on is frozen by its host now and then. Measured here
-(2026-12-16): 5-36 ms at a time, up to about twice a second, on both vCPUs at once. A latency
-measured across such a stall says nothing of our code.
+"""Host stalls: the VM the tests run on is held up by its host now and then. Measured here
+(2026-12-16): 5-36 ms at a time, up to about twice a second. A latency measured across such a
+stall says nothing of our code.
 
 :class:`HostStalls` runs a small process at SCHED_FIFO 90 that wakes every millisecond and keeps
 each wake-up more than ``min_ms`` late (at that priority nothing of ours can delay it: only the
@@ -16,7 +16,7 @@ measurement as it is.
 
 What it sees is its own vCPU's wake-ups, and that vCPU is mostly idle: a halted vCPU is woken by
 the host, late when the host is busy. On 2026-12-17 it saw 18-35 late wake-ups a second with
-its CPU idle and 3 a second with a SCHED_IDLE spinner keeping that CPU busy. So it overcounts
+its CPU idle and 3 a second with a spinner keeping that CPU busy. So it overcounts
 what a busy CPU (a spinning control loop's) loses; a stall it reports is a host that was busy
 then, not always a frozen VM.
 

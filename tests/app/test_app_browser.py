@@ -170,8 +170,8 @@ def test_session_from_the_page(app, chromium):
 
     # 5. STOP: zero torque at once through the e-stop flag. A press whose path the host froze
     # (tests/hoststall.py) is pressed again in a new session, at most twice; each is reported.
-    # Stalls from 1 ms: on a bad day the host froze the VM 14 % of the time, mostly 2-4 ms at
-    # a time, and a press took 38 ms with only its one stall over 4 ms seen.
+    # Stalls from 1 ms: on a bad day the probe lost 14 % of the time, mostly 2-4 ms at a time,
+    # and a press took 38 ms with only its one stall over 4 ms seen.
     page.click("#tab-patient")
     first = None
     for attempt in range(3):

@@ -270,8 +270,7 @@ class StreamBoard:
         self.late_every, self.late_ns = late_every, late_ns  # every n-th state comes late
         self.t0: int | None = None
         self._reads: list[int] = []
-        self.port_reads = 0  # the tick's own reads of the port, once the stream runs
-        self.port_read_ns: list[int] = []  # when each was
+        self.port_read_ns: list[int] = []  # when the tick itself read the port (stream running)
         self._state: State | None = None
         self.faults = 0
         self.last_sent = (0, False, 0.0, 0.0)
@@ -308,7 +307,6 @@ class StreamBoard:
                 p = self.period_ns
                 self.t0 = _grid_phase(self._reads[10:], p) + LEARN_TICKS * p
         elif read:
-            self.port_reads += 1
             self.port_read_ns.append(time.monotonic_ns())
             self.receive()
         return self._state

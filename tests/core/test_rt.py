@@ -4,7 +4,11 @@ release() puts every mask back."""
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 
 import pytest
 
@@ -189,11 +193,6 @@ def test_keep_awake_without_a_cpu_of_its_own_is_refused_not_fatal(cpu):
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
 def test_the_cpu_kept_awake_dies_with_a_control_process_killed_outright():
     """SIGKILL leaves no release(): the companion must not go on burning the CPU."""
-    import signal
-    import subprocess
-    import sys
-    import time
-
     code = (
         "from rehabdata import rt\n"
         "rep = rt.acquire(cpu=-1, fifo=False, lock_memory=False, freeze_gc=False,"
