@@ -36,7 +36,6 @@ browser = _helper("browser")
 hoststall = _helper("hoststall")
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, browser.needs_chromium]
-chromium = browser.chromium_fixture()
 
 IMAGES = Path(__file__).parents[2] / "docs" / "images"
 PIN = "1357"
@@ -55,11 +54,23 @@ def app(tmp_path_factory):
     plan = data.parent / "plan.toml"
     plan.write_text(PLAN)
     backend = SessionBackend(Config(), data, "P001", plan_file=plan, lerobot=False)
+    # as `rehab app` does at start: this process keeps off the control loop's CPU, and so does
+    # the browser it starts (the chromium fixture, after this one). A browser thread woken on
+    # the loop's CPU waits behind the SCHED_FIFO loop's spin: on this 2-CPU VM, with the other
+    # CPU busy, STOP took 16-40 ms from the page to the app in 6 of 23 presses, against at most
+    # 8.8 ms in 15 with the browser kept off (docs/app.md).
+    backend.reserve_control_cpu()
     server = AppServer(backend, port=0, pin=PIN)
     url = server.start()
     yield backend, server, url
     backend.close()
     server.stop()
+
+
+@pytest.fixture(scope="module")
+def chromium(app):
+    """The browser, started after the app has reserved the control loop's CPU."""
+    yield from browser.launch()
 
 
 def _view(page) -> dict:
