@@ -58,7 +58,7 @@ def app(tmp_path_factory):
     # the browser it starts (the chromium fixture, after this one). A browser thread woken on
     # the loop's CPU waits behind the SCHED_FIFO loop's spin: on this 2-CPU VM, with the other
     # CPU busy, STOP took 16-40 ms from the page to the app in 6 of 23 presses, against at most
-    # 8.8 ms in 15 with the browser kept off (docs/app.md).
+    # 8.8 ms in 12 with the browser kept off (docs/app.md).
     backend.reserve_control_cpu()
     server = AppServer(backend, port=0, pin=PIN)
     url = server.start()
