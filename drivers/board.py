@@ -349,6 +349,12 @@ class BoardDriver:
         self.last_sent = (seq, enable, t1, t2)
         return f
 
+    def warm(self) -> None:
+        """Encode the last command again and send nothing: the control loop's warming pass
+        (:class:`rehabdata.loop.TickWarmer`). The encoder's buffer gets the same bytes."""
+        seq, enable, t1, t2 = self.last_sent
+        self._enc.encode(seq, enable, t1, t2)
+
     def heartbeat(self) -> bool:
         return self.link.heartbeat()
 

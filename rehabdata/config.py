@@ -164,6 +164,12 @@ class ControlConfig:
         "sleeps, by a SCHED_IDLE process on it (a halted virtual CPU wakes late on a busy "
         "host); costs the rest of that core",
     )
+    warm: bool = spec(
+        True,
+        doc="shortly before each deadline, while spinning, run the tick's code once more on the "
+        "last tick's inputs, acting on nothing, so that the tick finds it in the CPU's caches "
+        "(the host evicts it within a millisecond); costs nothing the spin does not",
+    )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 
 

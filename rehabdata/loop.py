@@ -8,7 +8,10 @@ Timing (wall clock): absolute deadlines on ``time.monotonic_ns`` (``t_next += pe
 until ``spin_us`` before the deadline, then spin. The spin leaves at least a tenth of the period
 (300 us at the least) to sleep, for the kernel's SCHED_FIFO throttling. A long spin is what
 keeps the tick fast: a CPU that slept for milliseconds (on a VM: whose host ran something else)
-computes the next tick about twice as slowly, from cold caches. A tick that
+computes the next tick about twice as slowly, from cold caches. The host takes the caches
+even from a spinning CPU, within a millisecond: so shortly before each deadline the spin runs
+the tick's code once more, on the last tick's inputs, acting on nothing (:class:`TickWarmer`,
+``control.warm``). A tick that
 ends after the next deadline is an overrun: the loop resynchronises to the grid
 ``t0 + k period`` instead of catching up with a burst. The latest deadline passed is still
 served, late, when less than ``control.serve_late`` of a period ago (0.5) and the tick that
@@ -34,11 +37,14 @@ called as ``factory(cfg, **kwargs)``. A controller is any object with ``step(sta
 returning an object with (some of) the attributes of :class:`ControllerOutput`; optional
 ``set_params(dict)`` receives parameter messages from the command ring and ``command(dict)``
 any other message. A limiter has ``apply(tau, state) -> (tau, flags)`` and optionally
-``estop()``.
+``estop()``. Either may have ``warm``, the warming pass's call, which must change nothing:
+``controller.warm(state)`` and ``limiter.warm(tau1, tau2, state)`` (the controller's last
+torques, as floats).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import math
@@ -74,6 +80,9 @@ MIN_SLEEP_FRACTION, WAKE_MARGIN_NS = 0.08, 100_000
 #: while spinning, the loop takes in board input this often, but not in the last stretch
 #: before the deadline (a decode there could make the tick start late)
 POLL_EVERY_NS, POLL_GUARD_NS, POLL_GUARD_MAX_NS = 100_000, 80_000, 400_000
+#: the warming pass ends this long (twice the longest recent pass, within these bounds) before
+#: the stretch without polls; it is skipped when the spin begins too late for it
+WARM_GUARD_NS, WARM_GUARD_MAX_NS = 200_000, 1_000_000
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
 
@@ -252,9 +261,60 @@ class LoopResult:
     estimator: dict[str, Any] = field(default_factory=dict)
     link: dict[str, Any] = field(default_factory=dict)
     final_torque: tuple[float, float] = (0.0, 0.0)
+    #: warming passes run (control.warm), and why warming stopped, if it did
+    warm_passes: int = 0
+    warm_error: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+class TickWarmer:
+    """The warming pass: the tick's code once more, shortly before the deadline, on the last
+    tick's inputs, acting on nothing. The host evicts the tick's code and data from the CPU's
+    caches within a millisecond, even while the loop spins; a pass 0.3-1.4 ms before the deadline
+    brings most of them back (docs/realtime.md). It costs nothing the spin does not already cost.
+
+    What it runs: a twin of the estimator (a copy made when the rest window ends, fed the same
+    samples one period later, so it takes the same paths), a copy of the handle kinematics, the
+    controller's and the limiter's ``warm`` hooks (which change nothing), the board's ``warm``
+    (the command encoded, not sent) and the frame packed into a scratch buffer."""
+
+    def __init__(
+        self,
+        estimator: JointEstimator,
+        hand: HandleKinematics,
+        controller: Any,
+        limiter: Any,
+        board: Any,
+        packer: struct.Struct,
+        frame: list,
+    ) -> None:
+        self.est = copy.deepcopy(estimator)
+        self.hand = copy.deepcopy(hand)
+        self.controller = getattr(controller, "warm", None)
+        self.limiter = getattr(limiter, "warm", None)
+        self.board = getattr(board, "warm", None)
+        self._pack, self._buf, self._frame = packer.pack_into, bytearray(packer.size), frame
+        #: the last sample the estimator took, (dt, angle1, angle2, tan1, tan2), for the twin
+        self.sample: tuple[float, float, float, float, float] | None = None
+        self.passes = 0
+
+    def __call__(self, state: Any, tau1: float, tau2: float) -> None:
+        s = self.sample
+        if s is not None:
+            self.sample = None
+            self.est.step(s[0], s[1], s[2], s[3], s[4])
+        e = self.est
+        self.hand.update(e.q1, e.q2, e.qd1, e.qd2, e.qdd1, e.qdd2)
+        if self.controller is not None:
+            self.controller(state)
+        if self.limiter is not None:
+            self.limiter(tau1, tau2, state)
+        if self.board is not None:
+            self.board()
+        self._pack(self._buf, 0, *self._frame)
+        self.passes += 1
 
 
 def timing_summary(frames: np.ndarray, rate_hz: float, skipped: int = 0) -> dict[str, float]:
@@ -361,6 +421,8 @@ class ControlLoop:
         self.accel_range = cfg.sensors.accel_range
         self.max_tau = cfg.robot.motor_torque_max * cfg.robot.gear_ratio
         self.phase_lock = cfg.control.phase_lock
+        #: run the warming pass (TickWarmer) in wall-clock time; a ``warm`` command sets it
+        self.warm = cfg.control.warm
 
     # -- control from outside --------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -401,6 +463,9 @@ class ControlLoop:
                 self._event(EventKind.PARAMETER_CHANGE, "parameters changed", **msg)
             elif kind == "stop":
                 self.request_stop("stop command")
+            elif kind == "warm":  # diagnostics: warming on or off (benchmarks/bench_warm.py)
+                w = self.warm = bool(msg.get("on", True))
+                self._event(EventKind.NOTE, f"warming {'on' if w else 'off'}", warm=w)
             elif hasattr(c, "command"):
                 c.command(msg)
             else:
@@ -505,6 +570,9 @@ class ControlLoop:
         serve_late_ns = int(self.cfg.control.serve_late * period_ns)
         half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
+        warmer: TickWarmer | None = None  # made when the rest window ends (wall clock only)
+        warm_guard_ns = WARM_GUARD_NS
+        c1 = c2 = 0.0  # the controller's last torques, for the limiter's warming
         axis = self.axis
         max_tau = self.max_tau
         rest_ticks, ramp_ticks = self.rest_ticks, self.ramp_ticks
@@ -596,7 +664,23 @@ class ControlLoop:
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = spin_from = now
                 got_ns = polled_ns = 0
+                # the warming pass, once, as late as leaves room for it before the last stretch
+                warm_guard_ns = max(WARM_GUARD_NS, warm_guard_ns - warm_guard_ns // 64)
+                warm_at = t_next - poll_guard_ns - warm_guard_ns if warmer and self.warm else 0
                 while now < t_next:
+                    if warm_at and now >= warm_at:
+                        if now < warm_at + warm_guard_ns // 2:  # else: too late for it
+                            try:
+                                warmer(state, c1, c2)
+                            except Exception as e:  # noqa: BLE001 - never the tick's business
+                                res.warm_passes, warmer = warmer.passes, None
+                                res.warm_error = f"{type(e).__name__}: {e}"
+                                self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
+                            took = monotonic_ns() - now
+                            if 2 * took > warm_guard_ns:
+                                warm_guard_ns = min(2 * took, WARM_GUARD_MAX_NS)
+                            now = monotonic_ns()
+                        warm_at = 0
                     if now >= next_poll and now < last_poll:
                         polled_ns = now
                         if receive():
@@ -686,6 +770,8 @@ class ControlLoop:
                     if abs(tan2) >= self.accel_range:
                         tan2 = math.nan
                     est.step(dt, a1, a2, tan1, tan2)
+                    if warmer is not None:
+                        warmer.sample = (dt, a1, a2, tan1, tan2)
                 if tick < rest_ticks:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
@@ -739,6 +825,8 @@ class ControlLoop:
                     est.settle((b1, b2))
                     self._phase(LoopPhase.RAMP)
                     self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
+                    if not virtual:
+                        warmer = TickWarmer(est, hand, controller, limiter, board, packer, fr)
                 try:
                     out = controller.step(state, state.dt)
                 except Exception as e:
@@ -898,6 +986,8 @@ class ControlLoop:
         st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
         if lock is not None:
             res.phase_lock = lock.summary()
+        if warmer is not None:
+            res.warm_passes = warmer.passes
         self._link_status()
         if prof and marks:
             res.sections = section_summary(np.array(marks, dtype=np.int64))

@@ -444,7 +444,7 @@ class PlanRunner:
         seg, b, lp = self.seg, self.block, self.lp
         tr = seg.trial
         rows = tr.rows
-        i = min(max(int(round(self.seg_t / tr.dt)), 0), rows.n - 1)  # tr.index_at
+        i = self._row(tr)
         # the impedance law in plain floats: no per-tick NumPy (docs/realtime.md)
         xd0, xd1 = rows.pos[i]
         vd0, vd1 = rows.vel[i]
@@ -511,6 +511,29 @@ class PlanRunner:
             damping=float(bd), exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
             phase=rows.phase[i], flags=flags, events=events, screen=self.screen,
         )  # fmt: skip
+
+    def _row(self, tr) -> int:
+        """The row of trial ``tr`` at the segment's time (``tr.index_at``, in floats)."""
+        return min(max(int(round(self.seg_t / tr.dt)), 0), tr.rows.n - 1)
+
+    def warm(self, state: ControlState) -> None:
+        """The impedance law of the last :meth:`step` once more, changing nothing: the control
+        loop's warming pass (:class:`rehabdata.loop.TickWarmer`), which keeps the law's code and
+        data in the CPU's caches for the next tick. No score, spasm or perturbation update, no
+        time step, no event."""
+        seg, kin = self.seg, getattr(state, "kin", None)
+        if seg is None or self.done or not self.started or kin is None or not kin.ok:
+            return
+        tr = seg.trial
+        rows = tr.rows
+        i = self._row(tr)
+        xd0, xd1 = rows.pos[i]
+        vd0, vd1 = rows.vel[i]
+        f0, f1, _, bd = self.controller.handle_force_xy(
+            self.lp, kin.x, kin.y, kin.vx, kin.vy, xd0, xd1, vd0, vd1, rows.path
+        )
+        self._stiffness_limit(bd)
+        self.controller.joint_torques_xy(state, f0, f1)
 
     def _stiffness_limit(self, damping: float) -> float:
         """:func:`rehabdata.safety.stiffness_limit` for this config, cached per damping."""

@@ -506,6 +506,14 @@ class SafetyLimiter:
             (x, y, kin.e1x, kin.e1y, kin.e2x, kin.e2y) if self._fivebar else None,
         )  # fmt: skip
 
+    def warm(self, t0: float, t1: float, state) -> None:
+        """:meth:`apply_xy` once more, changing nothing (its only state, the count of limited
+        states, is put back): the control loop's warming pass
+        (:class:`rehabdata.loop.TickWarmer`)."""
+        n = self.count
+        self.apply_xy(t0, t1, state)
+        self.count = n
+
     def _limit(self, t0, t1, q0, q1, w0, w1, x0, x1, v0, v1, jx, fk) -> tuple[float, float, int]:
         """The limiter of one state in floats; ``jx, fk`` as :meth:`_jac1` returns them at
         ``q`` (None: computed here)."""

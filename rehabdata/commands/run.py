@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -137,9 +138,12 @@ def run_sim(
     cpu: int | None = -1,
     progress: bool = False,
     sections: bool = False,
+    each_second: Callable[[LoopShm, int], None] | None = None,
 ) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any]]:
     """Run the loop process against the emulator over a pty; returns (frames, events, info).
-    ``sections``: time each section of the tick too (``info["result"]["sections"]``)."""
+    ``sections``: time each section of the tick too (``info["result"]["sections"]``).
+    ``each_second(shm, k)``: called about once a second while the loop runs (k = 1, 2, ...),
+    to send it commands (``shm.commands``)."""
     from rehabdata.drivers.emulator import emulator_for
 
     if seconds <= 0:
@@ -172,7 +176,8 @@ def run_sim(
         proc = start_control_process(spec, shm)
         st = shm.status
         screen_on = False
-        t_report = time.monotonic() + 1.0
+        t_report = t_second = time.monotonic() + 1.0
+        second = 0
         while True:
             try:
                 alive = proc.alive
@@ -182,6 +187,10 @@ def run_sim(
                 if on or screen_on:
                     emu.show_target(np.array(st["screen"]) if on else None)
                     screen_on = on
+                if each_second is not None and time.monotonic() > t_second:
+                    t_second += 1.0
+                    second += 1
+                    each_second(shm, second)
                 if progress and time.monotonic() > t_report:
                     t_report += 1.0
                     sys.stderr.write(f"\rtick {int(st['tick'])}  ")
@@ -254,6 +263,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             "skipped_deadlines": res.get("skipped_deadlines", 0),
             "missed_samples": res.get("missed_samples", 0),
             "phase_lock": res.get("phase_lock", {}),
+            "warm_passes": res.get("warm_passes", 0),
+            "warm_error": res.get("warm_error", ""),
             "reason": res.get("reason", ""),
             "error": res.get("error", ""),
             "realtime": res.get("rt", {}),
@@ -303,6 +314,9 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
         print(f"    {name:<16} median {d['median_us']:6.1f} us, p99 {d['p99_us']:6.1f} us")
     print(f"  ring overflows     {result['ring_overflows']}")
     print(f"  missed samples     {result.get('missed_samples', 0)} ticks without a new state")
+    if result.get("warm_passes") or result.get("warm_error"):
+        why = f" (stopped: {result['warm_error']})" if result.get("warm_error") else ""
+        print(f"  warming            {result['warm_passes']} passes before the deadline{why}")
     pl = result.get("phase_lock") or {}
     if pl and not pl.get("locked", True):
         print("  phase lock         off: the board streams at another rate than the loop")

@@ -22,6 +22,7 @@ from rehabdata.loop import (
     timing_summary,
 )
 from rehabdata.ring import LoopPhase, LoopShm
+from rehabdata.safety import SafetyLimiter
 from rehabdata.schema import FRAME_DTYPE, Safety
 
 pytestmark = pytest.mark.timeout(120)
@@ -229,3 +230,71 @@ def test_stiff_assistance_keeps_the_estimator_on_the_fast_path(level):
         rejected = st["rejected_angle"] + st["rejected_accel"]
         assert rejected < 0.01 * st["steps"], (name, st)
         assert st["recoveries"] == 0, (name, st)
+
+
+class _WarmedController(HoldController):
+    """The hold controller with a warming hook that records when it runs (and may raise)."""
+
+    def __init__(self, cfg: Config, raise_after: int = -1) -> None:
+        super().__init__(cfg, mode="hold")
+        self.calls: list[tuple[str, int]] = []
+        self.raise_after = raise_after
+
+    def step(self, state, dt):
+        self.calls.append(("step", state.tick))
+        return super().step(state, dt)
+
+    def warm(self, state) -> None:
+        self.calls.append(("warm", state.tick))
+        if 0 <= self.raise_after < sum(c[0] == "warm" for c in self.calls):
+            raise RuntimeError("warming broke")
+
+
+def _wall_run(controller, seconds: float, **control):
+    """An in-process wall-clock run over the pty emulator (no real-time requests)."""
+    import dataclasses
+
+    c = Config()
+    cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, **control))
+    emu = emulator_for(cfg, transport="pty", time_mode="wall")
+    board = BoardDriver(emu.start(), cfg)
+    shm = LoopShm.create(8192)
+    try:
+        res = ControlLoop(
+            cfg, board, shm=shm, controller=controller,
+            limiter=SafetyLimiter(cfg), seconds=seconds,
+        ).run()  # fmt: skip
+        events = shm.events.pop_json()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    return res, events
+
+
+def test_the_warming_pass_runs_between_ticks_and_a_failing_one_only_stops_warming():
+    cfg = Config()
+    ctl = _WarmedController(cfg)
+    res, _ = _wall_run(ctl, 2.0)
+    assert res.error == "" and res.reason == "duration reached"
+    warms = [t for kind, t in ctl.calls if kind == "warm"]
+    steps = [t for kind, t in ctl.calls if kind == "step"]
+    # once a period after the rest window, on the last tick's state, never inside a tick;
+    # a few are skipped when the spin begins too late for them (a host stall)
+    assert res.warm_passes == len(warms) >= 0.5 * len(steps)
+    assert len(warms) == len(set(warms))
+    i = ctl.calls.index(("warm", warms[0]))
+    assert ctl.calls[i - 1] == ("step", warms[0])  # after the tick it warms the next for
+    assert all(
+        a[0] == "step" or b[0] == "step" for a, b in zip(ctl.calls[:-1], ctl.calls[1:], strict=True)
+    )
+    # a warming hook that raises: the run goes on, unwarmed, and says why
+    ctl = _WarmedController(cfg, raise_after=20)
+    res, events = _wall_run(ctl, 1.5)
+    assert res.error == "" and res.reason == "duration reached"
+    assert res.warm_passes == 20 and res.warm_error == "RuntimeError: warming broke"
+    assert any(e["message"] == "warming off: RuntimeError: warming broke" for e in events)
+    # and control.warm off: none
+    ctl = _WarmedController(cfg)
+    res, _ = _wall_run(ctl, 1.0, warm=False)
+    assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)

@@ -159,3 +159,52 @@ def test_aan_in_closed_loop_on_the_simulator():
     assert wor[-1] > 800 and np.all(wor[1:] > imp[1:]), (wor, errs)
     # the error signal reflects the patient: it falls with recovery and grows with worsening
     assert errs["improving"][-1] < errs["improving"][0] < errs["worsening"][-1]
+
+
+@pytest.mark.parametrize("level", [1, 2, 4])
+def test_the_warming_pass_changes_nothing(level):
+    """warm, the control loop's warming pass, runs the impedance law on the last state and
+    changes nothing: a runner warmed before every tick (and twice before some) gives the same
+    outputs and events as one never warmed, through trials, perturbation pulses and the end."""
+    from rehabdata.estimation import HandleKinematics
+    from rehabdata.loop import LoopState
+
+    cfg = Config()
+    cold = build_plan(cfg, exercise="centre_out", level=level, repetitions=2, seed=3)
+    warmed = build_plan(cfg, exercise="centre_out", level=level, repetitions=2, seed=3)
+    laws: dict[str, list] = {"cold": [], "warmed": []}
+    for name, r in (("cold", cold), ("warmed", warmed)):
+        law, calls = r.controller.handle_force_xy, laws[name]
+        r.controller.handle_force_xy = lambda *a, law=law, calls=calls: calls.append(a) or law(*a)
+    kin = HandleKinematics.from_config(cfg)
+    state = LoopState()
+    state.kin = kin
+    robot, dt = cold.robot, 0.004
+    x, q_prev, n = cold.ws.c.copy(), None, 0
+    for tick in range(40_000):
+        q = robot.inverse_kinematics(x)
+        qd = np.zeros(2) if q_prev is None else (q - q_prev) / dt
+        q_prev = q
+        kin.update(q[0], q[1], qd[0], qd[1], 0.0, 0.0)
+        state.q[:], state.qd[:] = q, qd
+        state.hand_pos[:], state.hand_vel[:] = (kin.x, kin.y), (kin.vx, kin.vy)
+        state.tick, state.t = tick, tick * dt
+        warmed.warm(state)
+        if tick % 7 == 0:
+            warmed.warm(state)
+        a, b = cold.step(state, dt), warmed.step(state, dt)
+        for name in ("tau", "force", "target_pos", "target_vel", "stiffness", "damping",
+                     "trial_index", "phase", "flags", "done"):  # fmt: skip
+            assert getattr(a, name) == getattr(b, name), (tick, name)
+        assert a.events == b.events
+        n += len(a.events)
+        if a.done:
+            break
+        # a hand that lags its target: the law has work to do
+        x = (
+            x
+            + 0.05 * (np.asarray(a.target_pos) - x)
+            + 0.002 * np.array([math.sin(tick * 0.05), math.cos(tick * 0.031)])
+        )
+    assert a.done and n > 10
+    assert len(laws["warmed"]) - len(laws["cold"]) > 0.9 * tick  # the warming ran the law

@@ -331,3 +331,28 @@ def test_loop_call_with_its_kinematics_equals_batch_path(k):
     t0, t1, f = lim.apply_xy(float(tau[0, 0]), float(tau[0, 1]), one)
     np.testing.assert_allclose([t0, t1], tb[0], rtol=0, atol=1e-12)
     assert f == int(fb[0])
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_the_warming_pass_changes_nothing(k):
+    """warm, the control loop's warming pass, runs apply_xy on the state and leaves the limiter
+    as it was: one warmed before every call limits as one never warmed, and counts the same."""
+    cfg = CFGS[k]
+    cold, warmed = SafetyLimiter(cfg), SafetyLimiter(cfg)
+    _, _, q, qd, tau, batch, _, _ = _against_batch(k, 11 + k)
+    kin = HandleKinematics.from_config(cfg)
+    calls = []
+    inner = warmed._limit
+    warmed._limit = lambda *a: calls.append(a) or inner(*a)
+    for i in range(600):
+        kin.update(q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], 0.0, 0.0)
+        one = types.SimpleNamespace(
+            q=q[i], qd=qd[i], hand_pos=batch.hand_pos[i], hand_vel=batch.hand_vel[i], kin=kin
+        )
+        t0, t1 = float(tau[i, 0]), float(tau[i, 1])
+        warmed.warm(t0, t1, one)
+        warmed.warm(-t1, 3 * t0, one)
+        assert warmed.apply_xy(t0, t1, one) == cold.apply_xy(t0, t1, one)
+        assert warmed.count == cold.count
+    assert cold.count > 100  # the states were limited: the count was there to keep
+    assert len(calls) == 3 * 600  # the warming ran the limiter
