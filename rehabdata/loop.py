@@ -275,10 +275,11 @@ class TickWarmer:
     caches within a millisecond, even while the loop spins; a pass 0.3-1.4 ms before the deadline
     brings most of them back (docs/realtime.md). It costs nothing the spin does not already cost.
 
-    What it runs: a twin of the estimator (a copy made when the rest window ends, fed the same
-    samples one period later, so it takes the same paths), a copy of the handle kinematics, the
-    controller's and the limiter's ``warm`` hooks (which change nothing), the board's ``warm``
-    (the command encoded, not sent) and the frame packed into a scratch buffer."""
+    What it runs: a twin of the estimator (a copy made before the first tick, then reset,
+    settled and fed each sample as the real one is, a period later: it takes the same paths),
+    a copy of the handle kinematics, the controller's and the limiter's ``warm`` hooks (which
+    change nothing), the board's ``warm`` (the command encoded, not sent) and the frame packed
+    into a scratch buffer. Everything it needs is made here, before the first tick."""
 
     def __init__(
         self,
@@ -300,11 +301,19 @@ class TickWarmer:
         self.sample: tuple[float, float, float, float, float] | None = None
         self.passes = 0
 
-    def __call__(self, state: Any, tau1: float, tau2: float) -> None:
+    def _catch_up(self) -> None:
         s = self.sample
         if s is not None:
             self.sample = None
             self.est.step(s[0], s[1], s[2], s[3], s[4])
+
+    def follow(self, method: str, *args: Any) -> None:
+        """What the real estimator just did (``reset``, ``settle``), done to the twin, in order."""
+        self._catch_up()
+        getattr(self.est, method)(*args)
+
+    def __call__(self, state: Any, tau1: float, tau2: float) -> None:
+        self._catch_up()
         e = self.est
         self.hand.update(e.q1, e.q2, e.qd1, e.qd2, e.qdd1, e.qdd2)
         if self.controller is not None:
@@ -570,7 +579,6 @@ class ControlLoop:
         serve_late_ns = int(self.cfg.control.serve_late * period_ns)
         half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
-        warmer: TickWarmer | None = None  # made when the rest window ends (wall clock only)
         warm_guard_ns = WARM_GUARD_NS
         c1 = c2 = 0.0  # the controller's last torques, for the limiter's warming
         axis = self.axis
@@ -627,6 +635,9 @@ class ControlLoop:
         got = False  # this period's state came while the loop spun before the deadline
         clear = False  # the phase lock has the states arriving well before the last stretch
         timed = False  # the tick began on time after a spin that polled up to its last stretch
+        # the warming pass (wall clock only), run once the rest window has ended
+        warmer = None if virtual else TickWarmer(est, hand, controller, limiter, board, packer, fr)
+        warming = False
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -666,14 +677,14 @@ class ControlLoop:
                 got_ns = polled_ns = 0
                 # the warming pass, once, as late as leaves room for it before the last stretch
                 warm_guard_ns = max(WARM_GUARD_NS, warm_guard_ns - warm_guard_ns // 64)
-                warm_at = t_next - poll_guard_ns - warm_guard_ns if warmer and self.warm else 0
+                warm_at = t_next - poll_guard_ns - warm_guard_ns if warming and self.warm else 0
                 while now < t_next:
                     if warm_at and now >= warm_at:
                         if now < warm_at + warm_guard_ns // 2:  # else: too late for it
                             try:
                                 warmer(state, c1, c2)
                             except Exception as e:  # noqa: BLE001 - never the tick's business
-                                res.warm_passes, warmer = warmer.passes, None
+                                res.warm_passes, warmer, warming = warmer.passes, None, False
                                 res.warm_error = f"{type(e).__name__}: {e}"
                                 self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
                             took = monotonic_ns() - now
@@ -763,6 +774,8 @@ class ControlLoop:
                 bt = s.board_time_us
                 if last_seq is None:
                     est.reset((a1, a2))
+                    if warmer is not None:
+                        warmer.follow("reset", (a1, a2))
                 else:
                     dt = (bt - last_btime) * 1e-6 if bt > last_btime else nominal_dt
                     if abs(tan1) >= self.accel_range:
@@ -825,8 +838,9 @@ class ControlLoop:
                     est.settle((b1, b2))
                     self._phase(LoopPhase.RAMP)
                     self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
-                    if not virtual:
-                        warmer = TickWarmer(est, hand, controller, limiter, board, packer, fr)
+                    if warmer is not None:
+                        warmer.follow("settle", (b1, b2))
+                        warming = True
                 try:
                     out = controller.step(state, state.dt)
                 except Exception as e:

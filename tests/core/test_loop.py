@@ -18,6 +18,7 @@ from rehabdata.loop import (
     FailingController,
     HoldController,
     LoopSpec,
+    TickWarmer,
     start_control_process,
     timing_summary,
 )
@@ -298,3 +299,51 @@ def test_the_warming_pass_runs_between_ticks_and_a_failing_one_only_stops_warmin
     ctl = _WarmedController(cfg)
     res, _ = _wall_run(ctl, 1.0, warm=False)
     assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)
+
+
+@pytest.mark.parametrize("robot", ["fivebar", "serial2r"])
+def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
+    """TickWarmer's estimator twin, reset, settled and fed each sample as the loop does (a
+    period late), holds the real estimator's estimate after each pass, through a dropped
+    sample and an outlier: it takes the real one's paths, and the real one is left alone."""
+    from rehabdata.config import serial2r_config
+    from rehabdata.estimation import HandleKinematics, JointEstimator
+    from rehabdata.ring import frame_struct
+
+    cfg = Config() if robot == "fivebar" else serial2r_config("tabletop")
+    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    hooks: list[str] = []
+    ctl = type("C", (), {"warm": lambda self, s: hooks.append("controller")})()
+    lim = type("L", (), {"warm": lambda self, t0, t1, s: hooks.append("limiter")})()
+    brd = type("B", (), {"warm": lambda self: hooks.append("board")})()
+    packer, _ = frame_struct()
+    frame = [0] * len(packer.unpack(bytes(packer.size)))
+    warmer = TickWarmer(real, kin, ctl, lim, brd, packer, frame)
+    dt, rng = 0.004, np.random.default_rng(5)
+    warmer.follow("reset", (2.0, 1.0))
+    real.reset((2.0, 1.0))
+    before = (real.q1, real.q2)
+    for k in range(1, 400):
+        if k == 50:
+            real.settle((0.01, -0.02))
+            warmer.follow("settle", (0.01, -0.02))
+        if k == 120:
+            continue  # a dropped sample: the next one comes two periods later
+        t = k * dt
+        a1 = 2.0 + 0.3 * math.sin(t) + rng.normal(0, 1e-4)
+        a2 = 1.0 + 0.2 * math.sin(1.3 * t) + rng.normal(0, 1e-4)
+        tan1 = -0.3 * 0.1 * math.sin(t) + (5.0 if k == 200 else 0.0)  # one outlier
+        tan2 = -0.2 * 1.69 * 0.1 * math.sin(1.3 * t)
+        step_dt = 2 * dt if k == 121 else dt
+        real.step(step_dt, a1, a2, tan1, tan2)
+        warmer.sample = (step_dt, a1, a2, tan1, tan2)
+        warmer(None, 0.0, 0.0)
+        tw = warmer.est
+        assert (tw.q1, tw.q2, tw.qd1, tw.qd2, tw.qdd1, tw.qdd2) == (
+            real.q1, real.q2, real.qd1, real.qd2, real.qdd1, real.qdd2
+        ), k  # fmt: skip
+        assert (warmer.hand.x, warmer.hand.y) != (0.0, 0.0)
+    assert warmer.est is not real and (real.q1, real.q2) != before
+    assert warmer.est.stats() == real.stats()  # the same paths: fast, full, gated alike
+    assert real.stats()["joint1"]["full_steps"] > 20  # the fallbacks were exercised
+    assert warmer.passes == 398 and hooks == ["controller", "limiter", "board"] * 398
