@@ -96,6 +96,11 @@ class AppController:
             self.notes = []
         return out
 
+    def warm(self, state: Any) -> None:
+        """The runner's part of the loop's warming pass (:meth:`PlanRunner.warm`): changes
+        nothing."""
+        self.runner.warm(state)
+
 
 def app_controller(cfg: Config, plan: dict[str, Any], seed: int = 0) -> AppController:
     """Loop plug-in factory: the plan (a plan dict, validated again here) and its runner."""

@@ -69,6 +69,17 @@ def test_controller_mailbox_applies_safe_and_refuses_unsafe():
     assert c.runner.t == t
 
 
+def test_the_app_controller_passes_the_warming_pass_to_its_runner():
+    """The loop's warming pass (TickWarmer) reaches the app's plan runner: its hook is there
+    and hands the state on (the runner's own hook is tested in tests/core/test_plan.py)."""
+    c = app_controller(Config(), PLAN)
+    seen = []
+    c.runner.warm = seen.append
+    st = _state(0, c.cfg, c.runner)
+    c.warm(st)
+    assert seen == [st]
+
+
 def test_patient_files_keep_who_and_when(tmp_path):
     rec = pfiles.save_preset(tmp_path, "P007", "square", 1, 450.0, 30.0, "dr-x")
     assert rec["who"] == "dr-x" and rec["at"].endswith("Z")
