@@ -284,11 +284,9 @@ def test_the_warming_pass_runs_between_ticks_and_a_failing_one_only_stops_warmin
     # a few are skipped when the spin begins too late for them (a host stall)
     assert res.warm_passes == len(warms) >= 0.5 * len(steps)
     assert len(warms) == len(set(warms))
-    i = ctl.calls.index(("warm", warms[0]))
-    assert ctl.calls[i - 1] == ("step", warms[0])  # after the tick it warms the next for
-    assert all(
-        a[0] == "step" or b[0] == "step" for a, b in zip(ctl.calls[:-1], ctl.calls[1:], strict=True)
-    )
+    for j, (kind, t) in enumerate(ctl.calls):  # each right after the tick whose state it has
+        if kind == "warm":
+            assert ctl.calls[j - 1] == ("step", t), (j, t)
     # a warming hook that raises: the run goes on, unwarmed, and says why
     ctl = _WarmedController(cfg, raise_after=20)
     res, events = _wall_run(ctl, 1.5)
@@ -312,6 +310,7 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
 
     cfg = Config() if robot == "fivebar" else serial2r_config("tabletop")
     real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    alone = JointEstimator(cfg, 250.0)  # the same samples, and no warmer beside it
     hooks: list[str] = []
     ctl = type("C", (), {"warm": lambda self, s: hooks.append("controller")})()
     lim = type("L", (), {"warm": lambda self, t0, t1, s: hooks.append("limiter")})()
@@ -322,10 +321,12 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     dt, rng = 0.004, np.random.default_rng(5)
     warmer.follow("reset", (2.0, 1.0))
     real.reset((2.0, 1.0))
+    alone.reset((2.0, 1.0))
     before = (real.q1, real.q2)
     for k in range(1, 400):
         if k == 50:
             real.settle((0.01, -0.02))
+            alone.settle((0.01, -0.02))
             warmer.follow("settle", (0.01, -0.02))
         if k == 120:
             continue  # a dropped sample: the next one comes two periods later
@@ -336,6 +337,7 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
         tan2 = -0.2 * 1.69 * 0.1 * math.sin(1.3 * t)
         step_dt = 2 * dt if k == 121 else dt
         real.step(step_dt, a1, a2, tan1, tan2)
+        alone.step(step_dt, a1, a2, tan1, tan2)
         warmer.sample = (step_dt, a1, a2, tan1, tan2)
         warmer(None, 0.0, 0.0)
         tw = warmer.est
@@ -343,7 +345,9 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
             real.q1, real.q2, real.qd1, real.qd2, real.qdd1, real.qdd2
         ), k  # fmt: skip
         assert (warmer.hand.x, warmer.hand.y) != (0.0, 0.0)
-    assert warmer.est is not real and (real.q1, real.q2) != before
+    assert (real.q1, real.q2) != before
+    assert (real.q1, real.q2, real.qd1, real.qd2) == (alone.q1, alone.q2, alone.qd1, alone.qd2)
+    assert real.stats() == alone.stats()  # the real one was left alone
     assert warmer.est.stats() == real.stats()  # the same paths: fast, full, gated alike
     assert real.stats()["joint1"]["full_steps"] > 20  # the fallbacks were exercised
     assert warmer.passes == 398 and hooks == ["controller", "limiter", "board"] * 398
