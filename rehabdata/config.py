@@ -166,9 +166,10 @@ class ControlConfig:
     )
     warm: bool = spec(
         True,
-        doc="shortly before each deadline, while spinning, run the tick's code once more on the "
-        "last tick's inputs, acting on nothing, so that the tick finds it in the CPU's caches "
-        "(the host evicts it within a millisecond); costs nothing the spin does not",
+        doc="at 250 Hz and slower: shortly before each deadline, while spinning, run the tick's "
+        "code once more on the last tick's inputs, acting on nothing, so that the tick finds it "
+        "in the CPU's caches (the host evicts it within a millisecond); takes no CPU time the "
+        "spin would not burn",
     )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 

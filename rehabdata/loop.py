@@ -9,9 +9,9 @@ until ``spin_us`` before the deadline, then spin. The spin leaves at least a ten
 (300 us at the least) to sleep, for the kernel's SCHED_FIFO throttling. A long spin is what
 keeps the tick fast: a CPU that slept for milliseconds (on a VM: whose host ran something else)
 computes the next tick about twice as slowly, from cold caches. The host takes the caches
-even from a spinning CPU, within a millisecond: so shortly before each deadline the spin runs
-the tick's code once more, on the last tick's inputs, acting on nothing (:class:`TickWarmer`,
-``control.warm``). A tick that
+even from a spinning CPU, within a millisecond: so at 250 Hz and slower, shortly before each
+deadline, after its first poll, the spin runs the tick's code once more, on the last tick's
+inputs, acting on nothing (:class:`TickWarmer`, ``control.warm``). A tick that
 ends after the next deadline is an overrun: the loop resynchronises to the grid
 ``t0 + k period`` instead of catching up with a burst. The latest deadline passed is still
 served, late, when less than ``control.serve_late`` of a period ago (0.5) and the tick that
@@ -80,9 +80,16 @@ MIN_SLEEP_FRACTION, WAKE_MARGIN_NS = 0.08, 100_000
 #: while spinning, the loop takes in board input this often, but not in the last stretch
 #: before the deadline (a decode there could make the tick start late)
 POLL_EVERY_NS, POLL_GUARD_NS, POLL_GUARD_MAX_NS = 100_000, 80_000, 400_000
-#: the warming pass ends this long (twice the longest recent pass, within these bounds) before
-#: the stretch without polls; it is skipped when the spin begins too late for it
+#: the warming pass starts this long (twice the longest recent pass, within these bounds)
+#: before the stretch without polls, and not at all once less than three quarters are left
 WARM_GUARD_NS, WARM_GUARD_MAX_NS = 200_000, 1_000_000
+#: the warming pass runs only at periods this long or longer (250 Hz and slower): at 500 Hz
+#: and 1 kHz it took 0-8 % off the median tick and made more ticks late (docs/realtime.md)
+WARM_MIN_PERIOD_NS = 4_000_000
+#: samples the estimator twin may fall behind by; beyond, the oldest are dropped (a loop with
+#: no time to spare for many periods): the twin then runs off the real estimate for a while, and
+#: takes the full filter's path back, as the real one does after a gap
+WARM_MAX_PENDING = 8
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
 
@@ -261,8 +268,11 @@ class LoopResult:
     estimator: dict[str, Any] = field(default_factory=dict)
     link: dict[str, Any] = field(default_factory=dict)
     final_torque: tuple[float, float] = (0.0, 0.0)
-    #: warming passes run (control.warm), and why warming stopped, if it did
+    #: warming passes run (control.warm), those that ran into the stretch before the deadline
+    #: without polls (or past the deadline), and why warming stopped, if it did
     warm_passes: int = 0
+    warm_late_passes: int = 0
+    warm_twin_dropped: int = 0
     warm_error: str = ""
 
     def to_dict(self) -> dict[str, Any]:
@@ -273,13 +283,15 @@ class TickWarmer:
     """The warming pass: the tick's code once more, shortly before the deadline, on the last
     tick's inputs, acting on nothing. The host evicts the tick's code and data from the CPU's
     caches within a millisecond, even while the loop spins; a pass 0.3-1.4 ms before the deadline
-    brings most of them back (docs/realtime.md). It costs nothing the spin does not already cost.
+    brings part of them back (docs/realtime.md). It takes no CPU time the spin would not burn
+    anyway; it holds up the spin's polls while it runs.
 
     What it runs: a twin of the estimator (a copy made before the first tick, then reset,
-    settled and fed each sample as the real one is, a period later: it takes the same paths),
-    a copy of the handle kinematics, the controller's and the limiter's ``warm`` hooks (which
-    change nothing), the board's ``warm`` (the command encoded, not sent) and the frame packed
-    into a scratch buffer. Everything it needs is made here, before the first tick."""
+    settled and fed every sample the real one takes, in order, a period or more later: it
+    takes the same paths), a copy of the handle kinematics, the controller's and the limiter's
+    ``warm`` hooks (which change nothing), the board's ``warm`` (the last command encoded
+    again into the encoder's buffer, not sent) and the tick's frame list packed into a scratch
+    buffer. Everything it needs is made here, before the first tick."""
 
     def __init__(
         self,
@@ -297,23 +309,37 @@ class TickWarmer:
         self.limiter = getattr(limiter, "warm", None)
         self.board = getattr(board, "warm", None)
         self._pack, self._buf, self._frame = packer.pack_into, bytearray(packer.size), frame
-        #: the last sample the estimator took, (dt, angle1, angle2, tan1, tan2), for the twin
-        self.sample: tuple[float, float, float, float, float] | None = None
-        self.passes = 0
+        #: the samples the real estimator took, (dt, angle1, angle2, tan1, tan2), that the twin
+        #: has not yet (normally one: a pass or :meth:`catch_up` takes them each period)
+        self.pending: list[tuple[float, float, float, float, float]] = []
+        self.passes = self.late_passes = 0
+        self.dropped = 0  # samples the twin never took (WARM_MAX_PENDING)
 
-    def _catch_up(self) -> None:
-        s = self.sample
-        if s is not None:
-            self.sample = None
-            self.est.step(s[0], s[1], s[2], s[3], s[4])
+    def take(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:
+        """A sample the real estimator just took, for the twin (the oldest of
+        :data:`WARM_MAX_PENDING` waiting is dropped)."""
+        p = self.pending
+        if len(p) >= WARM_MAX_PENDING:
+            del p[0]
+            self.dropped += 1
+        p.append((dt, angle1, angle2, tan1, tan2))
+
+    def catch_up(self) -> None:
+        """The twin takes the samples pending, in order."""
+        p = self.pending
+        if p:
+            step = self.est.step
+            for s in p:
+                step(s[0], s[1], s[2], s[3], s[4])
+            p.clear()
 
     def follow(self, method: str, *args: Any) -> None:
         """What the real estimator just did (``reset``, ``settle``), done to the twin, in order."""
-        self._catch_up()
+        self.catch_up()
         getattr(self.est, method)(*args)
 
     def __call__(self, state: Any, tau1: float, tau2: float) -> None:
-        self._catch_up()
+        self.catch_up()
         e = self.est
         self.hand.update(e.q1, e.q2, e.qd1, e.qd2, e.qdd1, e.qdd2)
         if self.controller is not None:
@@ -432,6 +458,7 @@ class ControlLoop:
         self.phase_lock = cfg.control.phase_lock
         #: run the warming pass (TickWarmer) in wall-clock time; a ``warm`` command sets it
         self.warm = cfg.control.warm
+        self._warmer: TickWarmer | None = None  # the run's, kept for its counts
 
     # -- control from outside --------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -547,6 +574,10 @@ class ControlLoop:
                 pass
             st["connected"] = 0
             self.result.estimator = self.estimator.stats()
+            if self._warmer is not None:
+                self.result.warm_passes = self._warmer.passes
+                self.result.warm_late_passes = self._warmer.late_passes
+                self.result.warm_twin_dropped = self._warmer.dropped
             self.result.ring_overflows = self.shm.frames.overflows
             if self.rt_report is not None:
                 rt.release(self.rt_report)
@@ -636,7 +667,14 @@ class ControlLoop:
         clear = False  # the phase lock has the states arriving well before the last stretch
         timed = False  # the tick began on time after a spin that polled up to its last stretch
         # the warming pass (wall clock only), run once the rest window has ended
-        warmer = None if virtual else TickWarmer(est, hand, controller, limiter, board, packer, fr)
+        warmer: TickWarmer | None = None
+        if not virtual and period_ns >= WARM_MIN_PERIOD_NS:
+            try:
+                warmer = TickWarmer(est, hand, controller, limiter, board, packer, fr)
+            except Exception as e:  # noqa: BLE001 - the loop runs without it
+                res.warm_error = f"{type(e).__name__}: {e}"
+                self._event(EventKind.NOTE, f"no warming: {res.warm_error}")
+        self._warmer = warmer
         warming = False
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
@@ -661,6 +699,11 @@ class ControlLoop:
                             margin_us=lock.margin_ns * 1e-3,
                             jitter_us=lock.jitter_ns * 1e-3,
                         )
+                will_warm = warming and self.warm
+                if warmer is not None and warmer.pending and not will_warm:  # no pass: the twin
+                    if t_next - now > poll_guard_ns + warm_guard_ns:  # (a pass's own lead)
+                        warmer.catch_up()
+                        now = monotonic_ns()
                 rest_ns = t_next - spin_ns - now
                 if rest_ns < min_sleep_ns:  # however long the tick took, sleep a little
                     rest_ns = min(min_sleep_ns, t_next - now - WAKE_MARGIN_NS)
@@ -675,39 +718,56 @@ class ControlLoop:
                 poll_guard_ns = max(POLL_GUARD_NS, poll_guard_ns - poll_guard_ns // 64)
                 next_poll = spin_from = now
                 got_ns = polled_ns = 0
-                # the warming pass, once, as late as leaves room for it before the last stretch
-                warm_guard_ns = max(WARM_GUARD_NS, warm_guard_ns - warm_guard_ns // 64)
-                warm_at = t_next - poll_guard_ns - warm_guard_ns if warming and self.warm else 0
+                # the warming pass, once, as late as leaves room for it before the last stretch;
+                # a state it kept the polls from reading is read late, and its time must not
+                # reach the phase lock (warm_hid)
+                warm_guard_ns = max(WARM_GUARD_NS, warm_guard_ns - warm_guard_ns // 256)
+                warm_at = t_next - poll_guard_ns - warm_guard_ns if will_warm else 0
+                warm_end = 0
+                warm_hid = False
                 while now < t_next:
-                    if warm_at and now >= warm_at:
-                        if now < warm_at + warm_guard_ns // 2:  # else: too late for it
-                            try:
-                                warmer(state, c1, c2)
-                            except Exception as e:  # noqa: BLE001 - never the tick's business
-                                res.warm_passes, warmer, warming = warmer.passes, None, False
-                                res.warm_error = f"{type(e).__name__}: {e}"
-                                self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
-                            took = monotonic_ns() - now
-                            if 2 * took > warm_guard_ns:
-                                warm_guard_ns = min(2 * took, WARM_GUARD_MAX_NS)
-                            now = monotonic_ns()
-                        warm_at = 0
                     if now >= next_poll and now < last_poll:
                         polled_ns = now
                         if receive():
                             got_ns = now
+                            if warm_end and now - warm_end < POLL_EVERY_NS:
+                                warm_hid = True  # the first poll after a pass
                         took = monotonic_ns() - now
                         if 2 * took > poll_guard_ns:
                             poll_guard_ns = min(2 * took, POLL_GUARD_MAX_NS)
                         next_poll = now + POLL_EVERY_NS
+                    # (after the spin's first poll: a state it reads may be the last period's,
+                    # and only the first poll may tell that, see got below)
+                    if warm_at and now >= warm_at:
+                        now = monotonic_ns()  # (a poll may have just run)
+                        if now < warm_at + warm_guard_ns // 4:  # else: too late for it
+                            try:
+                                warmer(state, c1, c2)
+                            except Exception as e:  # noqa: BLE001 - never the tick's business
+                                warmer.pending.clear()
+                                warmer, warming = None, False
+                                res.warm_error = f"{type(e).__name__}: {e}"
+                                self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
+                            warm_end = monotonic_ns()
+                            took = warm_end - now
+                            if 2 * took > warm_guard_ns:
+                                warm_guard_ns = min(2 * took, WARM_GUARD_MAX_NS)
+                            if warmer is not None and warm_end > t_next - poll_guard_ns:
+                                warmer.late_passes += 1
+                            now = warm_end
+                        warm_at = 0
                     now = monotonic_ns()
                 lateness = now - t_next
                 # only then does the time a state was read tell when it arrived: one the loop
                 # read late because it was not running (a host stall, a busy CPU, a late
                 # wake-up) tells of nothing but that, and must not move the grid
-                timed = lateness <= late_ns and (
-                    polled_ns >= last_poll - 2 * POLL_EVERY_NS
-                    or last_poll - POLL_EVERY_NS <= t_next - spin_ns  # no room to poll, by design
+                timed = (
+                    lateness <= late_ns
+                    and not warm_hid
+                    and (
+                        polled_ns >= last_poll - 2 * POLL_EVERY_NS
+                        or last_poll - POLL_EVERY_NS <= t_next - spin_ns  # no room to poll
+                    )
                 )
                 t_ns = now
                 period_meas = now - t_prev
@@ -784,7 +844,7 @@ class ControlLoop:
                         tan2 = math.nan
                     est.step(dt, a1, a2, tan1, tan2)
                     if warmer is not None:
-                        warmer.sample = (dt, a1, a2, tan1, tan2)
+                        warmer.take(dt, a1, a2, tan1, tan2)
                 if tick < rest_ticks:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
@@ -1000,8 +1060,6 @@ class ControlLoop:
         st["overruns"], st["missed_samples"] = res.overruns, res.missed_samples
         if lock is not None:
             res.phase_lock = lock.summary()
-        if warmer is not None:
-            res.warm_passes = warmer.passes
         self._link_status()
         if prof and marks:
             res.sections = section_summary(np.array(marks, dtype=np.int64))

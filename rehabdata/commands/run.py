@@ -264,6 +264,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             "missed_samples": res.get("missed_samples", 0),
             "phase_lock": res.get("phase_lock", {}),
             "warm_passes": res.get("warm_passes", 0),
+            "warm_late_passes": res.get("warm_late_passes", 0),
+            "warm_twin_dropped": res.get("warm_twin_dropped", 0),
             "warm_error": res.get("warm_error", ""),
             "reason": res.get("reason", ""),
             "error": res.get("error", ""),
@@ -316,7 +318,10 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
     print(f"  missed samples     {result.get('missed_samples', 0)} ticks without a new state")
     if result.get("warm_passes") or result.get("warm_error"):
         why = f" (stopped: {result['warm_error']})" if result.get("warm_error") else ""
-        print(f"  warming            {result['warm_passes']} passes before the deadline{why}")
+        print(
+            f"  warming            {result['warm_passes']} passes before the deadline, "
+            f"{result.get('warm_late_passes', 0)} of them into the last stretch{why}"
+        )
     pl = result.get("phase_lock") or {}
     if pl and not pl.get("locked", True):
         print("  phase lock         off: the board streams at another rate than the loop")

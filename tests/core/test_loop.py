@@ -251,15 +251,19 @@ class _WarmedController(HoldController):
             raise RuntimeError("warming broke")
 
 
-def _wall_run(controller, seconds: float, **control):
-    """An in-process wall-clock run over the pty emulator (no real-time requests)."""
+def _wall_run(controller, seconds: float, commands=(), **control):
+    """An in-process wall-clock run over the pty emulator (no real-time requests); ``commands``
+    wait on the command ring from the start."""
     import dataclasses
 
     c = Config()
+    control.setdefault("rate_hz", 250.0)
     cfg = dataclasses.replace(c, control=dataclasses.replace(c.control, **control))
     emu = emulator_for(cfg, transport="pty", time_mode="wall")
     board = BoardDriver(emu.start(), cfg)
     shm = LoopShm.create(8192)
+    for c in commands:
+        shm.send_command(c)
     try:
         res = ControlLoop(
             cfg, board, shm=shm, controller=controller,
@@ -273,37 +277,52 @@ def _wall_run(controller, seconds: float, **control):
     return res, events
 
 
-def test_the_warming_pass_runs_between_ticks_and_a_failing_one_only_stops_warming():
-    cfg = Config()
+@pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0])
+def test_the_warming_pass_runs_once_a_period_between_ticks(rate):
+    cfg = _rated(rate)
     ctl = _WarmedController(cfg)
-    res, _ = _wall_run(ctl, 2.0)
+    res, _ = _wall_run(ctl, 2.0, rate_hz=rate)
     assert res.error == "" and res.reason == "duration reached"
+    assert res.warm_error == ""
+    if rate > 250:  # no warming above 250 Hz (WARM_MIN_PERIOD_NS)
+        assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)
+        return
     warms = [t for kind, t in ctl.calls if kind == "warm"]
     steps = [t for kind, t in ctl.calls if kind == "step"]
     # once a period after the rest window, on the last tick's state, never inside a tick;
     # a few are skipped when the spin begins too late for them (a host stall)
-    assert res.warm_passes == len(warms) >= 0.5 * len(steps)
+    assert res.warm_passes == len(warms) >= 0.2 * len(steps)
     assert len(warms) == len(set(warms))
     for j, (kind, t) in enumerate(ctl.calls):  # each right after the tick whose state it has
         if kind == "warm":
             assert ctl.calls[j - 1] == ("step", t), (j, t)
+
+
+def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_off():
+    cfg = Config()
     # a warming hook that raises: the run goes on, unwarmed, and says why
     ctl = _WarmedController(cfg, raise_after=20)
     res, events = _wall_run(ctl, 1.5)
     assert res.error == "" and res.reason == "duration reached"
     assert res.warm_passes == 20 and res.warm_error == "RuntimeError: warming broke"
     assert any(e["message"] == "warming off: RuntimeError: warming broke" for e in events)
-    # and control.warm off: none
+    # and control.warm off, or a warm command off: none
     ctl = _WarmedController(cfg)
     res, _ = _wall_run(ctl, 1.0, warm=False)
     assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)
+    ctl = _WarmedController(cfg)
+    res, events = _wall_run(ctl, 1.0, commands=[{"cmd": "warm", "on": False}])
+    assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)
+    assert any(e["message"] == "warming off" and e["data"]["warm"] is False for e in events)
 
 
 @pytest.mark.parametrize("robot", ["fivebar", "serial2r"])
 def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
-    """TickWarmer's estimator twin, reset, settled and fed each sample as the loop does (a
-    period late), holds the real estimator's estimate after each pass, through a dropped
-    sample and an outlier: it takes the real one's paths, and the real one is left alone."""
+    """TickWarmer's estimator twin, reset, settled and given each sample as the loop does
+    (queued in the tick, taken by the next pass or, in a period without one, by catch_up;
+    none in periods the loop has no time for), holds the real estimator's estimate after each,
+    through the rest window, a dropped sample, an outlier and skipped periods, and takes the
+    same paths; the real estimator beside it equals one alone."""
     from rehabdata.config import serial2r_config
     from rehabdata.estimation import HandleKinematics, JointEstimator
     from rehabdata.ring import frame_struct
@@ -319,35 +338,55 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     frame = [0] * len(packer.unpack(bytes(packer.size)))
     warmer = TickWarmer(real, kin, ctl, lim, brd, packer, frame)
     dt, rng = 0.004, np.random.default_rng(5)
+    for e in (real, alone):
+        e.reset((2.0, 1.0))
     warmer.follow("reset", (2.0, 1.0))
-    real.reset((2.0, 1.0))
-    alone.reset((2.0, 1.0))
     before = (real.q1, real.q2)
-    for k in range(1, 400):
-        if k == 50:
-            real.settle((0.01, -0.02))
-            alone.settle((0.01, -0.02))
-            warmer.follow("settle", (0.01, -0.02))
-        if k == 120:
-            continue  # a dropped sample: the next one comes two periods later
-        t = k * dt
-        a1 = 2.0 + 0.3 * math.sin(t) + rng.normal(0, 1e-4)
-        a2 = 1.0 + 0.2 * math.sin(1.3 * t) + rng.normal(0, 1e-4)
-        tan1 = -0.3 * 0.1 * math.sin(t) + (5.0 if k == 200 else 0.0)  # one outlier
-        tan2 = -0.2 * 1.69 * 0.1 * math.sin(1.3 * t)
-        step_dt = 2 * dt if k == 121 else dt
-        real.step(step_dt, a1, a2, tan1, tan2)
-        alone.step(step_dt, a1, a2, tan1, tan2)
-        warmer.sample = (step_dt, a1, a2, tan1, tan2)
-        warmer(None, 0.0, 0.0)
+    passes = 0
+
+    def same() -> bool:
         tw = warmer.est
-        assert (tw.q1, tw.q2, tw.qd1, tw.qd2, tw.qdd1, tw.qdd2) == (
+        return (tw.q1, tw.q2, tw.qd1, tw.qd2, tw.qdd1, tw.qdd2) == (
             real.q1, real.q2, real.qd1, real.qd2, real.qdd1, real.qdd2
-        ), k  # fmt: skip
-        assert (warmer.hand.x, warmer.hand.y) != (0.0, 0.0)
+        )  # fmt: skip
+
+    for k in range(1, 400):
+        if k == 50:  # the rest window ends
+            for e in (real, alone):
+                e.settle((0.01, -0.02))
+            warmer.follow("settle", (0.01, -0.02))
+            assert same()
+        if k != 120:  # 120: a dropped sample, the next one comes two periods later
+            t = k * dt
+            a1 = 2.0 + 0.3 * math.sin(t) + rng.normal(0, 1e-4)
+            a2 = 1.0 + 0.2 * math.sin(1.3 * t) + rng.normal(0, 1e-4)
+            tan1 = -0.03 * math.sin(t) + (5.0 if k == 200 else 0.0)  # one outlier
+            tan2 = -0.0338 * math.sin(1.3 * t)
+            step_dt = 2 * dt if k == 121 else dt
+            for e in (real, alone):
+                e.step(step_dt, a1, a2, tan1, tan2)
+            warmer.take(step_dt, a1, a2, tan1, tan2)
+        if k % 9 in (3, 4):
+            continue  # no time this period: the samples wait
+        if k < 50 or k % 13 == 0:
+            warmer.catch_up()  # the rest window, or warming off: no pass
+        else:
+            warmer(None, 0.0, 0.0)
+            passes += 1
+            assert (warmer.hand.x, warmer.hand.y) != (0.0, 0.0)
+        assert not warmer.pending and same(), k
+    warmer.catch_up()  # the samples of the last periods, which had no time
+    assert same()
     assert (real.q1, real.q2) != before
     assert (real.q1, real.q2, real.qd1, real.qd2) == (alone.q1, alone.q2, alone.qd1, alone.qd2)
     assert real.stats() == alone.stats()  # the real one was left alone
     assert warmer.est.stats() == real.stats()  # the same paths: fast, full, gated alike
-    assert real.stats()["joint1"]["full_steps"] > 20  # the fallbacks were exercised
-    assert warmer.passes == 398 and hooks == ["controller", "limiter", "board"] * 398
+    j1 = real.stats()["joint1"]
+    assert j1["full_steps"] > 20 and j1["fast_steps"] > 20 and j1["gated"] > 0  # both paths
+    assert passes > 200 and warmer.passes == passes
+    assert hooks == ["controller", "limiter", "board"] * passes
+    assert warmer.dropped == 0
+    # a loop with no time to spare for many periods: the twin keeps the newest samples only
+    for k in range(11):
+        warmer.take(dt, 2.0, 1.0, 0.0, k)
+    assert warmer.dropped == 3 and [p[4] for p in warmer.pending] == list(range(3, 11))

@@ -238,3 +238,21 @@ def test_receive_takes_in_new_states_and_latest_returns_the_newest() -> None:
     finally:
         b.close()
         emu.stop()
+
+
+def test_the_warming_pass_sends_nothing_and_changes_nothing() -> None:
+    """BoardDriver.warm (the control loop's warming pass) encodes the last command again:
+    nothing reaches the board, and the next command is numbered and encoded as without it."""
+    emu, b = make()
+    b.open()
+    b.zero()
+    b.step((0.3, -0.2))
+    seq, sent, out, applied = b._seq, b.last_sent, b.stats.frames_out, emu.cmd_seq
+    assert applied == seq
+    for _ in range(5):
+        b.warm()
+    assert (b._seq, b.last_sent, b.stats.frames_out, emu.cmd_seq) == (seq, sent, out, applied)
+    s = b.step((0.1, 0.1))
+    assert s.cmd_seq == seq + 1 == b.last_sent[0] and b.stats.frames_out == out + 1
+    b.close()
+    emu.stop()
