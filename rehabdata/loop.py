@@ -501,7 +501,8 @@ class ControlLoop:
                 self.request_stop("stop command")
             elif kind == "warm":  # diagnostics: warming on or off (benchmarks/bench_warm.py)
                 w = self.warm = bool(msg.get("on", True))
-                self._event(EventKind.NOTE, f"warming {'on' if w else 'off'}", warm=w)
+                how = "" if self._warmer is not None else " (none at this rate or in virtual time)"
+                self._event(EventKind.NOTE, f"warming {'on' if w else 'off'}{how}", warm=w)
             elif hasattr(c, "command"):
                 c.command(msg)
             else:
@@ -675,7 +676,6 @@ class ControlLoop:
                 res.warm_error = f"{type(e).__name__}: {e}"
                 self._event(EventKind.NOTE, f"no warming: {res.warm_error}")
         self._warmer = warmer
-        warming = False
         self._phase(LoopPhase.ZEROING if self.zero else LoopPhase.RAMP)
         while True:
             # ---- wait for the deadline --------------------------------------------------------
@@ -699,7 +699,8 @@ class ControlLoop:
                             margin_us=lock.margin_ns * 1e-3,
                             jitter_us=lock.jitter_ns * 1e-3,
                         )
-                will_warm = warming and self.warm
+                # (from the end of the rest window on: the tick to come is after it)
+                will_warm = warmer is not None and self.warm and tick > rest_ticks
                 if warmer is not None and warmer.pending and not will_warm:  # no pass: the twin
                     if t_next - now > poll_guard_ns + warm_guard_ns:  # (a pass's own lead)
                         warmer.catch_up()
@@ -745,7 +746,7 @@ class ControlLoop:
                                 warmer(state, c1, c2)
                             except Exception as e:  # noqa: BLE001 - never the tick's business
                                 warmer.pending.clear()
-                                warmer, warming = None, False
+                                warmer = None
                                 res.warm_error = f"{type(e).__name__}: {e}"
                                 self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
                             warm_end = monotonic_ns()
@@ -900,7 +901,6 @@ class ControlLoop:
                     self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
                     if warmer is not None:
                         warmer.follow("settle", (b1, b2))
-                        warming = True
                 try:
                     out = controller.step(state, state.dt)
                 except Exception as e:
