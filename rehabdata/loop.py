@@ -469,9 +469,10 @@ class ControlLoop:
 
     # -- helpers ------------------------------------------------------------------------------
     def _event(self, kind: EventKind, message: str, trial: int = -1, **data: Any) -> None:
+        # the tick's time; before the first tick (the handshake's events), the clock's now
         self.shm.events.push_json(
             {
-                "t_ns": self.state.t_ns,
+                "t_ns": self.state.t_ns or time.monotonic_ns(),
                 "tick": self.state.tick,
                 "kind": kind.name,
                 "trial_index": trial,

@@ -54,12 +54,18 @@ def test_virtual_time_run_records_nominal_timing_and_tracks_the_sim(rate):
     try:
         res = loop.run()
         frames = shm.frames.read()
+        events = shm.events.pop_json()
         truth = emu.sim.truth()
     finally:
         shm.close()
         shm.unlink()
         emu.stop()
     assert res.error == "" and res.reason == "duration reached"
+    # every event on the frames' clock, those of the handshake too (a recording's log times)
+    t0, t1 = int(frames["t_ns"][0]), int(frames["t_ns"][-1])
+    hello = next(e for e in events if e["message"] == "board connected")
+    assert t0 - 10e9 < hello["t_ns"] <= t0
+    assert all(t0 - 10e9 < e["t_ns"] <= t1 for e in events), events
     n = round(2.0 * rate)
     assert len(frames) == n
     np.testing.assert_array_equal(frames["tick"], np.arange(n))
