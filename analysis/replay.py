@@ -41,8 +41,9 @@ from rehabdata.kinematics import FiveBar, Serial2R, robot_from_config
 TIMELINE = "time"
 #: Frame fields that are not logged as series: ``t_ns`` is the ``time`` timeline.
 INDEX_FIELDS = ("t_ns",)
-#: Half-width of the channel drawn around a trial's target path [m] when the config has none.
-CHANNEL_HALF_WIDTH_M = 0.02
+#: Half-width of the level-2 channel [m] drawn around a trial's path when neither its
+#: TRIAL_START event nor the session's config tells it (the config's default width, halved).
+CHANNEL_HALF_WIDTH_M = 0.01
 TRAIL_SECONDS = 3.0
 
 # Okabe-Ito palette (colour-blind safe), RGB
@@ -71,6 +72,7 @@ class ReplayInput:
     events: list[dict[str, Any]] = field(default_factory=list)
     robot: FiveBar | Serial2R = field(default_factory=FiveBar)
     name: str = "session"
+    #: the channel's half-width [m] for a level-2 trial whose TRIAL_START event lacks it
     channel_half_width: float = CHANNEL_HALF_WIDTH_M
 
     @property
@@ -94,6 +96,7 @@ class ReplayInput:
             events=[dict(e) for e in events],
             robot=robot_from_config(cfg.robot),
             name=name,
+            channel_half_width=cfg.impedance.channel_width / 2,
         )
 
 
@@ -283,24 +286,56 @@ def log_frames(
     return n
 
 
+def trial_half_widths(
+    columns: Mapping[str, np.ndarray],
+    events: list[dict[str, Any]],
+    default: float = CHANNEL_HALF_WIDTH_M,
+) -> dict[int, float]:
+    """Per trial, the half-width [m] of the channel the controller held it in; 0 where there
+    was none (every level but 2). From the trial's TRIAL_START event (``channel_width``, the
+    full width after the specialist's overrides); for a trial without one (the events a
+    LeRobot dataset's loader derives), ``default`` if the trial's first frame is at level 2."""
+    out: dict[int, float] = {}
+    for e in events:
+        w = (e.get("data") or {}).get("channel_width") if e.get("kind") == "TRIAL_START" else None
+        if isinstance(w, int | float) and math.isfinite(w):
+            out[int(e.get("trial_index", -1))] = max(float(w), 0.0) / 2
+    level = np.asarray(columns[_col("assist_level")]) if _col("assist_level") in columns else None
+    for k, s, _p in _trial_paths(columns):
+        if k not in out:
+            out[k] = default if level is not None and int(level[s]) == 2 else 0.0
+    return out
+
+
 def log_channels(
-    rec, columns: Mapping[str, np.ndarray], t0_ns: int, half_width: float = CHANNEL_HALF_WIDTH_M
+    rec,
+    columns: Mapping[str, np.ndarray],
+    t0_ns: int,
+    half_widths: Mapping[int, float] | None = None,
 ) -> int:
-    """Per trial, the target path and the channel walls, logged at the trial's first frame."""
+    """Per trial, the target path and, where the trial had a channel, its two walls (at the
+    half-widths of :func:`trial_half_widths`), logged at the trial's first frame."""
     rr = _rr()
     trials = _trial_paths(columns)
     if not trials:
         return 0
+    if half_widths is None:
+        half_widths = trial_half_widths(columns, [])
     t_ns = np.asarray(columns[_col("t_ns")], dtype=np.int64)
-    strips, labels = [], []
-    for k, _s, path in trials:
-        left, right = channel_walls(path, half_width)
-        strips += [path, left, right]
-        labels += [f"trial {k} path", f"trial {k} wall", f"trial {k} wall"]
-    first = np.array([s for _k, s, _p in trials])
     gray, green = OKABE_ITO["grey"], OKABE_ITO["green"]
-    colors = [green if i % 3 == 0 else gray for i in range(len(strips))]
-    lengths = np.full(len(trials), 3)
+    strips, labels, colors, lengths = [], [], [], []
+    for k, _s, path in trials:
+        strips.append(path)
+        labels.append(f"trial {k} path")
+        colors.append(green)
+        hw = half_widths.get(k, 0.0)
+        if hw > 0:
+            left, right = channel_walls(path, hw)
+            strips += [left, right]
+            labels += [f"trial {k} wall", f"trial {k} wall"]
+            colors += [gray, gray]
+        lengths.append(len(strips) - sum(lengths))
+    first = np.array([s for _k, s, _p in trials])
     rr.send_columns(
         "world/channel",
         indexes=[rr.TimeColumn(TIMELINE, duration=(t_ns[first] - t0_ns) * 1e-9)],
@@ -421,7 +456,8 @@ def replay(
     t0 = _t0(data.columns)
     log_static(rec, data.robot)
     n = log_frames(rec, data.columns, data.robot, t0)
-    n_trials = log_channels(rec, data.columns, t0, data.channel_half_width)
+    widths = trial_half_widths(data.columns, data.events, data.channel_half_width)
+    n_trials = log_channels(rec, data.columns, t0, widths)
     n_events = log_events(rec, data.events, t0)
     if save is not None and recording is None:
         rec.flush()
@@ -576,4 +612,5 @@ def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
         events=events,
         robot=robot_from_config(cfg.robot),
         name=f"{folder.parent.name}/{folder.name}",
+        channel_half_width=cfg.impedance.channel_width / 2,
     )

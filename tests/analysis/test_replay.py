@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -162,3 +163,47 @@ def test_missing_and_corrupt_sessions_are_clear_errors(tmp_path, capsys):
 
 def test_blueprint_builds():
     assert R.build_blueprint() is not None
+
+
+def _distance_to_polyline(p: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Distance of each point of ``p`` (N, 2) to the polyline ``path`` (K, 2)."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(
+        np.einsum("nkj,kj->nk", p[:, None] - a, ab) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1
+    )
+    near = a + t[..., None] * ab
+    return np.linalg.norm(p[:, None] - near, axis=2).min(1)
+
+
+def test_the_channel_walls_are_each_trials_own_and_only_where_it_had_a_channel(tmp_path):
+    fr = demo_frames(int(16 * 250), assist_level=2, trial_s=3.0)
+    trials = sorted(set(fr["trial_index"][fr["trial_index"] >= 0].tolist()))
+    assert len(trials) >= 3
+    events = demo_events(fr)
+    # the second trial: level 2 with a specialist's 3 cm channel; the third: level 3 (none);
+    # the others carry no width (no event, or a dataset's derived events): the config's
+    for e in events:
+        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[1]:
+            e["data"] = {"level": 2, "channel_width": 0.03}
+        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[2]:
+            e["data"] = {"level": 3, "channel_width": 0.0}
+    fr["assist_level"][fr["trial_index"] == trials[2]] = 3
+    c = Config()
+    cfg = dataclasses.replace(c, impedance=dataclasses.replace(c.impedance, channel_width=0.014))
+    data = R.ReplayInput.from_frames(fr, events, cfg)
+    rrd = tmp_path / "walls.rrd"
+    R.replay(data, save=rrd)
+    _, rows = read_column(rrd, "world/channel", "LineStrips2D:strips")
+    assert len(rows) == len(trials)
+    for k, strips in zip(trials, rows, strict=True):
+        path = np.array(strips[0])
+        walls = [np.array(s) for s in strips[1:]]
+        want = {trials[1]: 0.015, trials[2]: None}.get(k, 0.007)
+        if want is None:
+            assert walls == [], k
+            continue
+        assert len(walls) == 2, k
+        for w in walls:  # the walls' points lie at the half-width from the path
+            d = _distance_to_polyline(w, path)
+            np.testing.assert_allclose(np.median(d), want, rtol=0.05)
