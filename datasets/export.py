@@ -11,7 +11,7 @@ from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
 from rehabdata.recorders.manifest import read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
-from rehabdata.recorders.session_writer import TrialSplitter, default_task
+from rehabdata.recorders.session_writer import TrialSplitter, trial_task
 
 
 class ExportError(UserError):
@@ -56,7 +56,7 @@ def export_lerobot(
         if last is not None:
             trials.append(last)
         for t in trials:
-            writer.add_episode(t, default_task(int(t["exercise_id"][0]), plan))
+            writer.add_episode(t, trial_task(t, plan))
         per_session.append(
             {
                 "session": str(mcap.parent),

@@ -23,23 +23,34 @@ MCAP_NAME = "session.mcap"
 LEROBOT_DIR = "lerobot"
 
 
-def default_task(exercise_id: int, plan: dict[str, Any] | None = None) -> str:
-    """The task string of an exercise: its name from the exercise registry or the plan."""
+def default_task(
+    exercise_id: int, plan: dict[str, Any] | None = None, level: int | None = None
+) -> str:
+    """The task string of an exercise: its name from the exercise registry (or the plan), and
+    the assistance level (0, off, to 4) when known: ``"centre_out, level 2"``;
+    ``"exercise <id>"`` for an id nobody knows."""
     name = None
-    try:  # the exercise registry (issue 5) when it exists
-        from rehabdata.exercises import EXERCISES  # type: ignore[attr-defined]
+    try:
+        from rehabdata.exercises import EXERCISES  # name -> id
 
-        ex = EXERCISES.get(int(exercise_id)) if isinstance(EXERCISES, dict) else None
-        if ex is not None:
-            name = getattr(ex, "task", None) or getattr(ex, "name", None) or str(ex)
-    except Exception:  # noqa: BLE001 - the registry is optional
+        name = next((n for n, i in EXERCISES.items() if i == int(exercise_id) and i), None)
+    except Exception:  # noqa: BLE001 - a bare install still names tasks
         name = None
     if name is None and plan:
         names = plan.get("exercise_names") or {}
         name = names.get(str(int(exercise_id))) or names.get(int(exercise_id))
         if name is None and plan.get("exercise"):
             name = str(plan["exercise"])
-    return str(name) if name else f"exercise {int(exercise_id)}"
+    text = str(name) if name else f"exercise {int(exercise_id)}"
+    return f"{text}, level {int(level)}" if level in (0, 1, 2, 3, 4) else text
+
+
+def trial_task(trial: np.ndarray, plan: dict[str, Any] | None = None) -> str:
+    """:func:`default_task` of one trial's frames: its exercise, and the assistance level most
+    of its frames were at."""
+    levels = np.asarray(trial["assist_level"], dtype=np.int64)
+    level = int(np.bincount(levels[levels >= 0]).argmax()) if (levels >= 0).any() else None
+    return default_task(int(trial["exercise_id"][0]), plan, level)
 
 
 def _after(started_utc: str, seconds: float) -> str:
@@ -110,7 +121,7 @@ class SessionWriter:
         lerobot: bool = True,
         json_frames: bool = True,
         fsync: bool = True,
-        task_for: Callable[[int], str] | None = None,
+        task_for: Callable[[np.ndarray], str] | None = None,
         started_utc: str | None = None,
         flush_period_s: float = 0.75,
     ) -> None:
@@ -143,7 +154,7 @@ class SessionWriter:
             if lerobot
             else None
         )
-        self.task_for = task_for or (lambda ex: default_task(ex, self.plan))
+        self.task_for = task_for or (lambda trial: trial_task(trial, self.plan))
         self.splitter = TrialSplitter()
         self.trials = 0
         self.ring_overflows = 0
@@ -163,7 +174,7 @@ class SessionWriter:
     def _episode(self, trial: np.ndarray) -> None:
         self.trials += 1
         if self.lerobot is not None:
-            self.lerobot.add_episode(trial, self.task_for(int(trial["exercise_id"][0])))
+            self.lerobot.add_episode(trial, self.task_for(trial))
 
     def write_event(self, event: dict[str, Any]) -> None:
         self.mcap.write_event(event)

@@ -37,7 +37,18 @@ def test_export_two_sessions(tmp_path, capsys):
         np.testing.assert_array_equal(hp, t["hand_pos"])
         assert tab.column("index").to_numpy()[0] == sum(len(x) for x in expected[:k])
     tasks = pq.read_table(out / "meta/tasks.parquet").to_pandas()
-    assert len(tasks) == 2  # two exercises
+    # one task per exercise (1 centre_out, 2 circle) and the level most of a trial's frames had
+    names = {1: "centre_out", 2: "circle"}
+    want = set()
+    for t in expected:
+        level = int(np.bincount(t["assist_level"].astype(int)).argmax())
+        want.add(f"{names[int(t['exercise_id'][0])]}, level {level}")
+    assert set(tasks.index) == want
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
+    assert [list(x) for x in eps["tasks"]] == [
+        [f"{names[int(t['exercise_id'][0])]}, level {np.bincount(t['assist_level']).argmax()}"]
+        for t in expected
+    ]
     with pytest.raises(ExportError, match="exists"):
         export_lerobot([fa], out)
     assert main(["export", "lerobot", str(fa), "--out", str(out)]) == 2
