@@ -27,7 +27,7 @@ def _plan(args: argparse.Namespace) -> dict:
         plan.setdefault("file", str(path))
         return plan
     if args.exercise is None or args.seconds is None:
-        raise UserError("give --plan FILE, or --exercise E --level N --seconds S")
+        raise UserError("give --plan FILE, or --exercise E --seconds S (and --level N, default 2)")
     if args.seconds <= 0:
         raise UserError(f"--seconds {args.seconds} must be positive")
     return {"exercise": args.exercise, "level": args.level, "seconds": args.seconds}
@@ -111,7 +111,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plan", metavar="FILE", help="TOML session plan (e.g. plans/home-week1.toml)")
     p.add_argument("--exercise", help="exercise name, e.g. centre_out, square, circle")
     p.add_argument("--level", type=int, default=2, help="assistance level 0..4 (default 2)")
-    p.add_argument("--seconds", type=float, help="session length in seconds")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        help="session length in seconds (a trial under way when it is reached is finished)",
+    )
     p.add_argument("--data", required=True, metavar="DIR", help="data folder (DATA)")
     p.add_argument("--session-id", help="session id (default: UTC time + random suffix)")
     p.add_argument("--realtime", action="store_true", help="wall-clock pacing (default virtual)")
