@@ -447,9 +447,7 @@ def replay(
     t_start = time.perf_counter()
     rec = recording or rr.RecordingStream(f"rehabdata/{data.name}")
     if save is not None:
-        save = Path(save)
-        if save.parent and not save.parent.exists():
-            raise ReplayError(f"{save}: folder {save.parent} does not exist")
+        save = check_save_path(save)
         rec.save(save, default_blueprint=build_blueprint())
     elif spawn:
         rec.spawn(default_blueprint=build_blueprint())
@@ -577,6 +575,19 @@ def _load(folder: Path, source: str) -> tuple[Any, list[dict[str, Any]], dict]:
     return s.frames, _events_records(s.events), dict(getattr(s, "meta", {}) or {})
 
 
+def check_save_path(save: str | Path) -> Path:
+    """The .rrd file a replay may write: an .rrd (so never a session's own files, such as its
+    session.mcap or manifest.json), in a folder that exists; an existing .rrd is replaced."""
+    save = Path(save)
+    if save.suffix != ".rrd":
+        raise ReplayError(f"{save}: a replay is saved as an .rrd file")
+    if save.is_dir():
+        raise ReplayError(f"{save}: is a folder; give the .rrd file to write")
+    if save.parent and not save.parent.exists():
+        raise ReplayError(f"{save}: folder {save.parent} does not exist")
+    return save
+
+
 def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
     """Session folder (or its session.mcap) -> :class:`ReplayInput`.
 
@@ -589,6 +600,8 @@ def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
         raise ReplayError(f"source must be mcap or lerobot, not {source!r}")
     if not session.exists():
         raise ReplayError(f"{session}: no such session folder or file")
+    if session.is_file() and session.name != "session.mcap":
+        raise ReplayError(f"{session}: a file, not a session folder (or its session.mcap)")
     folder = session.parent if session.is_file() else session
     if not (folder / "session.mcap").exists() and not (folder / "lerobot").exists():
         raise ReplayError(f"{folder}: not a session folder (no session.mcap or lerobot/)")

@@ -30,6 +30,7 @@ from sqlalchemy import (
     insert,
     select,
 )
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 
 from rehabdata.errors import UserError
@@ -154,6 +155,17 @@ def session_folders(data_dir: str | Path) -> list[Path]:
     return out
 
 
+def existing_data_dir(path: str | Path) -> Path:
+    """A data folder given on the command line, which must exist (a mistyped one would be
+    created empty and reported as holding no sessions)."""
+    d = Path(path)
+    if not d.exists():
+        raise CatalogError(f"{d}: no such data folder")
+    if not d.is_dir():
+        raise CatalogError(f"{d}: a file, not a data folder")
+    return d
+
+
 class Catalog:
     """The session catalog (see module doc and docs/metrics.md)."""
 
@@ -170,7 +182,10 @@ class Catalog:
                 d.mkdir(parents=True, exist_ok=True)
                 url = f"sqlite:///{d / CATALOG_FILE}"
         self.url = url
-        self.engine = create_engine(url, future=True)
+        try:
+            self.engine = create_engine(url, future=True)
+        except SQLAlchemyError as e:  # an unknown scheme, a driver not installed
+            raise CatalogError(f"{url}: cannot open this catalog ({e})") from None
         if url.startswith("sqlite"):
 
             @event.listens_for(self.engine, "connect")
@@ -180,7 +195,12 @@ class Catalog:
                 cur.execute("PRAGMA synchronous=NORMAL")
                 cur.close()
 
-        Base.metadata.create_all(self.engine)
+        try:
+            Base.metadata.create_all(self.engine)
+        except SQLAlchemyError as e:  # not a database, a folder where the file goes, ...
+            self.engine.dispose()
+            why = getattr(e, "orig", None) or e
+            raise CatalogError(f"{url}: not a catalog this can open ({why})") from None
 
     def close(self) -> None:
         self.engine.dispose()

@@ -73,7 +73,8 @@ PURSUIT_JUMP_M = 5e-3
 
 
 class FaultSpecError(UserError):
-    """An --inject SPEC cannot be parsed."""
+    """A fault-injection SPEC (``rehab link-test --inject``, ``rehab run --faults``) cannot be
+    parsed."""
 
 
 @dataclass
@@ -140,7 +141,7 @@ def parse_faults(spec: str | None) -> FaultSpec:
                 setattr(fs, name, v)
         except ValueError as e:
             raise FaultSpecError(
-                f"--inject {spec!r}: bad item {item!r} ({e}); expected e.g. "
+                f"fault spec {spec!r}: bad item {item!r} ({e}); expected e.g. "
                 "bitflip=1e-3,drop=1e-3,delay=1e-3,disconnect@3,reset@5,stuck_encoder@2,"
                 "imu_saturation@4 (rates in [0, 1], times in seconds)"
             ) from None

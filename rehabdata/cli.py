@@ -103,6 +103,18 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         sys.stderr.write(f"rehab: error: {e}\n")
         return 2
+    except OSError as e:
+        # a path the user gave that cannot be made, read or written (a file where a folder
+        # goes, a folder that cannot be created, no permission): one line, as for a UserError;
+        # an OSError that names no file is not the user's, and keeps its traceback
+        if e.filename is None:
+            raise
+        where = f"{e.filename}" + (f" -> {e.filename2}" if e.filename2 else "")
+        why = e.strerror or str(e)
+        if isinstance(e, FileExistsError) and os.path.isfile(e.filename):
+            why = "is a file, not a folder"  # (a folder made where a file is)
+        sys.stderr.write(f"rehab: error: {where}: {why}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write("rehab: interrupted\n")
         return 130

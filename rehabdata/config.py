@@ -561,6 +561,12 @@ def _cross_check(cfg: Config) -> None:
         )
     if r.model == "fivebar" and r.mount != "tabletop":
         raise ConfigError(f"robot.mount = {r.mount!r}: the five-bar is only table-top")
+    pin = cfg.app.pin
+    if len(pin) < 4 or pin != pin.strip() or any(c.isspace() for c in pin):
+        raise ConfigError(
+            f"app.pin = {pin!r}: give 4 or more characters without spaces (it guards the "
+            "specialist tab)"
+        )
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:

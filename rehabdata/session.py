@@ -173,12 +173,29 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
     ``[[block]]``) as it is, or one block from ``exercise``/``level``/``seconds``."""
     if "block" in plan:
         return {k: v for k, v in plan.items() if k != "file"}
-    block = {"exercise": plan.get("exercise", "centre_out"), "level": int(plan.get("level", 3))}
-    if plan.get("seconds") is not None:
-        block["seconds"] = float(plan["seconds"])
-    if plan.get("repetitions") is not None:
-        block["repetitions"] = int(plan["repetitions"])
-    return {"name": f"{block['exercise']} level {block['level']}", "block": [block]}
+    where = plan.get("file", "plan")
+    unknown = sorted(set(plan) - _FLAT_PLAN_KEYS)
+    if unknown:
+        hint = " (a plan's blocks are [[block]] tables)" if "blocks" in unknown else ""
+        raise UserError(
+            f"{where}: unknown key {unknown[0]!r}{hint}; a one-block plan has "
+            f"{', '.join(sorted(_FLAT_PLAN_KEYS - {'file'}))}"
+        )
+    try:
+        block = {"exercise": str(plan.get("exercise", "centre_out")),
+                 "level": int(plan.get("level", 3))}  # fmt: skip
+        if plan.get("seconds") is not None:
+            block["seconds"] = float(plan["seconds"])
+        if plan.get("repetitions") is not None:
+            block["repetitions"] = int(plan["repetitions"])
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{where}: a value of the wrong type ({e})") from None
+    name = str(plan.get("name") or f"{block['exercise']} level {block['level']}")
+    return {"name": name, "block": [block]}
+
+
+#: the keys of a one-block ``rehab record`` plan (``file``: where it was read from)
+_FLAT_PLAN_KEYS = frozenset({"exercise", "level", "seconds", "repetitions", "name", "file"})
 
 
 class SimSessionController:

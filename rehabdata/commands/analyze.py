@@ -16,8 +16,8 @@ def _analyze(args: argparse.Namespace) -> dict:
     path = Path(args.session)
     s = load_session(path, source=args.source)
     result = analyze_session(s)
-    folder = path.parent if path.is_file() else path
-    data = Path(args.data) if args.data else folder.parent.parent
+    folder = (path.parent if path.is_file() else path).resolve()
+    data = Path(args.data) if args.data else folder.parent.parent  # DATA/<patient>/<session>
     if not args.no_store:
         cat = Catalog(data)
         cat.index(data, analyse=False) if not _known(cat, result["session_id"]) else None
@@ -54,7 +54,11 @@ def _render(result: dict, args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("analyze", help="metrics and scores of one session (stored in the catalog)")
     p.add_argument("session", metavar="SESSION", help="session folder or session.mcap")
-    p.add_argument("--data", metavar="DIR", help="data folder of the catalog (default: DATA/)")
+    p.add_argument(
+        "--data",
+        metavar="DIR",
+        help="data folder of the catalog (default: DATA/ of DATA/<patient>/<session>)",
+    )
     p.add_argument("--source", choices=("auto", "mcap", "lerobot"), default="auto")
     p.add_argument("--no-store", action="store_true", help="do not write to the catalog")
     add_json(p)

@@ -13,6 +13,7 @@ import argparse
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from rehabdata.cli import add_json
 from rehabdata.errors import UserError
@@ -27,6 +28,13 @@ def _app(args: argparse.Namespace) -> dict:
         raise UserError("only --sim is available here: a hardware session needs a board URL")
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port} must be in [0, 65535]")
+    from rehabdata.recorders.manifest import validate_patient_id
+
+    validate_patient_id(args.patient)  # (before any folder is made for it)
+    data = Path(args.data)
+    if data.exists() and not data.is_dir():
+        raise UserError(f"{data}: a file, not a data folder")
+    (data / args.patient).mkdir(parents=True, exist_ok=True)  # (one that cannot be made: now)
     cfg = load_config(args.config)
     backend = SessionBackend(
         cfg, args.data, args.patient, plan_file=args.plan, sim=True, seed=args.seed,

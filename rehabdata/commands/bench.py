@@ -22,6 +22,7 @@ import numpy as np
 
 from rehabdata.cli import add_json
 from rehabdata.config import Config, load_config
+from rehabdata.errors import UserError
 from rehabdata.estimation import JointKalman, JointNoise, rest_bias
 
 
@@ -168,6 +169,8 @@ def step_costs(noise: JointNoise, dt: float, angle: np.ndarray, tan: np.ndarray)
 
 
 def _estimator(args: argparse.Namespace) -> dict[str, Any]:
+    if not 1.0 <= args.seconds <= 3600.0:  # (NaN fails too)
+        raise UserError(f"--seconds {args.seconds:g}: must be in [1, 3600]")
     return score_estimator(load_config(args.config), seconds=args.seconds, seed=args.seed)
 
 

@@ -8,8 +8,9 @@ from rehabdata.cli import add_json
 
 
 def _index(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import Catalog
+    from rehabdata.datasets.catalog import Catalog, existing_data_dir
 
+    existing_data_dir(args.data)
     cat = Catalog(args.catalog or args.data)
     return cat.index(args.data, progress=not args.json)
 
@@ -23,8 +24,10 @@ def _render_index(r: dict, args: argparse.Namespace) -> None:
 
 
 def _list(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import Catalog
+    from rehabdata.datasets.catalog import Catalog, existing_data_dir
 
+    if args.catalog is None:
+        existing_data_dir(args.data)
     cat = Catalog(args.catalog or args.data)
     return {"patients": cat.patients(), "sessions": cat.sessions(args.patient)}
 

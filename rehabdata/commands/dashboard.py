@@ -37,6 +37,8 @@ def make_server(site: Path, port: int) -> http.server.ThreadingHTTPServer:
             sys.stderr.write(f"{self.address_string()} {fmt % args}\n")
 
     handler = functools.partial(Quiet, directory=str(site))
+    if not 0 <= port <= 65535:
+        raise DashboardError(f"--port {port}: must be in 0-65535")
     try:
         return http.server.ThreadingHTTPServer((HOST, port), handler)
     except OSError as e:

@@ -24,12 +24,19 @@ from rehabdata.schema import Fault
 
 
 def _hold_loop(
-    board: Any, seconds: float, rate: float, kp: float, kd: float, bias: float
+    board: Any,
+    seconds: float,
+    rate: float,
+    kp: float,
+    kd: float,
+    bias: float,
+    max_tau: float = math.inf,
 ) -> dict[str, Any]:
     """Absolute-deadline loop (sleep only: the emulator thread needs the GIL).
 
     Holds the start pose with a joint PD plus a constant ``bias`` torque, so the torque is never
-    exactly zero and the watchdog measurement means something.
+    exactly zero and the watchdog measurement means something; each joint's torque is clipped
+    to ``max_tau`` (the config's ``safety.max_joint_torque``).
     """
     from rehabdata.drivers.protocol import Status
 
@@ -67,10 +74,9 @@ def _hold_loop(
                 qd = ((q[0] - q_prev[0]) / dt, (q[1] - q_prev[1]) / dt)
             if s.rx_ns != t_prev:
                 q_prev, t_prev = q, s.rx_ns
-            tau = (
-                bias + kp * (q_hold[0] - q[0]) - kd * qd[0],
-                bias + kp * (q_hold[1] - q[1]) - kd * qd[1],
-            )
+            t0 = bias + kp * (q_hold[0] - q[0]) - kd * qd[0]
+            t1 = bias + kp * (q_hold[1] - q[1]) - kd * qd[1]
+            tau = (min(max(t0, -max_tau), max_tau), min(max(t1, -max_tau), max_tau))
         board.send_torque(tau, True)
         ticks += 1
         t_next += period_ns
@@ -113,6 +119,12 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         raise UserError(f"--rate {args.rate}: must be in [10, 2000] Hz")
     cfg = load_config(args.config)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=args.rate))
+    limit = cfg.safety.max_joint_torque
+    for name, v, hi in (("--kp", args.kp, 50.0), ("--kd", args.kd, 5.0)):
+        if not 0.0 <= v <= hi:  # (NaN fails too)
+            raise UserError(f"{name} {v:g}: must be in [0, {hi:g}]")
+    if not abs(args.bias) <= limit:
+        raise UserError(f"--bias {args.bias:g}: must be within +-{limit:g} N m (safety limit)")
     faults = parse_faults(args.inject)
     old_policy = _realtime() if cfg.control.realtime and not args.no_realtime else None
     old_switch = sys.getswitchinterval()
@@ -151,7 +163,7 @@ def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -
         info = board.open()
         board.zero()
         kp, kd, bias = (0.0, 0.0, 0.0) if args.zero_torque else (args.kp, args.kd, args.bias)
-        loop = _hold_loop(board, args.seconds, args.rate, kp, kd, bias)
+        loop = _hold_loop(board, args.seconds, args.rate, kp, kd, bias, cfg.safety.max_joint_torque)
         rep = emu.pause() if emu is not None else None  # no more states; drain the wire
         # until nothing has come for 50 ms (at least 0.1 s, at most 2 s: a host that stalls
         # this process must not leave a state counted as lost in the pipe)

@@ -11,8 +11,9 @@ from rehabdata.errors import UserError
 def _progress(args: argparse.Namespace) -> dict:
     from rehabdata.analysis.progress import patient_progress
     from rehabdata.config import load_config
-    from rehabdata.datasets.catalog import Catalog
+    from rehabdata.datasets.catalog import Catalog, existing_data_dir
 
+    existing_data_dir(args.data)
     cat = Catalog(args.catalog or args.data)
     report = cat.index(args.data, progress=not args.json)
     if not any(p["patient_id"] == args.patient for p in cat.patients()):

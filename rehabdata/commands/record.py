@@ -22,15 +22,20 @@ def _plan(args: argparse.Namespace) -> dict:
             plan = tomllib.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise UserError(f"{path}: no such plan file") from None
+        except IsADirectoryError:
+            raise UserError(f"{path}: a folder, not a plan file") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise UserError(f"{path}: not a valid TOML plan: {e}") from None
+        if args.exercise is not None or args.seconds is not None or args.level is not None:
+            raise UserError("give either --plan FILE or --exercise/--level/--seconds, not both")
         plan.setdefault("file", str(path))
         return plan
     if args.exercise is None or args.seconds is None:
         raise UserError("give --plan FILE, or --exercise E --seconds S (and --level N, default 2)")
     if args.seconds <= 0:
         raise UserError(f"--seconds {args.seconds} must be positive")
-    return {"exercise": args.exercise, "level": args.level, "seconds": args.seconds}
+    level = 2 if args.level is None else args.level
+    return {"exercise": args.exercise, "level": level, "seconds": args.seconds}
 
 
 def _check_plan(cfg, plan: dict, patient_model: str) -> float:
@@ -64,6 +69,10 @@ def _record(args: argparse.Namespace) -> dict:
     cfg = load_config(args.config)
     plan = _plan(args)
     expected_s = _check_plan(cfg, plan, args.patient_model)
+    data = Path(args.data)
+    if data.exists() and not data.is_dir():
+        raise UserError(f"{data}: a file, not a data folder")
+    (data / args.patient).mkdir(parents=True, exist_ok=True)  # (one that cannot be made: now)
     if args.session_id:
         session_folder(args.data, args.patient, args.session_id)  # refuse early
     total = int(expected_s * cfg.control.rate_hz)
@@ -110,7 +119,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patient", required=True, help="pseudonymous patient id, e.g. P001")
     p.add_argument("--plan", metavar="FILE", help="TOML session plan (e.g. plans/home-week1.toml)")
     p.add_argument("--exercise", help="exercise name, e.g. centre_out, square, circle")
-    p.add_argument("--level", type=int, default=2, help="assistance level 0..4 (default 2)")
+    p.add_argument("--level", type=int, help="assistance level 1..4 (default 2)")
     p.add_argument(
         "--seconds",
         type=float,

@@ -9,8 +9,15 @@ from rehabdata.cli import add_json
 
 
 def _replay(args: argparse.Namespace) -> dict:
-    from rehabdata.analysis.replay import ReplayError, load_replay_input, replay
+    from rehabdata.analysis.replay import (
+        ReplayError,
+        check_save_path,
+        load_replay_input,
+        replay,
+    )
 
+    if args.save is not None:
+        check_save_path(args.save)
     data = load_replay_input(args.session, source=args.source)
     print(f"replaying {data.name}: {data.n_frames} frames from {args.source}", file=sys.stderr)
     if args.save is None:
@@ -32,7 +39,11 @@ def _render(result: dict, args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="replay a recorded session in the Rerun viewer or an .rrd")
     p.add_argument("session", metavar="SESSION", help="session folder (DATA/<patient>/<session>)")
-    p.add_argument("--save", metavar="FILE.rrd", help="write an .rrd instead of opening a viewer")
+    p.add_argument(
+        "--save",
+        metavar="FILE.rrd",
+        help="write an .rrd file instead of opening a viewer (an existing .rrd is replaced)",
+    )
     p.add_argument(
         "--source",
         choices=("mcap", "lerobot"),

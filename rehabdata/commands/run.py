@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -33,6 +34,9 @@ from rehabdata.loop import (
     timing_summary,
 )
 from rehabdata.ring import LoopShm
+
+#: the longest run ``rehab run`` takes (a day)
+MAX_RUN_SECONDS = 86400.0
 
 TIMING_KEYS = (
     "rate_hz_achieved",
@@ -227,6 +231,15 @@ def run_sim(
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.sim:
         raise UserError("only --sim is supported so far: add --sim to run on the simulator")
+    if args.seconds is not None and not 0 < args.seconds <= MAX_RUN_SECONDS:
+        raise UserError(f"--seconds {args.seconds:g} is out of range (0, {MAX_RUN_SECONDS:g}]")
+    if args.cpu is not None and args.cpu not in (-1, -2):
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        if args.cpu < 0 or (cpus and args.cpu not in cpus):
+            raise UserError(
+                f"--cpu {args.cpu}: not a CPU this process may use ({cpus}; -1: the last, -2: "
+                "no pinning)"
+            )
     cfg = with_rate(load_config(args.config), args.rate)
     plan, expected_s = _plan_dict(args, cfg)
     controller = controller_spec(args, cfg, plan)
@@ -240,7 +253,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         virtual=args.virtual,
         faults=args.faults,
         seed=args.seed,
-        cpu=None if args.cpu is None or args.cpu < -1 else args.cpu,
+        cpu=None if args.cpu is None or args.cpu == -2 else args.cpu,
         progress=not args.json,
         sections=args.sections,
     )

@@ -161,6 +161,22 @@ def test_missing_and_corrupt_sessions_are_clear_errors(tmp_path, capsys):
     assert "not a session folder" in capsys.readouterr().err
 
 
+def test_a_replay_never_writes_over_a_sessions_files(session, tmp_path, capsys):
+    mcap = session / "session.mcap"
+    before = mcap.read_bytes()
+    for target in (mcap, session / "manifest.json", tmp_path / "out.txt", tmp_path):
+        assert cli.main(["replay", str(session), "--save", str(target)]) == 2, target
+        err = capsys.readouterr().err
+        assert err.startswith("rehab: error:") and err.count("\n") == 1 and str(target) in err
+    assert mcap.read_bytes() == before
+    assert not (tmp_path / "out.txt").exists()
+    # a plain file is named as what is wrong, not its folder
+    f = tmp_path / "notes.txt"
+    f.write_text("x")
+    assert cli.main(["replay", str(f), "--save", str(tmp_path / "x.rrd")]) == 2
+    assert f"{f}: a file, not a session folder" in capsys.readouterr().err
+
+
 def test_blueprint_builds():
     assert R.build_blueprint() is not None
 

@@ -84,6 +84,9 @@ def test_workspace_json_is_one_object():
         (["workspace", "serial2r", "--mount", "ceiling"], "--mount"),
         (["workspace", "fivebar", "--config", "/nonexistent/x.toml"], "no such config file"),
         (["config", "check", "/nonexistent/x.toml"], "no such config file"),
+        (["bench", "estimator", "--seconds", "nan"], "--seconds nan"),
+        (["bench", "estimator", "--seconds", "0"], "--seconds 0"),
+        (["dashboard", "--data", ".", "--serve", "--port", "99999"], "--port 99999"),
     ],
 )
 def test_user_mistakes_exit_2_with_one_line(args, needle, capsys):
@@ -96,3 +99,43 @@ def test_user_mistakes_exit_2_with_one_line(args, needle, capsys):
     assert len(err.strip().splitlines()) == 1, err
     assert needle in err
     assert "Traceback" not in err
+
+
+def test_a_file_given_as_a_folder_is_one_line_and_stays_as_it_was(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("keep me")
+    for args in (
+        ["workspace", "serial2r", "--out", str(f)],
+        ["record", "--sim", "--patient", "P001", "--exercise", "centre_out", "--seconds", "3",
+         "--data", str(f)],
+    ):  # fmt: skip
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("rehab: error:") and err.count("\n") == 1, err
+        assert str(f) in err and "Traceback" not in err
+    assert f.read_text() == "keep me"
+
+
+@pytest.mark.parametrize(
+    "text,extra,needle",
+    [
+        ('exercise = "centre_out"\nseconds = 3\nlevle = 4\n', [], "unknown key 'levle'"),
+        ('[[blocks]]\nexercise = "centre_out"\nseconds = 3\n', [], "[[block]]"),
+        ('exercise = "centre_out"\nseconds = 3\nlevel = "x"\n', [], "wrong type"),
+        ('exercise = "centre_out"\nseconds = 3\n', ["--exercise", "circle"], "not both"),
+        ('exercise = "centre_out"\nseconds = 3\n', ["--level", "4"], "not both"),
+        (None, [], "a folder, not a plan file"),
+    ],
+)
+def test_record_refuses_a_plan_it_would_misread(tmp_path, capsys, text, extra, needle):
+    plan = tmp_path / "plan.toml"
+    if text is None:
+        plan.mkdir()
+    else:
+        plan.write_text(text)
+    data = tmp_path / "data"
+    args = ["record", "--sim", "--patient", "P001", "--plan", str(plan), "--data", str(data)]
+    assert main([*args, *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rehab: error:") and err.count("\n") == 1 and needle in err, err
+    assert not data.exists()  # nothing recorded, no folder made

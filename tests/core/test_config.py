@@ -56,6 +56,9 @@ def test_serial2r_defaults():
         ({"robot": {"stop_min_deg": 80.0, "stop_max_deg": 90.0}}, None),
         ({"robot": {"mount": "vertical"}}, "robot.mount"),
         ({"robot": 3}, "robot"),
+        ({"app": {"pin": ""}}, "app.pin"),  # an empty PIN would let anyone in
+        ({"app": {"pin": "12 34"}}, "app.pin"),
+        ({"app": {"pin": "0000"}}, None),
     ],
 )
 def test_bad_values_name_the_key(data, needle):

@@ -39,6 +39,24 @@ def test_run_rejects_a_bad_exercise_before_starting():
     assert out.stdout == ""
 
 
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--seconds", "nan"], "--seconds nan"),
+        (["--seconds", "1e12"], "--seconds"),
+        (["--cpu", "99"], "--cpu 99"),
+        (["--cpu", "-7"], "--cpu -7"),
+        (["--faults", "bogus=1", "--seconds", "1"], "fault spec 'bogus=1'"),
+    ],
+)
+def test_run_refuses_bad_options_in_one_line_before_starting(args, needle, capsys):
+    from rehabdata.cli import main
+
+    assert main(["run", "--sim", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+
+
 def test_run_sections_times_each_part_of_the_tick():
     """``--sections``: median, p99 and mean of each section of the tick, in order, and the
     whole tick; the parts add up to the whole (the medians of parts need not, their means do)."""

@@ -90,3 +90,47 @@ def test_cli_index_and_list(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert len(out["trials"]) == 8 and "stored_in" in out
     assert main(["analyze", str(tmp_path / "missing"), "--json"]) == 2
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("where", ["session", "patient"])
+def test_analyze_of_a_relative_path_stores_in_the_data_folders_catalog(
+    tmp_path, capsys, monkeypatch, where
+):
+    _write(tmp_path, "P001", 0)
+    folder = tmp_path / "P001" / "20260101T100000-abcdef"
+    if where == "session":
+        monkeypatch.chdir(folder)
+        arg = "."
+    else:
+        monkeypatch.chdir(folder.parent)
+        arg = folder.name
+    assert main(["analyze", arg, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert str(tmp_path / "catalog.sqlite") in out["stored_in"]
+    assert not (folder / "catalog.sqlite").exists()
+    assert not (folder.parent / "catalog.sqlite").exists()
+
+
+def test_a_mistyped_or_broken_catalog_is_one_line_and_nothing_is_created(tmp_path, capsys):
+    missing = tmp_path / "nope"
+    garbage = tmp_path / "garb"
+    garbage.mkdir()
+    (garbage / "catalog.sqlite").write_bytes(b"this is not a database" * 100)
+    folder_db = tmp_path / "dirdb"
+    (folder_db / "catalog.sqlite").mkdir(parents=True)
+    cases = [
+        (["catalog", "list", "--data", str(missing)], "no such data folder"),
+        (["catalog", "index", str(missing)], "no such data folder"),
+        (["progress", "--patient", "P001", "--data", str(missing)], "no such data folder"),
+        (["catalog", "list", "--data", str(garbage)], "not a catalog"),
+        (["catalog", "list", "--data", str(folder_db)], "not a catalog"),
+        (["catalog", "list", "--catalog", "nosuchdb://x/y"], "cannot open this catalog"),
+    ]
+    for args, needle in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("rehab: error:") and err.count("\n") == 1, (args, err)
+        assert needle in err, (args, err)
+    assert not missing.exists()
+    assert (garbage / "catalog.sqlite").read_bytes() == b"this is not a database" * 100

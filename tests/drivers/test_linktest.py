@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from rehabdata.cli import main
@@ -63,5 +64,43 @@ def test_bad_arguments_are_one_line_errors(capsys) -> None:
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "boom" in err
     assert main(["link-test", "--sim", "--seconds", "-1"]) == 2
+    capsys.readouterr()
+    for bad in (["--kp", "-100"], ["--kp", "nan"], ["--kd", "-1"], ["--bias", "1e6"]):
+        assert main(["link-test", "--sim", "--seconds", "1", *bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and bad[0] in err, err
     assert main(["link-test", "--port", "/nonexistent/ttyACM7", "--seconds", "1"]) == 2
     assert "/nonexistent/ttyACM7" in capsys.readouterr().err
+
+
+def test_the_hold_loop_never_sends_more_than_the_torque_limit() -> None:
+    """Against a board whose joints sit far from the held pose, the PD would ask for
+    kp * 3 rad; what is sent is clipped to the limit on each joint."""
+    import types
+
+    from rehabdata.commands.linktest import _hold_loop
+    from rehabdata.drivers.protocol import Status
+
+    class Board:
+        offsets, faults = (0.0, 0.0), 0
+        link = types.SimpleNamespace(connected=True)
+
+        def __init__(self):
+            self.sent, self.k = [], 0
+
+        def latest(self):
+            self.k += 1
+            return types.SimpleNamespace(status=Status.ZEROED, rx_ns=self.k)
+
+        def joint_angles(self, s):
+            return (0.0, 0.0) if s.rx_ns == 1 else (3.0, -3.0)  # held at 0, then far off
+
+        def send_torque(self, tau, enable):
+            self.sent.append(tau)
+
+    b = Board()
+    _hold_loop(b, 0.2, 250.0, kp=50.0, kd=0.0, bias=0.5, max_tau=4.0)
+    sent = np.array(b.sent[2:])
+    assert len(sent) > 10
+    np.testing.assert_array_equal(sent[:, 0], -4.0)  # 0.5 - 150 clipped
+    np.testing.assert_array_equal(sent[:, 1], 4.0)  # 0.5 + 150 clipped
