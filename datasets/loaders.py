@@ -94,10 +94,28 @@ def _folder_and_manifest(path: Path) -> tuple[Path, dict[str, Any]]:
     man = folder / "manifest.json"
     if man.is_file():
         try:
-            return folder, json.loads(man.read_text(encoding="utf-8"))
+            m = json.loads(man.read_text(encoding="utf-8"))
         except (OSError, ValueError) as e:
             raise SessionLoadError(f"{man}: unreadable manifest: {e}") from None
+        if not isinstance(m, dict):
+            raise SessionLoadError(
+                f"{man}: not a session manifest (a JSON {type(m).__name__}, not an object)"
+            )
+        return folder, m
     return folder, {}
+
+
+def _read_parquet(path: Path) -> Any:
+    """``pyarrow.parquet.read_table``, an unreadable file being one :class:`SessionLoadError`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as e:
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        why = why.replace(f"Could not open Parquet input source '{path}': ", "")
+        raise SessionLoadError(f"{path}: unreadable parquet file ({why})") from None
 
 
 def _build(fr: np.ndarray, events: list[dict], meta: dict, complete: bool) -> LoadedSession:
@@ -132,21 +150,24 @@ def load_session_mcap(path: str | Path, *, trials_only: bool = False) -> LoadedS
 
 def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     """Frames (FRAME_DTYPE, trial frames only) and metadata of a session's LeRobot dataset."""
-    import pyarrow.parquet as pq
-
     p = Path(path)
     root = p if (p / "meta" / "info.json").is_file() else p / "lerobot"
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
         raise SessionLoadError(f"{p}: no LeRobot dataset (meta/info.json missing)")
-    info = json.loads(info_path.read_text(encoding="utf-8"))
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise SessionLoadError(f"{info_path}: unreadable LeRobot info: {e}") from None
+    if not isinstance(info, dict):
+        raise SessionLoadError(f"{info_path}: not a LeRobot info.json (not a JSON object)")
     version = (info.get("rehabdata") or {}).get("schema_version", schema.SCHEMA_VERSION)
     schema.check_schema_version(version, str(info_path))
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     n_ep = int(info.get("total_episodes", len(files)))
     files = files[:n_ep] if len(files) > n_ep else files  # ignore an orphan written after commit
     if files:
-        tables = [pq.read_table(f) for f in files]
+        tables = [_read_parquet(f) for f in files]
         n = sum(t.num_rows for t in tables)
     else:
         tables, n = [], 0
@@ -156,7 +177,9 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
         if not tables:
             break
         parts = []
-        for t in tables:
+        for t, fpath in zip(tables, files, strict=True):
+            if key not in t.column_names:
+                raise SessionLoadError(f"{fpath}: not a rehabdata LeRobot file (no column {key})")
             col = t.column(key).combine_chunks()
             if f.shape == (1,):
                 parts.append(col.to_numpy(zero_copy_only=False))

@@ -4,13 +4,19 @@
   index refuse it). Every record of the completed chunks is streamed out
   (:func:`rehabdata.recorders.mcap_reader.read_mcap` with ``keep_records``) and rewritten into a
   new, complete, indexed MCAP, which then replaces the original atomically; the damaged original
-  is kept as ``session.mcap.damaged``.
+  is kept as ``session.mcap.damaged`` (an existing backup is never replaced: a later one is
+  ``session.mcap.damaged.2``, ``.3``, ...).
 * ``lerobot/``: brought back to its last committed episode (orphan files removed).
-* ``manifest.json``: status ``recovered`` with what was found and what was lost.
+* Checks: every file the manifest lists (``files``: bytes and SHA-256) and every committed
+  LeRobot parquet file (readable). Damage that cannot be repaired here (a changed or unreadable
+  file) is reported, never deleted: status ``damaged`` and ``ok: false`` (exit code 1).
+* ``manifest.json``: status ``recovered`` with what was found and what was lost (``recovery``,
+  the latest; ``recoveries``, every one in order).
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -18,8 +24,21 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from rehabdata.errors import UserError
-from rehabdata.recorders.lerobot_writer import reconcile
-from rehabdata.recorders.manifest import finish_manifest, read_manifest, session_info
+from rehabdata.recorders.lerobot_writer import (
+    CHUNKS_SIZE,
+    DATA_PATH,
+    EPISODES_PATH,
+    fsync_dir,
+    reconcile,
+)
+from rehabdata.recorders.manifest import (
+    finish_manifest,
+    read_manifest,
+    session_info,
+    sha256_file,
+    utc_now,
+    write_manifest,
+)
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.mcap_writer import PROFILE, SESSION_METADATA, session_metadata_record
 
@@ -83,8 +102,103 @@ def rewrite_mcap(src: Path, dst: Path, manifest: dict[str, Any] | None = None) -
     }
 
 
+def backup_path(path: Path) -> Path:
+    """The first free backup name of ``path``: ``<name>.damaged``, ``<name>.damaged.2``, ..."""
+    base = path.with_name(f"{path.name}.damaged")
+    cand, n = base, 2
+    while cand.exists() or cand.is_symlink():
+        cand = path.with_name(f"{base.name}.{n}")
+        n += 1
+    return cand
+
+
+def keep_backup(path: Path) -> Path:
+    """Keep the current content of ``path`` under :func:`backup_path`, never replacing a file.
+
+    ``path`` itself stays in place (a hard link, or a copy where the file system has none), so
+    the caller can then ``os.replace`` it with its repaired version atomically."""
+    while True:
+        dst = backup_path(path)
+        try:
+            os.link(path, dst)  # refuses an existing dst: a backup that appeared meanwhile stays
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links here: copy, again refusing an existing dst
+            try:
+                with open(path, "rb") as src, open(dst, "xb") as fh:
+                    while block := src.read(1 << 20):
+                        fh.write(block)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except FileExistsError:
+                continue
+        fsync_dir(path.parent)
+        return dst
+
+
+def check_files(folder: Path, manifest: dict[str, Any], skip: set[str]) -> list[dict[str, str]]:
+    """The files the manifest lists (``files``: bytes, sha256) that are missing or changed."""
+    files = manifest.get("files")
+    problems = []
+    for rel, rec in (files if isinstance(files, dict) else {}).items():
+        if rel in skip or not isinstance(rec, dict):
+            continue
+        p = folder / rel
+        if not p.is_file():
+            problems.append({"file": rel, "problem": "missing (the manifest lists it)"})
+            continue
+        size = p.stat().st_size
+        if isinstance(rec.get("bytes"), int) and size != rec["bytes"]:
+            problems.append(
+                {"file": rel, "problem": f"{size} bytes, the manifest recorded {rec['bytes']}"}
+            )
+        elif rec.get("sha256") and sha256_file(p) != rec["sha256"]:
+            problems.append({"file": rel, "problem": "SHA-256 differs from the manifest's"})
+    return problems
+
+
+def check_lerobot(root: Path) -> list[dict[str, str]]:
+    """The committed files of a LeRobot dataset (``meta/info.json``, the episodes table, tasks,
+    each committed episode's data file) that are missing or unreadable."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        return []  # nothing committed (reconcile keeps an empty dataset)
+    rel = f"{root.name}/meta/info.json"
+    try:
+        total = int(json.loads(info_path.read_text(encoding="utf-8"))["total_episodes"])
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        return [{"file": rel, "problem": f"unreadable: {e}"}]
+    names = [
+        DATA_PATH.format(chunk_index=k // CHUNKS_SIZE, file_index=k % CHUNKS_SIZE)
+        for k in range(total)
+    ]
+    if total:
+        names = [EPISODES_PATH, "meta/tasks.parquet", *names]
+    problems = []
+    for name in names:
+        p = root / name
+        rel = f"{root.name}/{name}"
+        if not p.is_file():
+            problems.append({"file": rel, "problem": "missing (committed in meta/info.json)"})
+            continue
+        try:
+            pq.read_table(p)
+        except (pa.ArrowException, OSError) as e:
+            why = str(e).splitlines()[0] if str(e) else type(e).__name__
+            why = why.replace(f"Could not open Parquet input source '{p}': ", "")
+            problems.append({"file": rel, "problem": f"unreadable parquet: {why}"})
+    return problems
+
+
 def recover_session(folder: str | Path) -> dict[str, Any]:
-    """Make the session folder readable again and mark its manifest ``recovered``."""
+    """Make the session folder readable again and mark its manifest ``recovered``.
+
+    Damage that cannot be repaired (a file the manifest lists that changed or went missing, an
+    unreadable committed LeRobot file) is reported in ``damaged`` with status ``damaged`` and
+    ``ok: false``; nothing damaged is deleted or replaced."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     mcap = folder / "session.mcap"
@@ -98,15 +212,35 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         tmp = folder / ".session.mcap.recovering"
         tmp.unlink(missing_ok=True)
         info = rewrite_mcap(mcap, tmp, manifest)
-        damaged = folder / "session.mcap.damaged"
-        os.replace(mcap, damaged)
+        damaged = keep_backup(mcap)
         os.replace(tmp, mcap)
+        fsync_dir(folder)
         out["mcap"] = {**info, "rewritten": True, "damaged_copy": damaged.name}
     after = read_mcap(mcap)
     if not after.complete:
         raise RecoverError(f"{mcap}: rewritten file is still incomplete")
+    # the session.mcap the manifest describes was damaged and is now kept as its backup
+    problems = check_files(
+        folder, manifest, {"session.mcap"} if out["mcap"]["rewritten"] else set()
+    )
     lr = folder / "lerobot"
-    out["lerobot"] = reconcile(lr) if lr.exists() else {"episodes": 0, "frames": 0, "removed": 0}
+    lr_problems = check_lerobot(lr) if lr.exists() else []
+    seen = {p["file"] for p in problems}
+    problems += [p for p in lr_problems if p["file"] not in seen]
+    if any(p["file"].startswith("lerobot/") for p in problems):
+        # left as found (no orphan removal either): nothing damaged is deleted
+        out["lerobot"] = {"episodes": 0, "frames": 0, "removed": 0, "damaged": True}
+        try:
+            meta = json.loads((lr / "meta" / "info.json").read_text(encoding="utf-8"))
+            out["lerobot"].update(
+                episodes=int(meta["total_episodes"]), frames=int(meta["total_frames"])
+            )
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+            pass
+    elif lr.exists():
+        out["lerobot"] = reconcile(lr)
+    else:
+        out["lerobot"] = {"episodes": 0, "frames": 0, "removed": 0}
     fr = after.frames
     counts = {
         "frames": len(fr),
@@ -115,10 +249,33 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         "lerobot_frames": out["lerobot"]["frames"],
         "duration_s": float(fr["t_ns"][-1] - fr["t_ns"][0]) / 1e9 if len(fr) > 1 else 0.0,
     }
-    if manifest.get("status") == "complete" and not out["mcap"].get("rewritten"):
-        out["status"] = "complete"
+    if problems:
+        out["damaged"] = problems
+        out["ok"] = False
+    status = manifest.get("status")
+    removed = out["lerobot"].get("removed", 0) > 0
+    if not out["mcap"]["rewritten"] and (
+        status == "complete" or (status == "recovered" and not removed)
+    ):
+        # nothing repaired: the manifest stays as recorded (its checksums still tell the damage)
+        out["status"] = "damaged" if problems else manifest["status"]
         return out
-    m = finish_manifest(folder, manifest, "recovered", counts, recovery=out)
-    out["status"] = m["status"]
+    out["recovered_utc"] = utc_now()
+    out["counts_before"] = manifest.get("counts") or {}
+    earlier = manifest.get("recoveries")
+    if not isinstance(earlier, list):
+        earlier = [manifest["recovery"]] if isinstance(manifest.get("recovery"), dict) else []
+    extra: dict[str, Any] = {"recovery": out, "recoveries": [*earlier, out]}
+    if manifest.get("ended_utc"):
+        extra["ended_utc"] = manifest["ended_utc"]  # when it ended, not when it was recovered
+    m = finish_manifest(folder, manifest, "recovered", counts, **extra)
+    if problems:
+        # keep the recorded checksums of the damaged files, so the damage stays visible
+        recorded = manifest.get("files") if isinstance(manifest.get("files"), dict) else {}
+        kept = {p["file"]: recorded[p["file"]] for p in problems if p["file"] in recorded}
+        if kept:
+            m["files"] = {**m["files"], **kept}
+            write_manifest(folder, m)
+    out["status"] = "damaged" if problems else m["status"]
     out["counts"] = counts
     return out

@@ -38,6 +38,7 @@ def session_info(folder: Path) -> dict:
         "manifest_status": m["status"],
         "mcap_complete": s.complete,
         "frames": len(fr),
+        "expected_frames": _expected_frames(m),
         "trials": len(trials),
         "episodes": episodes,
         "events": len(s.events),
@@ -52,14 +53,27 @@ def session_info(folder: Path) -> dict:
     }
 
 
+def _expected_frames(manifest: dict) -> int | None:
+    """The frame count the manifest recorded at the end (None while none was recorded)."""
+    counts = manifest.get("counts")
+    n = counts.get("frames") if isinstance(counts, dict) else None
+    return n if isinstance(n, int) and not isinstance(n, bool) else None
+
+
 def _info(args: argparse.Namespace) -> dict:
     return session_info(Path(args.session))
 
 
 def _render(r: dict, args: argparse.Namespace) -> None:
+    frames = f"{r['frames']} frames"
+    if not r["mcap_complete"]:
+        expected = r.get("expected_frames")
+        of = f" of the {expected} the manifest recorded" if expected is not None else ""
+        frames = f"session.mcap TRUNCATED or damaged, only {r['frames']} frames readable{of}"
     print(
-        f"{r['session']}: {r['status']}, {r['frames']} frames, {r['trials']} trials, "
+        f"{r['session']}: {r['status']}, {frames}, {r['trials']} trials, "
         f"{r['duration_s']:.1f} s, {r['bytes']['total'] / 1e6:.2f} MB"
+        + ("" if r["mcap_complete"] else f"; run `rehab recover {r['session']}`")
     )
 
 

@@ -50,3 +50,34 @@ def test_lerobot_fallback_and_errors(session, tmp_path):
         loaders.load_session(tmp_path / "missing")
     with pytest.raises(loaders.SessionLoadError):
         loaders.load_session_lerobot(tmp_path)
+
+
+def test_unreadable_files_are_one_clear_error(session, tmp_path):
+    import shutil
+
+    folder = tmp_path / "copy"
+    shutil.copytree(session[0], folder)
+    data = folder / "lerobot/data/chunk-000/file-000.parquet"
+    data.write_bytes(data.read_bytes()[:1000])
+    with pytest.raises(loaders.SessionLoadError, match="file-000.parquet: unreadable parquet"):
+        loaders.load_session(folder, source="lerobot")
+    folder = tmp_path / "copy2"
+    shutil.copytree(session[0], folder)
+    (folder / "manifest.json").write_text("[1, 2]")  # valid JSON, but not an object
+    for source in ("mcap", "lerobot"):
+        with pytest.raises(loaders.SessionLoadError, match="manifest.json: not a session manifest"):
+            loaders.load_session(folder, source=source)
+
+
+def test_analyze_cli_names_the_unreadable_file(session, tmp_path, capsys):
+    import shutil
+
+    from rehabdata.cli import main
+
+    folder = tmp_path / "copy"
+    shutil.copytree(session[0], folder)
+    data = folder / "lerobot/data/chunk-000/file-000.parquet"
+    data.write_bytes(data.read_bytes()[:1000])
+    assert main(["analyze", "--no-store", "--source", "lerobot", str(folder)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(data) in err[0]

@@ -88,6 +88,81 @@ def test_recover_truncated_file(tmp_path):
     assert s.info["patient_id"] == "P001" and "config.json" in s.attachments
 
 
+def test_a_second_recovery_keeps_the_first_backup(tmp_path):
+    """Recovering a session twice keeps both damaged originals and both recovery records."""
+    fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    ended = read_manifest(folder)["ended_utc"]
+    mcap = folder / "session.mcap"
+    first = mcap.read_bytes()[: mcap.stat().st_size // 2]
+    mcap.write_bytes(first)
+    assert recover_session(folder)["mcap"]["damaged_copy"] == "session.mcap.damaged"
+    second = mcap.read_bytes()[:-100]  # the recovered file, cut off again
+    mcap.write_bytes(second)
+    out = recover_session(folder)
+    assert out["status"] == "recovered" and out["mcap"]["damaged_copy"] == "session.mcap.damaged.2"
+    assert (folder / "session.mcap.damaged").read_bytes() == first
+    assert (folder / "session.mcap.damaged.2").read_bytes() == second
+    m = read_manifest(folder)
+    copies = [r["mcap"]["damaged_copy"] for r in m["recoveries"]]
+    assert copies == ["session.mcap.damaged", "session.mcap.damaged.2"]
+    assert m["recovery"] == m["recoveries"][-1]
+    assert m["recoveries"][0]["counts_before"]["frames"] == len(fr)
+    assert m["ended_utc"] == ended
+
+
+@pytest.mark.parametrize("how", ["complete", "crashed"])
+def test_recover_reports_a_corrupt_lerobot_file_and_keeps_it(tmp_path, capsys, how):
+    """A LeRobot data file cut to 1000 bytes: not "complete", exit code 1, the file untouched.
+    ``complete``: the manifest's checksums tell it; ``crashed``: a session killed while
+    recording (no checksums yet), so only reading the parquet file tells it."""
+    from rehabdata.cli import main
+
+    fr, ev = synthetic_frames(n_trials=2, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    data = folder / "lerobot/data/chunk-000/file-000.parquet"
+    damaged = data.read_bytes()[:1000]
+    data.write_bytes(damaged)
+    if how == "crashed":
+        mcap = folder / "session.mcap"
+        mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+        m = read_manifest(folder)
+        write_manifest(folder, {**m, "status": "recording", "counts": {}, "files": {}})
+    before = (folder / "manifest.json").read_bytes()
+    out = recover_session(folder)
+    assert out["status"] == "damaged" and out["ok"] is False
+    assert [d["file"] for d in out["damaged"]] == ["lerobot/data/chunk-000/file-000.parquet"]
+    assert data.read_bytes() == damaged
+    assert main(["recover", str(folder)]) == 1
+    text = capsys.readouterr().out
+    assert "damaged" in text and "lerobot/data/chunk-000/file-000.parquet" in text
+    assert "complete" not in text
+    assert data.read_bytes() == damaged
+    m = read_manifest(folder)
+    if how == "complete":  # nothing was repaired: the manifest is as recorded
+        assert (folder / "manifest.json").read_bytes() == before
+    else:  # the MCAP was repaired and the damage recorded
+        assert m["status"] == "recovered" and m["recovery"]["damaged"] == out["damaged"]
+
+
+def test_info_says_a_truncated_mcap_is_damaged(tmp_path, capsys):
+    from rehabdata.cli import main
+
+    fr, ev = synthetic_frames(n_trials=2, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    assert main(["info", str(folder)]) == 0
+    assert "TRUNCATED" not in capsys.readouterr().out
+    mcap = folder / "session.mcap"
+    for size in (mcap.stat().st_size // 2, 0):
+        mcap.write_bytes(mcap.read_bytes()[:size])
+        assert main(["info", str(folder)]) == 0
+        text = capsys.readouterr().out
+        readable = len(read_mcap(mcap).frames)
+        assert readable < len(fr)
+        assert "TRUNCATED" in text and "rehab recover" in text
+        assert f"{readable} frames readable of the {len(fr)} the manifest recorded" in text
+
+
 def _header_end(data: bytes) -> int:
     """Where the MCAP header record ends (magic, then opcode u8, length u64, body)."""
     assert data[8] == 0x01  # the header's opcode (MCAP spec)
