@@ -1,8 +1,18 @@
 """Export sessions (``rehab export lerobot``): one LeRobot v3.0 dataset from several sessions'
-MCAP files, an episode per trial, with the fast writer."""
+MCAP files, an episode per trial, with the fast writer.
+
+Every input is checked before anything is written: the output folder must be new and creatable,
+each session must exist, be given once and hold at least one trial, and all must share one frame
+rate. The dataset is then written into a hidden sibling folder (``.<name>.partial-...``) that is
+renamed to ``out`` at the end; a run that fails midway removes that folder (and any parent
+folders it made), so nothing half-written blocks a rerun.
+"""
 
 from __future__ import annotations
 
+import os
+import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -18,6 +28,93 @@ class ExportError(UserError):
     """Sessions cannot be exported together."""
 
 
+def _trials(frames: Any) -> list:
+    split = TrialSplitter()
+    trials = split.feed(frames)
+    last = split.flush()
+    if last is not None:
+        trials.append(last)
+    return trials
+
+
+def _check_out(out: Path) -> list[Path]:
+    """Refuse an ``out`` that exists or cannot be made; returns its missing parent folders
+    (nearest last), which the export creates."""
+    if out.exists() or out.is_symlink():
+        raise ExportError(f"{out}: exists already; choose a new output folder")
+    missing: list[Path] = []
+    parent = out.absolute().parent
+    while not parent.exists():
+        missing.append(parent)
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ExportError(f"{out}: cannot be made, {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ExportError(f"{out}: cannot be made, {parent} is not writable")
+    return missing[::-1]
+
+
+def _session_key(manifest: dict[str, Any], info: dict[str, Any]) -> str | None:
+    sid = manifest.get("session_id") or info.get("session_id")
+    return str(sid) if sid else None
+
+
+def _load(s: str | Path) -> tuple[Path, dict[str, Any]]:
+    folder = Path(s)
+    if not folder.exists():
+        raise ExportError(f"{folder}: no such session folder or MCAP file")
+    mcap = folder / "session.mcap" if folder.is_dir() else folder
+    if not mcap.is_file():
+        raise ExportError(f"{folder}: no session.mcap in this folder")
+    manifest = read_manifest(mcap.parent) if (mcap.parent / "manifest.json").exists() else {}
+    return mcap, manifest
+
+
+def check_export(sessions: list[str | Path], out: str | Path) -> list[dict[str, Any]]:
+    """Check everything :func:`export_lerobot` needs, writing nothing; one-line
+    :class:`ExportError` for the first problem. Returns one summary per session."""
+    out = Path(out)
+    _check_out(out)
+    if not sessions:
+        raise ExportError("no sessions given")
+    checked: list[dict[str, Any]] = []
+    seen_path: dict[Path, str] = {}
+    seen_id: dict[str, str] = {}
+    fps = None
+    for s in sessions:
+        mcap, manifest = _load(s)
+        real = mcap.resolve()
+        if real in seen_path:
+            raise ExportError(
+                f"{s}: given twice (also as {seen_path[real]}); each session may be exported once"
+            )
+        seen_path[real] = str(s)
+        sess = read_mcap(mcap)
+        sid = _session_key(manifest, sess.info)
+        if sid is not None and sid in seen_id:
+            raise ExportError(
+                f"{s}: session {sid} is given twice (also as {seen_id[sid]}); "
+                "each session may be exported once"
+            )
+        if sid is not None:
+            seen_id[sid] = str(s)
+        rate = int(round(float(sess.info.get("rate_hz", 250.0))))
+        if fps is None:
+            fps = rate
+        elif rate != fps:
+            raise ExportError(f"{mcap}: recorded at {rate} Hz, the others at {fps} Hz")
+        n_trials = len(_trials(sess.frames))
+        if n_trials == 0:
+            raise ExportError(
+                f"{s}: no trials to export ({len(sess.frames)} frames); leave this session out"
+            )
+        rtype = str(sess.info.get("robot", manifest.get("robot", {}).get("model", "unknown")))
+        checked.append(
+            {"mcap": mcap, "manifest": manifest, "rate": rate, "robot": rtype, "trials": n_trials}
+        )
+    return checked
+
+
 def export_lerobot(
     sessions: list[str | Path],
     out: str | Path,
@@ -25,50 +122,68 @@ def export_lerobot(
     repo_id: str = "rehabdata/export",
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Build one LeRobot dataset at ``out`` (must not exist) from the sessions' MCAP files."""
+    """Build one LeRobot dataset at ``out`` (must not exist) from the sessions' MCAP files.
+
+    All inputs are checked first (:func:`check_export`); the dataset is written into a
+    temporary sibling folder renamed to ``out`` when complete, and removed if the run fails."""
     out = Path(out)
-    if out.exists():
-        raise ExportError(f"{out}: exists already; choose a new output folder")
-    if not sessions:
-        raise ExportError("no sessions given")
-    loaded = []
-    for s in sessions:
-        folder = Path(s)
-        mcap = folder / "session.mcap" if folder.is_dir() else folder
-        manifest = read_manifest(mcap.parent) if (mcap.parent / "manifest.json").exists() else {}
-        loaded.append((mcap, manifest))
-    writer: LeRobotFastWriter | None = None
-    fps = robot = None
-    per_session = []
-    for i, (mcap, manifest) in enumerate(loaded):
-        sess = read_mcap(mcap)
-        rate = int(round(float(sess.info.get("rate_hz", 250.0))))
-        rtype = str(sess.info.get("robot", manifest.get("robot", {}).get("model", "unknown")))
-        if writer is None:
-            fps, robot = rate, rtype
-            writer = LeRobotFastWriter(out, fps=fps, robot_type=robot, repo_id=repo_id)
-        elif rate != fps:
-            raise ExportError(f"{mcap}: recorded at {rate} Hz, the others at {fps} Hz")
-        plan = sess.info.get("plan") or manifest.get("plan") or {}
-        split = TrialSplitter()
-        trials = split.feed(sess.frames)
-        last = split.flush()
-        if last is not None:
-            trials.append(last)
-        for t in trials:
-            writer.add_episode(t, trial_task(t, plan))
-        per_session.append(
-            {
-                "session": str(mcap.parent),
-                "frames": len(sess.frames),
-                "episodes": len(trials),
-                "complete": sess.complete,
-                "robot": rtype,
-            }
-        )
+    checked = check_export(sessions, out)
+    missing = _check_out(out)
+    fps, robot = checked[0]["rate"], checked[0]["robot"]
+    made: list[Path] = []
+    tmp = out.absolute().parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(3)}"
+    tmp_made = done = False
+    try:
+        try:
+            for p in missing:
+                p.mkdir()
+                made.append(p)
+            tmp.mkdir()
+            tmp_made = True
+        except OSError as e:
+            raise ExportError(f"{out}: cannot be made ({e.strerror or e})") from None
+        writer = LeRobotFastWriter(tmp, fps=fps, robot_type=robot, repo_id=repo_id)
+        per_session = []
         if progress is not None:
-            progress(i + 1, len(loaded))
-    assert writer is not None
+            progress(0, len(checked))
+        for i, c in enumerate(checked):
+            mcap, manifest = c["mcap"], c["manifest"]
+            sess = read_mcap(mcap)
+            plan = sess.info.get("plan") or manifest.get("plan") or {}
+            trials = _trials(sess.frames)
+            for t in trials:
+                writer.add_episode(t, trial_task(t, plan))
+            per_session.append(
+                {
+                    "session": str(mcap.parent),
+                    "frames": len(sess.frames),
+                    "episodes": len(trials),
+                    "complete": sess.complete,
+                    "robot": c["robot"],
+                }
+            )
+            if progress is not None:
+                progress(i + 1, len(checked))
+        if out.exists() or out.is_symlink():
+            raise ExportError(f"{out}: appeared while exporting; this export was not kept")
+        try:
+            tmp.rename(out)
+        except OSError as e:
+            raise ExportError(f"{out}: cannot be made ({e.strerror or e})") from None
+        done = True
+    except OSError as e:
+        raise ExportError(
+            f"{e.filename or out}: {e.strerror or e}; nothing was exported to {out}"
+        ) from None
+    finally:
+        if not done:  # remove only what this run created: its temporary folder, its parents
+            if tmp_made:
+                shutil.rmtree(tmp, ignore_errors=True)
+            for p in reversed(made):
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
     return {
         "out": str(out),
         "episodes": writer.total_episodes,

@@ -20,9 +20,19 @@ worker also analyses the session it recorded
 analyses, computes each patient's progress, builds the dashboard and saves one Rerun replay.
 
 Output folder: ``OUT/<patient>/<session-id>/`` (the data folder), ``OUT/catalog.sqlite``,
-``OUT/site/index.html``, ``OUT/replay.rrd`` and ``OUT/demo.json`` (the marker and summary). An
-existing output folder is never overwritten: :func:`prepare_out` refuses it unless ``force`` is
-given, and even then only replaces a folder that a previous demo wrote (it has ``demo.json``).
+``OUT/site/index.html``, ``OUT/replay.rrd`` and ``OUT/demo.json`` (the marker and summary). The
+marker is written before the first session is recorded and lists, under ``wrote``, every
+session folder the run records (their ids are chosen up front) and the other names it writes
+(:data:`DEMO_FILES`), so even an interrupted run says what is its own.
+
+An existing output folder is never overwritten: :func:`prepare_out` refuses it unless ``force`` is
+given, and even then only if everything in it is what the earlier demo wrote (by its marker):
+a session folder or file it did not write, or a therapist note added to its catalog, stops the
+run with one line and nothing is removed. Otherwise exactly what the earlier demo wrote is
+removed.
+
+``jobs`` is at most the number of CPUs this process may use (:func:`max_jobs`); more is lowered
+to that (the command says so).
 """
 
 from __future__ import annotations
@@ -30,7 +40,9 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import os
 import shutil
+import sqlite3
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -43,6 +55,18 @@ from rehabdata.session import SimSessionController
 
 PROFILES = ("improving", "stable", "worsening")
 MARKER = "demo.json"
+CATALOG = "catalog.sqlite"
+#: what a demo writes at the top of its output folder besides the session folders (the catalog
+#: with SQLite's side files, the dashboard, the replay and the marker)
+DEMO_FILES = (
+    MARKER,
+    CATALOG,
+    CATALOG + "-wal",
+    CATALOG + "-shm",
+    CATALOG + "-journal",
+    "site",
+    "replay.rrd",
+)
 BASELINE = "moderate"
 #: share of a worsening patient's sessions that are missed (every n-th from the second week)
 MISS_EVERY = 4
@@ -200,7 +224,7 @@ def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None 
     t0, c0 = time.perf_counter(), time.process_time()
     cfg = config_from_dict(cfg_dict) if cfg_dict else Config()
     started: dt.datetime = spec["started"]
-    sid = new_session_id(started)
+    sid = spec.get("session_id") or new_session_id(started)
     folder = session_folder(out, spec["patient_id"], sid)
     folder.parent.mkdir(parents=True, exist_ok=True)
     model = recovery_model(spec["profile"], spec["n_sessions"], spec["patient_seed"])
@@ -289,8 +313,72 @@ def _worker(job: tuple[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 # --- the output folder ---------------------------------------------------------------------------
+def _demo_record(out: Path) -> dict[str, Any]:
+    """What the earlier demo in ``out`` wrote, from its marker; refuses a marker without it."""
+    try:
+        marker = json.loads((out / MARKER).read_text(encoding="utf-8"))
+        wrote = marker["wrote"]
+        sessions = {str(x) for x in wrote["sessions"]}
+        files = {str(x) for x in wrote["files"]}
+        for rel in sessions:  # <patient>/<session-id>, nothing outside the folder
+            parts = rel.split("/")
+            if len(parts) != 2 or any(x in ("", ".", "..") or "\\" in x for x in parts):
+                raise ValueError(rel)
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DemoError(
+            f"{out / MARKER} does not list what the earlier demo wrote (an older or damaged "
+            "marker), so --force removes nothing; delete the folder yourself or use --out DIR"
+        ) from None
+    return {"sessions": sessions, "files": files}
+
+
+def _not_demo(out: Path, record: dict[str, Any]) -> list[str]:
+    """What in ``out`` the earlier demo did not write (relative paths, sorted)."""
+    sessions: set[str] = record["sessions"]
+    patients = {s.split("/", 1)[0] for s in sessions}
+    foreign = []
+    for top in sorted(out.iterdir()):
+        name = top.name
+        if name in record["files"] and name in DEMO_FILES:
+            continue
+        if name in patients and top.is_dir() and not top.is_symlink():
+            for sub in sorted(top.iterdir()):
+                rel = f"{name}/{sub.name}"
+                if rel not in sessions or sub.is_symlink() or not sub.is_dir():
+                    foreign.append(rel)
+            continue
+        foreign.append(name)
+    return foreign
+
+
+def _catalog_notes(path: Path) -> int:
+    """How many therapist notes the catalog at ``path`` holds (the demo writes none)."""
+    if not path.exists():
+        return 0
+    try:
+        # read only; without a write-ahead log all is in the file, and "immutable" keeps
+        # SQLite from making its side files (which would be left behind)
+        wal = Path(f"{path}-wal").exists()
+        uri = path.absolute().as_uri() + "?mode=ro" + ("" if wal else "&immutable=1")
+        con = sqlite3.connect(uri, uri=True)
+        try:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master")}
+            if "notes" not in tables:
+                return 0
+            return int(con.execute("SELECT COUNT(*) FROM notes").fetchone()[0])
+        finally:
+            con.close()
+    except sqlite3.Error as e:
+        raise DemoError(
+            f"{path}: cannot be checked for therapist notes ({e}), so --force removes nothing; "
+            "delete the folder yourself or use --out DIR"
+        ) from None
+
+
 def prepare_out(out: Path, force: bool) -> None:
-    """Refuse an existing non-empty ``out`` unless ``force`` and it is a previous demo's."""
+    """Refuse an existing non-empty ``out`` unless ``force`` and it holds only what a previous
+    demo wrote; then remove exactly that."""
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise DemoError(f"{out} exists and is not a folder; choose another with --out DIR")
     if out.is_dir() and any(out.iterdir()):
@@ -304,8 +392,43 @@ def prepare_out(out: Path, force: bool) -> None:
                 f"{out} holds an earlier demo run, kept as it is; to replace it add --force "
                 "(make demo FORCE=1), or write elsewhere with --out DIR"
             )
-        shutil.rmtree(out)
+        record = _demo_record(out)
+        foreign = _not_demo(out, record)
+        if foreign:
+            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+            raise DemoError(
+                f"{out} holds {foreign[0]}{more}, not written by the earlier demo, so "
+                "--force removes nothing; move it out of the folder, or use --out DIR"
+            )
+        notes = _catalog_notes(out / CATALOG)
+        if notes:
+            raise DemoError(
+                f"{out / CATALOG} holds {notes} therapist note(s) the earlier demo did not "
+                "write, so --force removes nothing; use --out DIR"
+            )
+        # only what the earlier demo wrote (checked above); its marker last
+        for rel in sorted(record["sessions"]):
+            if (out / rel).is_dir():
+                shutil.rmtree(out / rel)
+        for pid in sorted({s.split("/", 1)[0] for s in record["sessions"]}):
+            if (out / pid).is_dir() and not any((out / pid).iterdir()):
+                (out / pid).rmdir()
+        for name in DEMO_FILES[::-1]:
+            p = out / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
     out.mkdir(parents=True, exist_ok=True)
+
+
+def max_jobs() -> int:
+    """The most worker processes the demo starts: the CPUs this process may run on."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, n)
 
 
 def check_args(patients: int, weeks: int, per_week: int, jobs: int) -> None:
@@ -394,11 +517,16 @@ def run_demo(
     import multiprocessing as mp
 
     check_args(patients, weeks, per_week, jobs)
+    jobs = min(jobs, max_jobs())
     out = Path(out)
     prepare_out(out, force)
     t_start = time.perf_counter()
     note = progress or (lambda stage, done, total: None)
+    from rehabdata.recorders.manifest import new_session_id
+
     specs = programme(patients, weeks, per_week, tiny=tiny)
+    for spec in specs:  # chosen up front, so the marker lists every folder the run may write
+        spec["session_id"] = new_session_id(spec["started"])
     marker = {
         "demo": True,
         "status": "running",
@@ -407,6 +535,10 @@ def run_demo(
         "weeks": weeks,
         "sessions_per_week": per_week,
         "sessions_planned": len(specs),
+        "wrote": {
+            "sessions": [f"{sp['patient_id']}/{sp['session_id']}" for sp in specs],
+            "files": list(DEMO_FILES),
+        },
     }
     (out / MARKER).write_text(json.dumps(marker, indent=2) + "\n", encoding="utf-8")
     # 1. record (and analyse) every session, in parallel worker processes
@@ -530,6 +662,7 @@ def next_commands(out: Path, example: dict[str, Any] | None, dashboard: bool = T
 
 __all__ = [
     "DemoError",
+    "max_jobs",
     "patient_summary",
     "prepare_out",
     "programme",

@@ -7,7 +7,11 @@ time (:mod:`rehabdata.demo`), then indexes the catalog, analyses every session, 
 patient's progress, builds the dashboard into ``DIR/site`` and saves ``DIR/replay.rrd``.
 
 An existing ``DIR`` is never overwritten: a second run stops with a message, unless ``--force``
-(which replaces only a folder an earlier demo wrote) or another ``--out``.
+or another ``--out``. ``--force`` removes exactly what the earlier demo wrote (its ``demo.json``
+lists it) and refuses, removing nothing, if ``DIR`` holds anything else (a session folder or
+file the demo did not write, a therapist note in its catalog).
+
+``--jobs`` is at most the number of CPUs; a larger value is lowered to it, with a note.
 """
 
 from __future__ import annotations
@@ -25,17 +29,23 @@ def _demo(args: argparse.Namespace) -> dict[str, Any]:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from rehabdata.demo import check_args, prepare_out, run_demo
+    from rehabdata.demo import check_args, max_jobs, prepare_out, run_demo
 
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out)
     check_args(args.patients, args.weeks, args.sessions_per_week, args.jobs)
+    jobs = min(args.jobs, max_jobs())
     prepare_out(out, args.force)  # refuse an earlier run before any work
+    if jobs < args.jobs:
+        sys.stderr.write(
+            f"rehab demo: --jobs {args.jobs} is more than the {jobs} CPU(s) here; "
+            f"using {jobs} worker(s)\n"
+        )
     console = Console(stderr=True)
     if not args.json:
         sys.stderr.write(
             f"rehab demo: {args.patients} virtual patient(s), {args.weeks} week(s) of "
-            f"{args.sessions_per_week} session(s) a week, {args.jobs} worker(s), into {out}\n"
+            f"{args.sessions_per_week} session(s) a week, {jobs} worker(s), into {out}\n"
         )
     with Progress(
         TextColumn("{task.description:32s}"),
@@ -57,7 +67,7 @@ def _demo(args: argparse.Namespace) -> dict[str, Any]:
             patients=args.patients,
             weeks=args.weeks,
             per_week=args.sessions_per_week,
-            jobs=args.jobs,
+            jobs=jobs,
             force=args.force,
             tiny=args.tiny,
             replay=not args.no_replay,
@@ -111,7 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="simulate a home programme: record, analyse, dashboard, replay",
         description="Simulate weeks of home sessions of virtual patients through the real "
         "driver, emulator, control loop and recorders; index, analyse, build the dashboard "
-        "and save a replay. Never overwrites an earlier run unless --force.",
+        "and save a replay. Never overwrites an earlier run unless --force, and --force "
+        "removes only what an earlier demo wrote: it refuses a folder holding anything else.",
     )
     p.add_argument("--patients", type=int, default=3, metavar="N", help="virtual patients (3)")
     p.add_argument("--weeks", type=int, default=4, metavar="W", help="weeks of programme (4)")
@@ -120,9 +131,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="demo-data", metavar="DIR", help="output folder (demo-data)")
     p.add_argument(
-        "--force", action="store_true", help="replace an earlier demo run in the output folder"
+        "--force",
+        action="store_true",
+        help="replace an earlier demo run in the output folder (refused, nothing removed, if "
+        "the folder holds anything that demo did not write)",
     )
-    p.add_argument("--jobs", type=int, default=2, metavar="J", help="worker processes (2)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        metavar="J",
+        help="worker processes (2; at most the number of CPUs: a larger J is lowered to it)",
+    )
     p.add_argument("--no-replay", action="store_true", help="do not save the .rrd replay")
     p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # tests: short sessions
     add_json(p)

@@ -1,4 +1,7 @@
-"""``rehab export lerobot SESSION... --out DIR``: one LeRobot dataset from several sessions."""
+"""``rehab export lerobot SESSION... --out DIR``: one LeRobot dataset from several sessions.
+
+Every input is checked before anything is written (``DIR`` new, each session once and with at
+least one trial, one frame rate); a run that fails leaves no ``DIR`` behind."""
 
 from __future__ import annotations
 
@@ -13,14 +16,23 @@ def _export(args: argparse.Namespace) -> dict:
 
     from rehabdata.datasets.export import export_lerobot
 
-    with Progress(console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("exporting", total=len(args.sessions))
-        return export_lerobot(
-            args.sessions,
-            args.out,
-            repo_id=args.repo_id,
-            progress=lambda i, n: bar.update(task, completed=i),
-        )
+    # the bar starts once every input has been checked, so a refusal is one line on stderr
+    bar: Progress | None = None
+    task = None
+
+    def progress(i: int, n: int) -> None:
+        nonlocal bar, task
+        if bar is None:
+            bar = Progress(console=Console(stderr=True), transient=True)
+            bar.start()
+            task = bar.add_task("exporting", total=n)
+        bar.update(task, completed=i)
+
+    try:
+        return export_lerobot(args.sessions, args.out, repo_id=args.repo_id, progress=progress)
+    finally:
+        if bar is not None:
+            bar.stop()
 
 
 def _render(r: dict, args: argparse.Namespace) -> None:
@@ -35,8 +47,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     es = p.add_subparsers(dest="export_format", metavar="FORMAT", parser_class=type(p))
     es.required = True
     lr = es.add_parser("lerobot", help="one LeRobot v3.0 dataset from sessions' MCAP files")
-    lr.add_argument("sessions", nargs="+", metavar="SESSION")
-    lr.add_argument("--out", required=True, metavar="DIR", help="new dataset folder")
+    lr.add_argument(
+        "sessions",
+        nargs="+",
+        metavar="SESSION",
+        help="session folders or MCAP files, each once and each with at least one trial",
+    )
+    lr.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="new dataset folder (must not exist; not left behind if the export fails)",
+    )
     lr.add_argument("--repo-id", default="rehabdata/export")
     add_json(lr)
     lr.set_defaults(func=_export, render=_render)

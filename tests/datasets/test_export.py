@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -52,3 +53,92 @@ def test_export_two_sessions(tmp_path, capsys):
     with pytest.raises(ExportError, match="exists"):
         export_lerobot([fa], out)
     assert main(["export", "lerobot", str(fa), "--out", str(out)]) == 2
+
+
+def _two_sessions(tmp_path):
+    a, ev_a = synthetic_frames(n_trials=2, trial_s=0.2, rest_s=0.1, seed=1)
+    b, ev_b = synthetic_frames(n_trials=1, trial_s=0.2, rest_s=0.1, seed=2)
+    fa = write_session_from_frames(tmp_path, "P001", a, ev_a, session_id="a", lerobot=False)
+    fb = write_session_from_frames(tmp_path, "P002", b, ev_b, session_id="b", lerobot=False)
+    return fa, fb
+
+
+def _left(tmp_path):
+    return sorted(p.name for p in tmp_path.iterdir() if p.name not in ("P001", "P002"))
+
+
+def test_a_bad_session_writes_nothing_and_a_rerun_works(tmp_path, capsys):
+    fa, _ = _two_sessions(tmp_path)
+    out = tmp_path / "out"
+    assert main(["export", "lerobot", str(fa), str(tmp_path / "nope"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0]
+    assert _left(tmp_path) == []  # no out, no temporary folder
+    assert main(["export", "lerobot", str(fa), "--out", str(out)]) == 0
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
+
+
+def test_a_failure_midway_leaves_no_half_written_dataset(tmp_path, monkeypatch):
+    from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
+
+    fa, fb = _two_sessions(tmp_path)
+    real = LeRobotFastWriter.add_episode
+    calls = []
+
+    def failing(self, frames, task):
+        calls.append(1)
+        if len(calls) == 3:  # the first episode of the second session
+            raise OSError(28, "No space left on device", str(self.root / "data"))
+        return real(self, frames, task)
+
+    monkeypatch.setattr(LeRobotFastWriter, "add_episode", failing)
+    out = tmp_path / "deep" / "er" / "out"
+    with pytest.raises(ExportError, match="No space left"):
+        export_lerobot([fa, fb], out)
+    assert len(calls) == 3
+    assert _left(tmp_path) == []  # nor the parent folders it made
+    monkeypatch.setattr(LeRobotFastWriter, "add_episode", real)
+    assert export_lerobot([fa, fb], out)["episodes"] == 3
+
+
+def test_the_same_session_twice_is_refused(tmp_path):
+    fa, fb = _two_sessions(tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(ExportError, match="given twice"):
+        export_lerobot([fa, fb, fa], out)
+    with pytest.raises(ExportError, match="given twice"):  # the folder and its MCAP file
+        export_lerobot([fa, fa / "session.mcap"], out)
+    import shutil
+
+    copy = tmp_path / "P003" / "a"
+    shutil.copytree(fa, copy)  # a copy of a session is still the same session
+    with pytest.raises(ExportError, match="session a is given twice"):
+        export_lerobot([fa, copy], out)
+    assert not out.exists()
+
+
+def test_a_session_without_trials_is_refused(tmp_path, capsys):
+    fa, _ = _two_sessions(tmp_path)
+    rest, _ = synthetic_frames(n_trials=1, trial_s=0.2, rest_s=0.1, seed=3)
+    rest["trial_index"] = -1
+    fe = write_session_from_frames(tmp_path, "P002", rest, [], session_id="e", lerobot=False)
+    out = tmp_path / "out"
+    assert main(["export", "lerobot", str(fa), str(fe), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no trials" in err[0] and str(fe) in err[0]
+    assert not out.exists()
+
+
+def test_an_output_folder_that_cannot_be_made_is_one_line(tmp_path, capsys):
+    fa, _ = _two_sessions(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    for out in (tmp_path / "afile" / "o9", tmp_path / "afile" / "x" / "o9"):
+        with pytest.raises(ExportError, match="not a folder"):
+            export_lerobot([fa], out)
+        assert main(["export", "lerobot", str(fa), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "not a folder" in err[0]
+    assert (tmp_path / "afile").read_text() == "x"
+    if Path("/proc/self").is_dir():  # a folder no one can make a folder in
+        with pytest.raises(ExportError, match="/proc/o8: cannot be made"):
+            export_lerobot([fa], "/proc/o8")

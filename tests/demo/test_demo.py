@@ -106,13 +106,109 @@ def test_prepare_out_rules(tmp_path):
     assert (other / "notes.txt").read_text() == "keep me"
     old = tmp_path / "old"
     old.mkdir()
-    (old / "demo.json").write_text("{}")
-    (old / "P001").mkdir()
+    (old / "demo.json").write_text('{"wrote": {"sessions": ["P001/S1"], "files": ["demo.json"]}}')
+    (old / "P001" / "S1").mkdir(parents=True)
     with pytest.raises(DemoError, match="--force"):
         prepare_out(old, force=False)
-    assert (old / "P001").is_dir()
+    assert (old / "P001" / "S1").is_dir()
     prepare_out(old, force=True)
     assert old.is_dir() and not any(old.iterdir())
+    # a marker that does not list what its demo wrote (an older demo's): nothing is removed
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "demo.json").write_text("{}")
+    (older / "P001").mkdir()
+    with pytest.raises(DemoError, match="does not list what the earlier demo wrote"):
+        prepare_out(older, force=True)
+    assert (older / "P001").is_dir() and (older / "demo.json").exists()
+
+
+@pytest.fixture(scope="module")
+def small_demo(tmp_path_factory):
+    """One tiny session's demo run (no replay, no dashboard), to copy per test."""
+    from rehabdata.demo import run_demo
+
+    out = tmp_path_factory.mktemp("small") / "demo-data"
+    r = run_demo(
+        out, patients=1, weeks=1, per_week=1, jobs=1, tiny=True, replay=False, dashboard=False
+    )
+    assert r["ok"], r
+    return out
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_force_refuses_a_folder_holding_what_the_demo_did_not_write(small_demo, tmp_path):
+    import shutil
+
+    (sid,) = [p.name for p in (small_demo / "P001").iterdir()]
+    # a real recording, in a patient folder of its own or in the demo patient's
+    for extra, named in (("P009/S1", "P009"), ("P001/S2", "P001/S2")):
+        out = tmp_path / extra.replace("/", "-")
+        shutil.copytree(small_demo, out)
+        (out / extra).mkdir(parents=True)
+        (out / extra / "manifest.json").write_text('{"session_id": "S1"}')
+        before = _tree(out)
+        with pytest.raises(DemoError, match=f"holds {named}, not written by the earlier demo"):
+            prepare_out(out, force=True)
+        assert _tree(out) == before  # nothing removed, the demo's own files neither
+    res = _rehab(
+        "demo", "--patients", "1", "--weeks", "1", "--tiny", "--force", "--out",
+        str(tmp_path / "P009-S1"), timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    msg = res.stderr.strip().splitlines()
+    assert len(msg) == 1 and "P009" in msg[0]
+    assert (tmp_path / "P009-S1" / "P009" / "S1" / "manifest.json").exists()
+    assert (tmp_path / "P009-S1" / "P001" / sid / "session.mcap").exists()
+    # a therapist's note in the demo's catalog is not the demo's either
+    from rehabdata.datasets.catalog import Catalog
+
+    noted = tmp_path / "noted"
+    shutil.copytree(small_demo, noted)
+    cat = Catalog(noted)
+    cat.add_note("P001", "reached further today", author="PT")
+    cat.close()
+    before = _tree(noted)
+    with pytest.raises(DemoError, match="1 therapist note"):
+        prepare_out(noted, force=True)
+    assert _tree(noted) == before
+    # only the demo's own: --force removes exactly that
+    clean = tmp_path / "clean"
+    shutil.copytree(small_demo, clean)
+    prepare_out(clean, force=True)
+    assert clean.is_dir() and not any(clean.iterdir())
+
+
+def test_jobs_are_bounded_by_the_cpus(tmp_path, monkeypatch, capsys):
+    import multiprocessing
+
+    from rehabdata import demo
+    from rehabdata.cli import main
+
+    asked = []
+
+    class Stop(Exception):
+        pass
+
+    class Ctx:
+        def Pool(self, n):  # noqa: N802 - multiprocessing's name
+            asked.append(n)
+            raise Stop
+
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method: Ctx())
+    with pytest.raises(Stop):  # 3 patients x 4 weeks x 7 a week: 80 sessions, 1000 jobs asked
+        demo.run_demo(tmp_path / "a", patients=3, weeks=4, per_week=7, jobs=1000, tiny=True)
+    assert asked and asked[0] <= demo.max_jobs() <= (multiprocessing.cpu_count() or 1)
+    # the command says so, and passes the bounded number on
+    got = {}
+    monkeypatch.setattr(demo, "run_demo", lambda out, **kw: got.update(kw) or {"ok": True})
+    assert main(["demo", "--jobs", "1000", "--out", str(tmp_path / "b"), "--json"]) == 0
+    assert got["jobs"] == demo.max_jobs()
+    err = capsys.readouterr().err
+    assert f"--jobs 1000 is more than the {demo.max_jobs()} CPU(s) here" in err
 
 
 def test_bad_arguments_are_one_line_user_errors(tmp_path):
