@@ -232,4 +232,9 @@ def load_session(path: str | Path, source: str = "auto") -> LoadedSession:
     folder = p.parent if p.is_file() else p
     if p.suffix == ".mcap" or (folder / "session.mcap").is_file():
         return load_session_mcap(p)
+    if p.is_file() or not (
+        (p / "lerobot").is_dir() or (p / "meta" / "info.json").is_file()
+    ):  # neither an MCAP nor a LeRobot dataset: say what it is not, not what it lacks
+        what = "a file" if p.is_file() else "a folder"
+        raise SessionLoadError(f"{p}: {what}, not a session (no session.mcap, no lerobot/ dataset)")
     return load_session_lerobot(p)

@@ -81,3 +81,13 @@ def test_analyze_cli_names_the_unreadable_file(session, tmp_path, capsys):
     assert main(["analyze", "--no-store", "--source", "lerobot", str(folder)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(data) in err[0]
+
+
+def test_what_is_not_a_session_is_named_so(tmp_path):
+    f = tmp_path / "notes.txt"
+    f.write_text("x")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for p, what in ((f, "a file"), (empty, "a folder")):
+        with pytest.raises(loaders.SessionLoadError, match=f"{what}, not a session"):
+            loaders.load_session(p)
