@@ -125,13 +125,21 @@ def keep_backup(path: Path) -> Path:
             continue
         except OSError:  # no hard links here: copy, again refusing an existing dst
             try:
-                with open(path, "rb") as src, open(dst, "xb") as fh:
+                open(dst, "xb").close()  # the name, reserved (an existing one is refused)
+            except FileExistsError:
+                continue
+            tmp = dst.with_name(f".{dst.name}.copying")
+            try:  # copied whole, then put in place: a failed copy leaves no partial backup
+                with open(path, "rb") as src, open(tmp, "wb") as fh:
                     while block := src.read(1 << 20):
                         fh.write(block)
                     fh.flush()
                     os.fsync(fh.fileno())
-            except FileExistsError:
-                continue
+                os.replace(tmp, dst)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                dst.unlink(missing_ok=True)
+                raise
         fsync_dir(path.parent)
         return dst
 
@@ -206,6 +214,14 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     if not mcap.exists():
         raise RecoverError(f"{folder}: no session.mcap to recover")
     before = read_mcap(mcap)
+    # an MCAP the manifest recorded (bytes, SHA-256) that has changed since: damage done after
+    # the recording, not a crash (a crash leaves no record, or one of the file as it was cut)
+    recorded = manifest.get("files") if isinstance(manifest.get("files"), dict) else {}
+    changed = (
+        check_files(folder, {"files": {"session.mcap": recorded["session.mcap"]}}, set())
+        if isinstance(recorded.get("session.mcap"), dict)
+        else []
+    )
     if before.complete:
         out["mcap"] = {"frames": len(before.frames), "rewritten": False}
     else:
@@ -223,6 +239,15 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     problems = check_files(
         folder, manifest, {"session.mcap"} if out["mcap"]["rewritten"] else set()
     )
+    if changed and out["mcap"]["rewritten"]:
+        n_rec = (manifest.get("counts") or {}).get("frames")
+        problems.insert(0, {
+            "file": "session.mcap",
+            "problem": f"changed after it was recorded ({changed[0]['problem']}); "
+            f"{len(after.frames)} frames recovered of {n_rec} recorded, the damaged file kept "
+            f"as {out['mcap']['damaged_copy']}",
+        })  # fmt: skip
+        out["files_before"] = {"session.mcap": recorded["session.mcap"]}  # kept, never lost
     lr = folder / "lerobot"
     lr_problems = check_lerobot(lr) if lr.exists() else []
     seen = {p["file"] for p in problems}
@@ -271,8 +296,14 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     m = finish_manifest(folder, manifest, "recovered", counts, **extra)
     if problems:
         # keep the recorded checksums of the damaged files, so the damage stays visible
-        recorded = manifest.get("files") if isinstance(manifest.get("files"), dict) else {}
-        kept = {p["file"]: recorded[p["file"]] for p in problems if p["file"] in recorded}
+        # (not a session.mcap rewritten here: its entry describes the repaired file, and the
+        # recorded one is in the recovery record, files_before)
+        kept = {
+            p["file"]: recorded[p["file"]]
+            for p in problems
+            if p["file"] in recorded
+            and not (p["file"] == "session.mcap" and out["mcap"]["rewritten"])
+        }
         if kept:
             m["files"] = {**m["files"], **kept}
             write_manifest(folder, m)

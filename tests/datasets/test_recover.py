@@ -92,15 +92,26 @@ def test_a_second_recovery_keeps_the_first_backup(tmp_path):
     """Recovering a session twice keeps both damaged originals and both recovery records."""
     fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
     folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
-    ended = read_manifest(folder)["ended_utc"]
+    recorded = read_manifest(folder)
+    ended = recorded["ended_utc"]
     mcap = folder / "session.mcap"
     first = mcap.read_bytes()[: mcap.stat().st_size // 2]
     mcap.write_bytes(first)
-    assert recover_session(folder)["mcap"]["damaged_copy"] == "session.mcap.damaged"
+    # a file recorded complete and cut short since: damage, reported, its record kept
+    out = recover_session(folder)
+    assert out["mcap"]["damaged_copy"] == "session.mcap.damaged"
+    assert out["status"] == "damaged" and out["ok"] is False
+    assert out["damaged"][0]["file"] == "session.mcap"
+    assert f"of {len(fr)} recorded" in out["damaged"][0]["problem"]
+    assert out["files_before"]["session.mcap"] == recorded["files"]["session.mcap"]
+    repaired = read_manifest(folder)
+    assert repaired["status"] == "recovered"
+    assert repaired["recovery"]["files_before"] == out["files_before"]
     second = mcap.read_bytes()[:-100]  # the recovered file, cut off again
     mcap.write_bytes(second)
     out = recover_session(folder)
-    assert out["status"] == "recovered" and out["mcap"]["damaged_copy"] == "session.mcap.damaged.2"
+    assert out["status"] == "damaged" and out["mcap"]["damaged_copy"] == "session.mcap.damaged.2"
+    assert out["files_before"]["session.mcap"] == repaired["files"]["session.mcap"]
     assert (folder / "session.mcap.damaged").read_bytes() == first
     assert (folder / "session.mcap.damaged.2").read_bytes() == second
     m = read_manifest(folder)
@@ -335,3 +346,31 @@ def test_crash_kill_whole_session(tmp_path):
         assert json.loads(info.stdout)["status"] == "interrupted"
         recover_session(folder)
         _check_recovered_self(folder)
+
+
+def test_a_backup_copy_that_fails_leaves_no_partial_backup(tmp_path, monkeypatch):
+    """Where hard links are refused (a FAT drive), the backup is a copy; a copy that fails
+    (a full disk) leaves neither a partial backup nor its temporary file, and a second try
+    takes the same name."""
+    import errno
+
+    from rehabdata.datasets import recover as R
+
+    f = tmp_path / "session.mcap"
+    f.write_bytes(b"x" * 3_000_000)
+
+    def no_link(*a):
+        raise OSError(errno.EPERM, "no hard links here")
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(R.os, "link", no_link)
+    monkeypatch.setattr(R.os, "fsync", full)
+    with pytest.raises(OSError, match="No space"):
+        R.keep_backup(f)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["session.mcap"]
+    monkeypatch.undo()
+    monkeypatch.setattr(R.os, "link", no_link)
+    assert R.keep_backup(f).name == "session.mcap.damaged"
+    assert (tmp_path / "session.mcap.damaged").read_bytes() == f.read_bytes()
