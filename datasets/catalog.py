@@ -184,8 +184,10 @@ class Catalog:
         self.url = url
         try:
             self.engine = create_engine(url, future=True)
-        except SQLAlchemyError as e:  # an unknown scheme, a driver not installed
+        except SQLAlchemyError as e:  # an unknown scheme
             raise CatalogError(f"{url}: cannot open this catalog ({e})") from None
+        except ImportError as e:  # a scheme whose database driver is not installed
+            raise CatalogError(f"{url}: its database driver is not installed ({e})") from None
         if url.startswith("sqlite"):
 
             @event.listens_for(self.engine, "connect")

@@ -5,7 +5,8 @@ Every input is checked before anything is written: the output folder must be new
 each session must exist, be given once and hold at least one trial, and all must share one frame
 rate. The dataset is then written into a hidden sibling folder (``.<name>.partial-...``) that is
 renamed to ``out`` at the end; a run that fails midway removes that folder (and any parent
-folders it made), so nothing half-written blocks a rerun.
+folders it made), so nothing half-written blocks a rerun. Each MCAP is read twice, to check it
+and to write it, so that memory holds one session at a time.
 """
 
 from __future__ import annotations

@@ -91,6 +91,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _in_mkdir(e: BaseException) -> bool:
+    """The error came out of making a folder (``Path.mkdir``, ``os.makedirs``, ``os.mkdir``)."""
+    tb = e.__traceback__
+    last = None
+    while tb is not None:
+        last, tb = tb.tb_frame.f_code.co_name, tb.tb_next
+    return last in ("mkdir", "makedirs")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -111,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         where = f"{e.filename}" + (f" -> {e.filename2}" if e.filename2 else "")
         why = e.strerror or str(e)
-        if isinstance(e, FileExistsError) and os.path.isfile(e.filename):
+        if isinstance(e, FileExistsError) and os.path.isfile(e.filename) and _in_mkdir(e):
             why = "is a file, not a folder"  # (a folder made where a file is)
         sys.stderr.write(f"rehab: error: {where}: {why}\n")
         return 2

@@ -67,6 +67,8 @@ DEMO_FILES = (
     "site",
     "replay.rrd",
 )
+#: what the recorder writes into a session folder (besides its hidden temporary files)
+SESSION_FILES = ("manifest.json", "session.mcap", "lerobot")
 BASELINE = "moderate"
 #: share of a worsening patient's sessions that are missed (every n-th from the second week)
 MISS_EVERY = 4
@@ -346,6 +348,14 @@ def _not_demo(out: Path, record: dict[str, Any]) -> list[str]:
                 rel = f"{name}/{sub.name}"
                 if rel not in sessions or sub.is_symlink() or not sub.is_dir():
                     foreign.append(rel)
+                    continue
+                # in a session folder: what the recorder writes (its hidden temporaries too);
+                # a recovery's backup, a replay or a note put there is not the demo's
+                foreign += [
+                    f"{rel}/{f.name}"
+                    for f in sorted(sub.iterdir())
+                    if f.name not in SESSION_FILES and not f.name.startswith(".")
+                ]
             continue
         foreign.append(name)
     return foreign

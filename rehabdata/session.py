@@ -174,12 +174,15 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
     if "block" in plan:
         return {k: v for k, v in plan.items() if k != "file"}
     where = plan.get("file", "plan")
-    unknown = sorted(set(plan) - _FLAT_PLAN_KEYS)
+    from rehabdata.plan import _BLOCK_KEYS, _PLAN_KEYS
+
+    flat = (_BLOCK_KEYS | _PLAN_KEYS | {"file"}) - {"block"}
+    unknown = sorted(set(plan) - flat)
     if unknown:
         hint = " (a plan's blocks are [[block]] tables)" if "blocks" in unknown else ""
         raise UserError(
             f"{where}: unknown key {unknown[0]!r}{hint}; a one-block plan has "
-            f"{', '.join(sorted(_FLAT_PLAN_KEYS - {'file'}))}"
+            f"{', '.join(sorted(flat - {'file'}))}"
         )
     try:
         block = {"exercise": str(plan.get("exercise", "centre_out")),
@@ -190,12 +193,16 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
             block["repetitions"] = int(plan["repetitions"])
     except (TypeError, ValueError) as e:
         raise UserError(f"{where}: a value of the wrong type ({e})") from None
+    # the block's other keys (assessment, params, ...) go into it; spasm_damping and aan into
+    # the block too (they are the plan's defaults for its blocks); the plan keeps its own
+    for k in _BLOCK_KEYS - {"exercise", "level", "seconds", "repetitions"}:
+        if k in plan:
+            block[k] = plan[k]
     name = str(plan.get("name") or f"{block['exercise']} level {block['level']}")
-    return {"name": name, "block": [block]}
-
-
-#: the keys of a one-block ``rehab record`` plan (``file``: where it was read from)
-_FLAT_PLAN_KEYS = frozenset({"exercise", "level", "seconds", "repetitions", "name", "file"})
+    out = {"name": name, "block": [block]}
+    if "description" in plan:
+        out["description"] = plan["description"]
+    return out
 
 
 class SimSessionController:

@@ -34,12 +34,13 @@ def _app(args: argparse.Namespace) -> dict:
     data = Path(args.data)
     if data.exists() and not data.is_dir():
         raise UserError(f"{data}: a file, not a data folder")
-    (data / args.patient).mkdir(parents=True, exist_ok=True)  # (one that cannot be made: now)
     cfg = load_config(args.config)
     backend = SessionBackend(
         cfg, args.data, args.patient, plan_file=args.plan, sim=True, seed=args.seed,
         lerobot=not args.no_lerobot,
     )  # fmt: skip
+    # a folder that cannot be made is said now, not when the patient presses Start
+    (data / args.patient).mkdir(parents=True, exist_ok=True)
     backend.reserve_control_cpu()
     server = AppServer(
         backend, host=args.host, port=args.port, pin=backend.cfg.app.pin,

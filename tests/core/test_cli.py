@@ -139,3 +139,15 @@ def test_record_refuses_a_plan_it_would_misread(tmp_path, capsys, text, extra, n
     err = capsys.readouterr().err
     assert err.startswith("rehab: error:") and err.count("\n") == 1 and needle in err, err
     assert not data.exists()  # nothing recorded, no folder made
+
+
+def test_a_one_block_plan_keeps_the_block_keys_a_plan_takes():
+    from rehabdata.plan import plan_from_dict
+    from rehabdata.session import plan_dict
+
+    d = plan_dict({"exercise": "circle", "level": 3, "seconds": 5.0, "assessment": True,
+                   "spasm_damping": True, "description": "Monday", "file": "p.toml"})  # fmt: skip
+    (block,) = plan_from_dict(d, "p.toml").blocks
+    assert (block.exercise, block.level, block.seconds) == ("circle", 3, 5.0)
+    assert block.assessment is True and block.spasm_damping is True
+    assert d["description"] == "Monday"

@@ -126,6 +126,7 @@ def test_a_mistyped_or_broken_catalog_is_one_line_and_nothing_is_created(tmp_pat
         (["catalog", "list", "--data", str(garbage)], "not a catalog"),
         (["catalog", "list", "--data", str(folder_db)], "not a catalog"),
         (["catalog", "list", "--catalog", "nosuchdb://x/y"], "cannot open this catalog"),
+        (["catalog", "list", "--catalog", "postgresql://u@h/db"], "driver is not installed"),
     ]
     for args, needle in cases:
         assert main(args) == 2, args

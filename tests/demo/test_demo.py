@@ -163,6 +163,14 @@ def test_force_refuses_a_folder_holding_what_the_demo_did_not_write(small_demo, 
     assert len(msg) == 1 and "P009" in msg[0]
     assert (tmp_path / "P009-S1" / "P009" / "S1" / "manifest.json").exists()
     assert (tmp_path / "P009-S1" / "P001" / sid / "session.mcap").exists()
+    # nor a file put into one of the demo's session folders (a recovery's backup, a replay)
+    inside = tmp_path / "inside"
+    shutil.copytree(small_demo, inside)
+    (inside / "P001" / sid / "session.mcap.damaged").write_bytes(b"kept")
+    before = _tree(inside)
+    with pytest.raises(DemoError, match=f"holds P001/{sid}/session.mcap.damaged, not written"):
+        prepare_out(inside, force=True)
+    assert _tree(inside) == before
     # a therapist's note in the demo's catalog is not the demo's either
     from rehabdata.datasets.catalog import Catalog
 

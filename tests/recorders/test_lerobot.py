@@ -113,3 +113,20 @@ def test_loads_in_lerobot_dataset_offline(dataset):
         assert item["task"] == tasks[int(item["episode_index"])]
     assert int(ds[len(trials[0])]["episode_index"]) == 1
     assert int(ds[len(trials[0])]["frame_index"]) == 0
+
+
+def test_a_trials_task_names_its_exercise_and_its_level():
+    from rehabdata.recorders.session_writer import default_task, trial_task
+
+    assert default_task(2) == "circle"  # the registry: 2 is circle (rehabdata.exercises)
+    assert default_task(2, level=4) == "circle, level 4"
+    assert default_task(0, level=2) == "exercise 0, level 2"  # 0: no exercise, no name
+    assert default_task(77) == "exercise 77"
+    assert default_task(77, {"exercise_names": {"77": "reach"}}, 1) == "reach, level 1"
+    assert default_task(1, level=9) == "centre_out"  # not a level: left out
+    fr = np.zeros(10, dtype=[("exercise_id", "i2"), ("assist_level", "i1")])
+    fr["exercise_id"] = 1
+    fr["assist_level"] = [2, 2, 3, 3, 3, 3, 3, 3, 2, 2]  # mostly 3 (6 of 10)
+    assert trial_task(fr) == "centre_out, level 3"
+    fr["assist_level"] = -1
+    assert trial_task(fr) == "centre_out"
