@@ -287,21 +287,23 @@ def log_frames(
 
 
 def trial_half_widths(
+    trials: list[tuple[int, int, np.ndarray]],
     columns: Mapping[str, np.ndarray],
-    events: list[dict[str, Any]],
+    events: Iterable[Mapping[str, Any]] = (),
     default: float = CHANNEL_HALF_WIDTH_M,
 ) -> dict[int, float]:
-    """Per trial, the half-width [m] of the channel the controller held it in; 0 where there
-    was none (every level but 2). From the trial's TRIAL_START event (``channel_width``, the
-    full width after the specialist's overrides); for a trial without one (the events a
-    LeRobot dataset's loader derives), ``default`` if the trial's first frame is at level 2."""
+    """Per trial of ``trials`` (:func:`_trial_paths`), the half-width [m] of the channel the
+    controller held it in; 0 where there was none (every level but 2). From the trial's
+    TRIAL_START event (``channel_width``, the full width after the specialist's overrides); for
+    a trial without one (the events a LeRobot dataset's loader derives), ``default`` if the
+    trial's first frame is at level 2."""
     out: dict[int, float] = {}
     for e in events:
         w = (e.get("data") or {}).get("channel_width") if e.get("kind") == "TRIAL_START" else None
         if isinstance(w, int | float) and math.isfinite(w):
             out[int(e.get("trial_index", -1))] = max(float(w), 0.0) / 2
-    level = np.asarray(columns[_col("assist_level")]) if _col("assist_level") in columns else None
-    for k, s, _p in _trial_paths(columns):
+    level = columns.get(_col("assist_level"))
+    for k, s, _p in trials:
         if k not in out:
             out[k] = default if level is not None and int(level[s]) == 2 else 0.0
     return out
@@ -311,7 +313,8 @@ def log_channels(
     rec,
     columns: Mapping[str, np.ndarray],
     t0_ns: int,
-    half_widths: Mapping[int, float] | None = None,
+    events: Iterable[Mapping[str, Any]] = (),
+    default_half_width: float = CHANNEL_HALF_WIDTH_M,
 ) -> int:
     """Per trial, the target path and, where the trial had a channel, its two walls (at the
     half-widths of :func:`trial_half_widths`), logged at the trial's first frame."""
@@ -319,8 +322,7 @@ def log_channels(
     trials = _trial_paths(columns)
     if not trials:
         return 0
-    if half_widths is None:
-        half_widths = trial_half_widths(columns, [])
+    half_widths = trial_half_widths(trials, columns, events, default_half_width)
     t_ns = np.asarray(columns[_col("t_ns")], dtype=np.int64)
     gray, green = OKABE_ITO["grey"], OKABE_ITO["green"]
     strips, labels, colors, lengths = [], [], [], []
@@ -328,13 +330,13 @@ def log_channels(
         strips.append(path)
         labels.append(f"trial {k} path")
         colors.append(green)
-        hw = half_widths.get(k, 0.0)
+        hw = half_widths[k]
         if hw > 0:
             left, right = channel_walls(path, hw)
             strips += [left, right]
             labels += [f"trial {k} wall", f"trial {k} wall"]
             colors += [gray, gray]
-        lengths.append(len(strips) - sum(lengths))
+        lengths.append(3 if hw > 0 else 1)
     first = np.array([s for _k, s, _p in trials])
     rr.send_columns(
         "world/channel",
@@ -454,8 +456,7 @@ def replay(
     t0 = _t0(data.columns)
     log_static(rec, data.robot)
     n = log_frames(rec, data.columns, data.robot, t0)
-    widths = trial_half_widths(data.columns, data.events, data.channel_half_width)
-    n_trials = log_channels(rec, data.columns, t0, widths)
+    n_trials = log_channels(rec, data.columns, t0, data.events, data.channel_half_width)
     n_events = log_events(rec, data.events, t0)
     if save is not None and recording is None:
         rec.flush()

@@ -161,8 +161,6 @@ def existing_data_dir(path: str | Path) -> Path:
     d = Path(path)
     if not d.exists():
         raise CatalogError(f"{d}: no such data folder")
-    if not d.is_dir():
-        raise CatalogError(f"{d}: a file, not a data folder")
     return d
 
 

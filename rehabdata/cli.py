@@ -100,6 +100,16 @@ def _in_mkdir(e: BaseException) -> bool:
     return last in ("mkdir", "makedirs")
 
 
+def _file_in_the_way(path: str) -> str | None:
+    """The file that stands where ``path`` or one of its folders goes, if one does."""
+    for p in (Path(path), *Path(path).parents):
+        if p.is_file():
+            return str(p)
+        if p.exists():
+            return None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -120,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         where = f"{e.filename}" + (f" -> {e.filename2}" if e.filename2 else "")
         why = e.strerror or str(e)
-        if isinstance(e, FileExistsError) and os.path.isfile(e.filename) and _in_mkdir(e):
-            why = "is a file, not a folder"  # (a folder made where a file is)
+        if isinstance(e, NotADirectoryError) or (isinstance(e, FileExistsError) and _in_mkdir(e)):
+            in_the_way = _file_in_the_way(str(e.filename))  # (a file given for a folder)
+            if in_the_way is not None:
+                where, why = in_the_way, "is a file, not a folder"
         sys.stderr.write(f"rehab: error: {where}: {why}\n")
         return 2
     except KeyboardInterrupt:

@@ -434,11 +434,9 @@ def prepare_out(out: Path, force: bool) -> None:
 
 def max_jobs() -> int:
     """The most worker processes the demo starts: the CPUs this process may run on."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
-    return max(1, n)
+    from rehabdata import rt
+
+    return max(1, len(rt.usable_cpus()) or os.cpu_count() or 1)
 
 
 def check_args(patients: int, weeks: int, per_week: int, jobs: int) -> None:

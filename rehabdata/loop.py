@@ -502,7 +502,12 @@ class ControlLoop:
                 self.request_stop("stop command")
             elif kind == "warm":  # diagnostics: warming on or off (benchmarks/bench_warm.py)
                 w = self.warm = bool(msg.get("on", True))
-                how = "" if self._warmer is not None else " (none at this rate or in virtual time)"
+                err = self.result.warm_error
+                how = (
+                    f" (no pass: it stopped, {err})" if err
+                    else "" if self._warmer is not None
+                    else " (none at this rate or in virtual time)"
+                )  # fmt: skip
                 self._event(EventKind.NOTE, f"warming {'on' if w else 'off'}{how}", warm=w)
             elif hasattr(c, "command"):
                 c.command(msg)

@@ -101,12 +101,17 @@ _BLOCK_KEYS = {
 _PLAN_KEYS = {"name", "description", "spasm_damping", "aan", "block"}
 
 
+def _unknown(where: str, key: str, known: set[str]) -> PlanError:
+    hint = " (a plan's blocks are [[block]] tables)" if key == "blocks" else ""
+    return PlanError(f"{where}{key}: unknown key{hint}; known: {', '.join(sorted(known))}")
+
+
 def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
     if not isinstance(d, dict):
         raise PlanError(f"{where} must be a table")
     for k in d:
         if k not in _BLOCK_KEYS:
-            raise PlanError(f"{where}.{k}: unknown key; known: {', '.join(sorted(_BLOCK_KEYS))}")
+            raise _unknown(f"{where}.", k, _BLOCK_KEYS)
     ex = d.get("exercise")
     if ex not in TASKS:
         raise PlanError(f"{where}.exercise = {ex!r}: choose one of {', '.join(TASKS)}")
@@ -147,7 +152,7 @@ def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
 def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
     for k in data:
         if k not in _PLAN_KEYS:
-            raise PlanError(f"{source}: {k}: unknown key; known: {', '.join(sorted(_PLAN_KEYS))}")
+            raise _unknown(f"{source}: ", k, _PLAN_KEYS)
     blocks = data.get("block")
     if not isinstance(blocks, list) or not blocks:
         raise PlanError(f"{source}: a plan needs at least one [[block]]")

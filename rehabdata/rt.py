@@ -90,6 +90,11 @@ def _mask() -> set[int] | None:
 BASE_MASK = _mask()
 
 
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (:data:`BASE_MASK`), sorted; [] where unknown."""
+    return sorted(BASE_MASK or _mask() or ())
+
+
 def default_cpu() -> int | None:
     """The last CPU this process may run on (the first one usually takes the interrupts)."""
     cpus = _mask()

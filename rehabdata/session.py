@@ -173,36 +173,13 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
     ``[[block]]``) as it is, or one block from ``exercise``/``level``/``seconds``."""
     if "block" in plan:
         return {k: v for k, v in plan.items() if k != "file"}
-    where = plan.get("file", "plan")
-    from rehabdata.plan import _BLOCK_KEYS, _PLAN_KEYS
-
-    flat = (_BLOCK_KEYS | _PLAN_KEYS | {"file"}) - {"block"}
-    unknown = sorted(set(plan) - flat)
-    if unknown:
-        hint = " (a plan's blocks are [[block]] tables)" if "blocks" in unknown else ""
-        raise UserError(
-            f"{where}: unknown key {unknown[0]!r}{hint}; a one-block plan has "
-            f"{', '.join(sorted(flat - {'file'}))}"
-        )
-    try:
-        block = {"exercise": str(plan.get("exercise", "centre_out")),
-                 "level": int(plan.get("level", 3))}  # fmt: skip
-        if plan.get("seconds") is not None:
-            block["seconds"] = float(plan["seconds"])
-        if plan.get("repetitions") is not None:
-            block["repetitions"] = int(plan["repetitions"])
-    except (TypeError, ValueError) as e:
-        raise UserError(f"{where}: a value of the wrong type ({e})") from None
-    # the block's other keys (assessment, params, ...) go into it; spasm_damping and aan into
-    # the block too (they are the plan's defaults for its blocks); the plan keeps its own
-    for k in _BLOCK_KEYS - {"exercise", "level", "seconds", "repetitions"}:
-        if k in plan:
-            block[k] = plan[k]
-    name = str(plan.get("name") or f"{block['exercise']} level {block['level']}")
-    out = {"name": name, "block": [block]}
-    if "description" in plan:
-        out["description"] = plan["description"]
-    return out
+    # one block: the plan's own keys stay on the plan, every other goes into the block, where
+    # plan_from_dict checks it (an unknown key, a wrong type: one line naming it)
+    top = {k: plan[k] for k in ("name", "description") if k in plan}
+    block = {"exercise": "centre_out", "level": 3}
+    block.update((k, v) for k, v in plan.items() if k not in top and k != "file")
+    top.setdefault("name", f"{block['exercise']} level {block['level']}")
+    return {**top, "block": [block]}
 
 
 class SimSessionController:

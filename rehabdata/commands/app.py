@@ -31,16 +31,13 @@ def _app(args: argparse.Namespace) -> dict:
     from rehabdata.recorders.manifest import validate_patient_id
 
     validate_patient_id(args.patient)  # (before any folder is made for it)
-    data = Path(args.data)
-    if data.exists() and not data.is_dir():
-        raise UserError(f"{data}: a file, not a data folder")
     cfg = load_config(args.config)
     backend = SessionBackend(
         cfg, args.data, args.patient, plan_file=args.plan, sim=True, seed=args.seed,
         lerobot=not args.no_lerobot,
     )  # fmt: skip
     # a folder that cannot be made is said now, not when the patient presses Start
-    (data / args.patient).mkdir(parents=True, exist_ok=True)
+    (Path(args.data) / args.patient).mkdir(parents=True, exist_ok=True)
     backend.reserve_control_cpu()
     server = AppServer(
         backend, host=args.host, port=args.port, pin=backend.cfg.app.pin,

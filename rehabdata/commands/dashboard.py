@@ -57,8 +57,6 @@ def _dashboard(args: argparse.Namespace) -> dict | None:
     if not Path(args.data).is_dir():
         raise DashboardError(f"{args.data}: no such data folder")
     today = _today(args.today)
-    if args.serve and not 0 <= args.port <= 65535:
-        raise DashboardError(f"--port {args.port}: must be in 0-65535")
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rehab-dashboard-"))
     try:
         server = make_server(out, args.port) if args.serve else None  # fail fast: a busy port

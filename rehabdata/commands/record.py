@@ -69,10 +69,8 @@ def _record(args: argparse.Namespace) -> dict:
     cfg = load_config(args.config)
     plan = _plan(args)
     expected_s = _check_plan(cfg, plan, args.patient_model)
-    data = Path(args.data)
-    if data.exists() and not data.is_dir():
-        raise UserError(f"{data}: a file, not a data folder")
-    (data / args.patient).mkdir(parents=True, exist_ok=True)  # (one that cannot be made: now)
+    # a folder that cannot be made is said now, not after the recording began
+    (Path(args.data) / args.patient).mkdir(parents=True, exist_ok=True)
     if args.session_id:
         session_folder(args.data, args.patient, args.session_id)  # refuse early
     total = int(expected_s * cfg.control.rate_hz)

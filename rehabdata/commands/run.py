@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from rehabdata import rt
 from rehabdata.cli import add_json
 from rehabdata.config import Config, load_config
 from rehabdata.errors import UserError
@@ -234,7 +234,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     if args.seconds is not None and not 0 < args.seconds <= MAX_RUN_SECONDS:
         raise UserError(f"--seconds {args.seconds:g} is out of range (0, {MAX_RUN_SECONDS:g}]")
     if args.cpu is not None and args.cpu not in (-1, -2):
-        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        cpus = rt.usable_cpus()
         if args.cpu < 0 or (cpus and args.cpu not in cpus):
             raise UserError(
                 f"--cpu {args.cpu}: not a CPU this process may use ({cpus}; -1: the last, -2: "

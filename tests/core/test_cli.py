@@ -119,9 +119,9 @@ def test_a_file_given_as_a_folder_is_one_line_and_stays_as_it_was(tmp_path, caps
 @pytest.mark.parametrize(
     "text,extra,needle",
     [
-        ('exercise = "centre_out"\nseconds = 3\nlevle = 4\n', [], "unknown key 'levle'"),
+        ('exercise = "centre_out"\nseconds = 3\nlevle = 4\n', [], "levle: unknown key"),
         ('[[blocks]]\nexercise = "centre_out"\nseconds = 3\n', [], "[[block]]"),
-        ('exercise = "centre_out"\nseconds = 3\nlevel = "x"\n', [], "wrong type"),
+        ('exercise = "centre_out"\nseconds = 3\nlevel = "x"\n', [], "level = 'x'"),
         ('exercise = "centre_out"\nseconds = 3\n', ["--exercise", "circle"], "not both"),
         ('exercise = "centre_out"\nseconds = 3\n', ["--level", "4"], "not both"),
         (None, [], "a folder, not a plan file"),
