@@ -294,14 +294,13 @@ def trial_half_widths(
 ) -> dict[int, float]:
     """Per trial of ``trials`` (:func:`_trial_paths`), the half-width [m] of the channel the
     controller held it in; 0 where there was none (every level but 2). From the trial's
-    TRIAL_START event (``channel_width``, the full width after the specialist's overrides); for
-    a trial without one (the events a LeRobot dataset's loader derives), ``default`` if the
-    trial's first frame is at level 2."""
-    out: dict[int, float] = {}
-    for e in events:
-        w = (e.get("data") or {}).get("channel_width") if e.get("kind") == "TRIAL_START" else None
-        if isinstance(w, int | float) and math.isfinite(w):
-            out[int(e.get("trial_index", -1))] = max(float(w), 0.0) / 2
+    TRIAL_START event (``channel_width``, the full width after the specialist's overrides; a
+    LeRobot dataset's loader derives it from the episode's ``rehab/channel_width``); for a
+    trial without one (a dataset written without it), ``default`` if the trial's first frame
+    is at level 2."""
+    from rehabdata.recorders.session_writer import channel_widths
+
+    out = {k: w / 2 for k, w in channel_widths(events).items()}
     level = columns.get(_col("assist_level"))
     for k, s, _p in trials:
         if k not in out:

@@ -3,7 +3,9 @@ MCAP files, an episode per trial, with the fast writer.
 
 Every input is checked before anything is written: the output folder must be new and creatable,
 each session must exist, be given once and hold at least one trial, and all must share one frame
-rate. The dataset is then written into a hidden sibling folder (``.<name>.partial-...``) that is
+rate. A session's last trial that has no TRIAL_END event (cut off by a crash, a stop or the
+end of the recording) is left out, and counted (``cut_off_trials``): an episode is a whole
+trial. The dataset is then written into a hidden sibling folder (``.<name>.partial-...``) that is
 renamed to ``out`` at the end; a run that fails midway removes that folder (and any parent
 folders it made), so nothing half-written blocks a rerun. Each MCAP is read twice, to check it
 and to write it, so that memory holds one session at a time.
@@ -11,6 +13,7 @@ and to write it, so that memory holds one session at a time.
 
 from __future__ import annotations
 
+import math
 import os
 import secrets
 import shutil
@@ -22,20 +25,25 @@ from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
 from rehabdata.recorders.manifest import read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
-from rehabdata.recorders.session_writer import TrialSplitter, trial_task
+from rehabdata.recorders.session_writer import TrialSplitter, channel_widths, trial_task
 
 
 class ExportError(UserError):
     """Sessions cannot be exported together."""
 
 
-def _trials(frames: Any) -> list:
+def _trials(frames: Any, events: list[dict[str, Any]]) -> tuple[list, int]:
+    """The session's whole trials, and how many were left out (0 or 1: the last one, when it
+    has no TRIAL_END event; every earlier trial ended where the next began)."""
     split = TrialSplitter()
     trials = split.feed(frames)
     last = split.flush()
-    if last is not None:
-        trials.append(last)
-    return trials
+    if last is None:
+        return trials, 0
+    k = int(last["trial_index"][0])
+    if any(e.get("kind") == "TRIAL_END" and e.get("trial_index") == k for e in events):
+        return [*trials, last], 0
+    return trials, 1
 
 
 def _check_out(out: Path) -> list[Path]:
@@ -104,14 +112,24 @@ def check_export(sessions: list[str | Path], out: str | Path) -> list[dict[str, 
             fps = rate
         elif rate != fps:
             raise ExportError(f"{mcap}: recorded at {rate} Hz, the others at {fps} Hz")
-        n_trials = len(_trials(sess.frames))
+        trials, cut_off = _trials(sess.frames, sess.events)
+        n_trials = len(trials)
         if n_trials == 0:
+            what = "one trial, cut off before its end" if cut_off else "no trials"
             raise ExportError(
-                f"{s}: no trials to export ({len(sess.frames)} frames); leave this session out"
+                f"{s}: {what} ({len(sess.frames)} frames), nothing to export; "
+                "leave this session out"
             )
         rtype = str(sess.info.get("robot", manifest.get("robot", {}).get("model", "unknown")))
         checked.append(
-            {"mcap": mcap, "manifest": manifest, "rate": rate, "robot": rtype, "trials": n_trials}
+            {
+                "mcap": mcap,
+                "manifest": manifest,
+                "rate": rate,
+                "robot": rtype,
+                "trials": n_trials,
+                "cut_off": cut_off,
+            }
         )
     return checked
 
@@ -151,14 +169,17 @@ def export_lerobot(
             mcap, manifest = c["mcap"], c["manifest"]
             sess = read_mcap(mcap)
             plan = sess.info.get("plan") or manifest.get("plan") or {}
-            trials = _trials(sess.frames)
+            trials, cut_off = _trials(sess.frames, sess.events)
+            widths = channel_widths(sess.events)
             for t in trials:
-                writer.add_episode(t, trial_task(t, plan))
+                width = widths.get(int(t["trial_index"][0]), math.nan)
+                writer.add_episode(t, trial_task(t, plan), width)
             per_session.append(
                 {
                     "session": str(mcap.parent),
                     "frames": len(sess.frames),
                     "episodes": len(trials),
+                    "cut_off_trials": cut_off,
                     "complete": sess.complete,
                     "robot": c["robot"],
                 }

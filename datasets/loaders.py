@@ -17,6 +17,7 @@ trials. :func:`load_session` uses the MCAP (the archive) unless asked otherwise.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -195,13 +196,37 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     return fr, meta
 
 
+def _episode_channel_widths(path: str | Path) -> dict[int, float]:
+    """Trial index -> channel width [m] from the episodes table (``rehab/channel_width``, NaN
+    or absent when not recorded: a dataset written by lerobot's own writer, or before)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    root = p if (p / "meta" / "info.json").is_file() else p / "lerobot"
+    want = ["stats/rehab.trial_index/min", "rehab/channel_width"]
+    out: dict[int, float] = {}
+    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        try:
+            tab = pq.read_table(f, columns=want)
+        except (OSError, ValueError, KeyError, pa.ArrowException):
+            continue  # (no such column: nothing recorded; the frames were read already)
+        for k, w in zip(*(tab.column(c).to_pylist() for c in want), strict=True):
+            k = k[0] if isinstance(k, list) else k
+            if k is not None and w is not None and math.isfinite(w):
+                out[int(k)] = float(w)
+    return out
+
+
 def load_session_lerobot(path: str | Path) -> LoadedSession:
     """Load the ``lerobot/`` dataset of a session folder (or the dataset root itself)."""
     fr, meta = structured_lerobot(path)
     tr = trials_table(fr)
+    widths = _episode_channel_widths(path)
     events = []
     for r in tr.itertuples():
         for kind, t in (("TRIAL_START", r.t_start_ns), ("TRIAL_END", r.t_end_ns)):
+            w = widths.get(int(r.trial_index)) if kind == "TRIAL_START" else None
             tick = int(fr["tick"][np.searchsorted(fr["t_ns"], t)]) if len(fr) else 0
             events.append(
                 {
@@ -210,7 +235,7 @@ def load_session_lerobot(path: str | Path) -> LoadedSession:
                     "kind": kind,
                     "trial_index": int(r.trial_index),
                     "message": f"trial {r.trial_index} {kind.split('_')[1].lower()} (derived)",
-                    "data": {},
+                    "data": {} if w is None else {"channel_width": w},
                 }
             )
     s = _build(fr, events, meta, True)

@@ -6,7 +6,8 @@ The layout is the one lerobot 0.4.4 reads (``lerobot/datasets/utils.py``,
     meta/info.json                          codebase_version "v3.0", fps, features, totals
     meta/stats.json                         aggregated stats per feature
     meta/tasks.parquet                      index = task string, column task_index
-    meta/episodes/chunk-000/file-000.parquet  one row per episode (+ per-episode stats)
+    meta/episodes/chunk-000/file-000.parquet  one row per episode (+ per-episode stats, and
+                                              rehab/channel_width: the trial's channel)
     data/chunk-CCC/file-FFF.parquet         one file per episode
 
 Features come from :func:`rehabdata.schema.lerobot_features`, plus lerobot's defaults
@@ -25,6 +26,7 @@ removes. Nothing here imports lerobot or torch.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -242,8 +244,10 @@ class LeRobotFastWriter:
     def total_frames(self) -> int:
         return int(self.info["total_frames"])
 
-    def add_episode(self, frames: np.ndarray, task: str) -> int:
-        """Write one episode (all frames of one trial) and commit it; returns its index."""
+    def add_episode(self, frames: np.ndarray, task: str, channel_width: float = math.nan) -> int:
+        """Write one episode (all frames of one trial) and commit it; returns its index.
+        ``channel_width``: the full width [m] of the channel the trial was held in (its
+        TRIAL_START event's; 0 for none, NaN when not known)."""
         n = len(frames)
         if n == 0:
             raise ValueError("an episode needs at least one frame")
@@ -276,6 +280,7 @@ class LeRobotFastWriter:
             "data/file_index": file,
             "dataset_from_index": start,
             "dataset_to_index": start + n,
+            "rehab/channel_width": float(channel_width),
         }
         for k, st in stats.items():
             for s, v in st.items():

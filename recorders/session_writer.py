@@ -9,11 +9,14 @@ both drive it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rehabdata.schema import EventKind
 
 from .lerobot_writer import LeRobotFastWriter
 from .manifest import finish_manifest, new_manifest, session_info, write_manifest
@@ -59,6 +62,20 @@ def _after(started_utc: str, seconds: float) -> str:
 
     t = dt.datetime.fromisoformat(started_utc.replace("Z", "+00:00"))
     return (t + dt.timedelta(seconds=float(seconds))).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def channel_widths(events: Iterable[Mapping[str, Any]]) -> dict[int, float]:
+    """Trial index -> the full width [m] of the channel its TRIAL_START event records (0: no
+    channel; the width after the plan's and the specialist's overrides). Trials without such
+    an event, or with a width that is not a finite number, are left out."""
+    out: dict[int, float] = {}
+    for e in events:
+        if e.get("kind") not in ("TRIAL_START", EventKind.TRIAL_START):
+            continue
+        w = (e.get("data") or {}).get("channel_width")
+        if not isinstance(w, bool) and isinstance(w, int | float) and math.isfinite(w):
+            out[int(e.get("trial_index", -1))] = max(float(w), 0.0)
+    return out
 
 
 class TrialSplitter:
@@ -156,6 +173,7 @@ class SessionWriter:
         )
         self.task_for = task_for or (lambda trial: trial_task(trial, self.plan))
         self.splitter = TrialSplitter()
+        self._widths: dict[int, float] = {}  # trial index -> channel width, from TRIAL_START
         self.trials = 0
         self.ring_overflows = 0
         self._t_first: int | None = None
@@ -173,11 +191,13 @@ class SessionWriter:
 
     def _episode(self, trial: np.ndarray) -> None:
         self.trials += 1
+        width = self._widths.pop(int(trial["trial_index"][0]), math.nan)
         if self.lerobot is not None:
-            self.lerobot.add_episode(trial, self.task_for(trial))
+            self.lerobot.add_episode(trial, self.task_for(trial), width)
 
     def write_event(self, event: dict[str, Any]) -> None:
         self.mcap.write_event(event)
+        self._widths.update(channel_widths((event,)))
 
     def counts(self) -> dict[str, Any]:
         fr = self.mcap.frames_written

@@ -95,6 +95,10 @@ class Plan:
     source: str = ""
 
 
+#: the assistance level of an exercise given without one (``rehab run/record --exercise``, a
+#: one-block plan file): free movement, which every exercise allows
+DEFAULT_LEVEL = 3
+
 _BLOCK_KEYS = {
     "exercise", "level", "repetitions", "seconds", "assessment", "spasm_damping", "aan", "params"
 }  # fmt: skip
@@ -605,15 +609,16 @@ def build_plan(
     on_screen: Callable[[Array | None], None] | None = None,
 ) -> PlanRunner:
     """The plan runner for ``rehab run/record``: a plan file, or one exercise block
-    (``exercise``, ``level`` (default 3), ``seconds`` or ``repetitions``; default one pass of
-    8 trials / 30 s). Raises :class:`PlanError`/ConfigError before any torque is sent."""
+    (``exercise``, ``level`` (default :data:`DEFAULT_LEVEL`), ``seconds`` or ``repetitions``;
+    default one pass of 8 trials / 30 s). Raises :class:`PlanError`/ConfigError before any
+    torque is sent."""
     if plan_file is not None:
         if exercise is not None:
             raise PlanError("give either a plan file or an exercise, not both")
         plan = load_plan(plan_file)
     else:
         ex = exercise or "centre_out"
-        d: dict[str, Any] = {"exercise": ex, "level": 3 if level is None else level}
+        d: dict[str, Any] = {"exercise": ex, "level": DEFAULT_LEVEL if level is None else level}
         if seconds is not None:
             d["seconds"] = seconds
         elif repetitions is not None:

@@ -176,7 +176,9 @@ def plan_dict(plan: dict[str, Any]) -> dict[str, Any]:
     # one block: the plan's own keys stay on the plan, every other goes into the block, where
     # plan_from_dict checks it (an unknown key, a wrong type: one line naming it)
     top = {k: plan[k] for k in ("name", "description") if k in plan}
-    block = {"exercise": "centre_out", "level": 3}
+    from rehabdata.plan import DEFAULT_LEVEL
+
+    block = {"exercise": "centre_out", "level": DEFAULT_LEVEL}
     block.update((k, v) for k, v in plan.items() if k not in top and k != "file")
     top.setdefault("name", f"{block['exercise']} level {block['level']}")
     return {**top, "block": [block]}

@@ -40,6 +40,9 @@ def _render(r: dict, args: argparse.Namespace) -> None:
         f"{r['out']}: {r['episodes']} episodes, {r['frames']} frames from "
         f"{len(r['sessions'])} sessions"
     )
+    for s in r["sessions"]:
+        if s["cut_off_trials"]:
+            print(f"  {s['session']}: its last trial was cut off before its end, left out")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

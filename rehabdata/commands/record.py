@@ -31,10 +31,12 @@ def _plan(args: argparse.Namespace) -> dict:
         plan.setdefault("file", str(path))
         return plan
     if args.exercise is None or args.seconds is None:
-        raise UserError("give --plan FILE, or --exercise E --seconds S (and --level N, default 2)")
+        raise UserError("give --plan FILE, or --exercise E --seconds S (and --level N, default 3)")
     if args.seconds <= 0:
         raise UserError(f"--seconds {args.seconds} must be positive")
-    level = 2 if args.level is None else args.level
+    from rehabdata.plan import DEFAULT_LEVEL
+
+    level = DEFAULT_LEVEL if args.level is None else args.level
     return {"exercise": args.exercise, "level": level, "seconds": args.seconds}
 
 
@@ -117,7 +119,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patient", required=True, help="pseudonymous patient id, e.g. P001")
     p.add_argument("--plan", metavar="FILE", help="TOML session plan (e.g. plans/home-week1.toml)")
     p.add_argument("--exercise", help="exercise name, e.g. centre_out, square, circle")
-    p.add_argument("--level", type=int, help="assistance level 1..4 (default 2)")
+    p.add_argument("--level", type=int, help="assistance level 1..4 (default 3, free movement)")
     p.add_argument(
         "--seconds",
         type=float,

@@ -54,7 +54,9 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     """Options that choose the controller: a plan (file or one exercise block) or a hold."""
     p.add_argument("--plan", metavar="FILE", help="TOML session plan, e.g. plans/home-week1.toml")
     p.add_argument("--exercise", help="one exercise block: centre_out, square, circle, ...")
-    p.add_argument("--level", type=int, help="assistance level 1-4 of --exercise (default 3)")
+    p.add_argument(
+        "--level", type=int, help="assistance level 1-4 of --exercise (default 3, free movement)"
+    )
     p.add_argument(
         "--hold",
         action="store_true",

@@ -223,3 +223,43 @@ def test_the_channel_walls_are_each_trials_own_and_only_where_it_had_a_channel(t
         for w in walls:  # the walls' points lie at the half-width from the path
             d = _distance_to_polyline(w, path)
             np.testing.assert_allclose(np.median(d), want, rtol=0.05)
+
+
+def test_a_lerobot_dataset_keeps_each_trials_channel_width(tmp_path):
+    """The recorder's dataset and an export carry each trial's recorded channel width
+    (``rehab/channel_width``), so replaying either draws the walls the trial had, not the
+    config's."""
+    from rehabdata.datasets.export import export_lerobot
+    from rehabdata.datasets.loaders import load_session_lerobot
+    from rehabdata.session import write_session_from_frames
+
+    fr = demo_frames(int(16 * 250), assist_level=2, trial_s=3.0)
+    trials = sorted(set(fr["trial_index"][fr["trial_index"] >= 0].tolist()))
+    events = demo_events(fr)
+    for e in events:
+        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[1]:
+            e["data"] = {"level": 2, "channel_width": 0.03}
+        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[2]:
+            e["data"] = {"level": 3, "channel_width": 0.0}
+    fr["assist_level"][fr["trial_index"] == trials[2]] = 3
+    c = Config()
+    cfg = dataclasses.replace(c, impedance=dataclasses.replace(c.impedance, channel_width=0.014))
+    folder = write_session_from_frames(tmp_path, "P001", fr, events, cfg, session_id="s")
+    inp = R.load_replay_input(folder, "lerobot")
+    paths = R._trial_paths(inp.columns)
+    # the trials without a recorded width (demo events) get the default
+    want = {k: inp.channel_half_width for k in trials} | {trials[1]: 0.015, trials[2]: 0.0}
+    got = R.trial_half_widths(paths, inp.columns, inp.events, inp.channel_half_width)
+    assert got == pytest.approx(want)
+    # what the dataset itself holds: the recorded widths only (none for the other trials)
+    out = tmp_path / "export"
+    export_lerobot([folder], out)
+    ended = {e["trial_index"] for e in events if e["kind"] == "TRIAL_END"}
+    for root, kept in ((folder / "lerobot", trials), (out, [k for k in trials if k in ended])):
+        ev = load_session_lerobot(root).events
+        starts = {
+            int(e.trial_index): e.data.get("channel_width")
+            for e in ev.itertuples()
+            if e.kind == "TRIAL_START"
+        }
+        assert starts == {k: {trials[1]: 0.03, trials[2]: 0.0}.get(k) for k in kept}, root

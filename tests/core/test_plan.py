@@ -45,6 +45,27 @@ def test_missing_plan_file(tmp_path):
         load_plan(tmp_path / "nope.toml")
 
 
+@pytest.mark.parametrize("exercise", ["free", "centre_out"])
+def test_an_exercise_without_a_level_gets_one_level_on_every_path(exercise):
+    """`rehab run --exercise`, `rehab record --exercise` and a one-block plan file without a
+    level all run the exercise at the same level, one that exercise allows."""
+    import argparse
+
+    from rehabdata.commands.record import _plan
+    from rehabdata.exercises import LEVELS
+    from rehabdata.session import plan_dict
+
+    cfg = Config()
+    run_level = build_plan(cfg, None, exercise, None, 3.0).plan.blocks[0].level
+    args = argparse.Namespace(plan=None, exercise=exercise, level=None, seconds=3.0)
+    record_plan = plan_dict(_plan(args))
+    file_plan = plan_dict({"exercise": exercise, "seconds": 3.0})
+    levels = {run_level, record_plan["block"][0]["level"], file_plan["block"][0]["level"]}
+    assert len(levels) == 1 and run_level in LEVELS[exercise], levels
+    for p in (record_plan, file_plan):  # and the runner takes them
+        assert plan_from_dict(p).blocks[0].level == run_level
+
+
 def test_runner_sequences_trials_and_events_without_hardware():
     """Drive the runner with a hand that sits exactly on the target (a perfect patient)."""
     runner = build_plan(Config(), exercise="game", level=1, repetitions=3)

@@ -85,11 +85,11 @@ def test_a_failure_midway_leaves_no_half_written_dataset(tmp_path, monkeypatch):
     real = LeRobotFastWriter.add_episode
     calls = []
 
-    def failing(self, frames, task):
+    def failing(self, frames, task, *more):
         calls.append(1)
         if len(calls) == 3:  # the first episode of the second session
             raise OSError(28, "No space left on device", str(self.root / "data"))
-        return real(self, frames, task)
+        return real(self, frames, task, *more)
 
     monkeypatch.setattr(LeRobotFastWriter, "add_episode", failing)
     out = tmp_path / "deep" / "er" / "out"
@@ -142,3 +142,51 @@ def test_an_output_folder_that_cannot_be_made_is_one_line(tmp_path, capsys):
     if Path("/proc/self").is_dir():  # a folder no one can make a folder in
         with pytest.raises(ExportError, match="/proc/o8: cannot be made"):
             export_lerobot([fa], "/proc/o8")
+
+
+def test_a_trial_cut_off_before_its_end_is_not_an_episode(tmp_path, capsys):
+    """A session stopped mid-trial, and one whose MCAP a crash cut short: only whole trials
+    (those with their TRIAL_END) become episodes, and each equals the trial as recorded."""
+    from rehabdata.recorders.mcap_reader import read_mcap
+
+    fr, ev = synthetic_frames(n_trials=4, trial_s=0.6, rest_s=0.1, seed=4)
+    idx = np.flatnonzero(fr["trial_index"] == 2)
+    stop = int(idx[len(idx) // 2])  # in the middle of trial 2
+    t_stop = int(fr["t_ns"][stop])
+    stopped = write_session_from_frames(
+        tmp_path, "P001", fr[:stop], [e for e in ev if e["t_ns"] < t_stop],
+        session_id="stopped", lerobot=False,
+    )  # fmt: skip
+    whole = write_session_from_frames(tmp_path, "P002", fr, ev, session_id="w", lerobot=False)
+    crashed = tmp_path / "P002" / "crashed"
+    crashed.mkdir()
+    data = (whole / "session.mcap").read_bytes()
+    (crashed / "session.mcap").write_bytes(data[: int(len(data) * 0.6)])
+    got = read_mcap(crashed / "session.mcap")
+    assert not got.complete and len(got.frames) > 0
+    ended = {e["trial_index"] for e in got.events if e["kind"] == "TRIAL_END"}
+    in_file = set(np.unique(got.frames["trial_index"][got.frames["trial_index"] >= 0]).tolist())
+    want = {"stopped": [0, 1], "crashed": sorted(in_file & ended)}
+    assert len(in_file - ended) <= 1  # (the cut may fall between trials)
+    for name, folder in (("stopped", stopped), ("crashed", crashed)):
+        out = tmp_path / f"out-{name}"
+        assert main(["export", "lerobot", str(folder), "--out", str(out)]) == 0
+        text = capsys.readouterr().out
+        cut = int(name == "stopped" or bool(in_file - ended))
+        assert ("cut off before its end" in text) == bool(cut), text
+        eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
+        assert len(eps) == len(want[name])
+        for e, k in enumerate(want[name]):
+            tab = pq.read_table(out / f"data/chunk-000/file-{e:03d}.parquet")
+            np.testing.assert_array_equal(
+                tab.column("rehab.t_ns").to_numpy(), fr["t_ns"][fr["trial_index"] == k]
+            )
+    r = export_lerobot([stopped, whole], tmp_path / "both")
+    assert [s["cut_off_trials"] for s in r["sessions"]] == [1, 0] and r["episodes"] == 6
+    one = fr[fr["trial_index"] <= 0][: int(np.flatnonzero(fr["trial_index"] == 0)[5])]
+    fo = write_session_from_frames(
+        tmp_path, "P003", one, [e for e in ev if e["kind"] != "TRIAL_END"][:1],
+        session_id="o", lerobot=False,
+    )  # fmt: skip
+    with pytest.raises(ExportError, match="cut off before its end"):
+        export_lerobot([fo], tmp_path / "none")
