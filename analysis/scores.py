@@ -400,12 +400,16 @@ def analyze_trials(
         name = _exercise_name(int(np.median(cols["exercise_id"][a:b])))
         kind = EXERCISE_KINDS.get(name, "reach")
         level = int(np.median(cols["assist_level"][a:b]))
-        phase = cols["phase"][a:b]
+        # the trial on a uniform grid: frames the recording lacks (a skipped deadline) are
+        # filled in, or, after a gap too long to bridge, the trial gets no metrics
+        tc, filled, gap_s = _uniform_trial(cols, a, b, fs)
+        nb = len(tc["t_ns"])
+        phase = tc["phase"]
         if kind in ("reach", "game"):
-            s0, e = a, a + max(_trial_window(phase), 2)
-            pos = cols["hand_pos"][a:e]
+            s0, e = 0, max(_trial_window(phase), 2)
+            pos = tc["hand_pos"][:e]
             tgt = (targets or {}).get(k)
-            tgt = cols["target_pos"][e - 1] if tgt is None else np.asarray(tgt, float)
+            tgt = tc["target_pos"][e - 1] if tgt is None else np.asarray(tgt, float)
             start = (starts or {}).get(k)
             start = pos[0] if start is None else np.asarray(start, float)
             met = trial_metrics(
@@ -414,23 +418,23 @@ def analyze_trials(
                 tgt,
                 start=start,
                 fs=fs,
-                robot_force=cols["handle_force_cmd"][a:e],
-                patient_force=cols["interaction_force"][a:e],
+                robot_force=tc["handle_force_cmd"][:e],
+                patient_force=tc["interaction_force"][:e],
             )
             met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
         else:
             mv = np.flatnonzero(phase == int(Phase.MOVEMENT))
-            s0, e = (a + int(mv[0]), a + int(mv[-1]) + 1) if mv.size >= 8 else (a, b)
-            met = shape_metrics(
-                cols["hand_pos"][s0:e], cols["target_pos"][s0:e], exercise=name, fs=fs
-            )
-            f = m.interaction_force(cols["interaction_force"][s0:e])
+            s0, e = (int(mv[0]), int(mv[-1]) + 1) if mv.size >= 8 else (0, nb)
+            met = shape_metrics(tc["hand_pos"][s0:e], tc["target_pos"][s0:e], exercise=name, fs=fs)
+            f = m.interaction_force(tc["interaction_force"][s0:e])
             met["interaction_force_mean"], met["interaction_force_peak"] = f["mean"], f["peak"]
             if e - s0 >= 3:
-                vel = m.velocity(cols["hand_pos"][s0:e], fs, None)
-                w = m.robot_work(cols["handle_force_cmd"][s0:e], vel, fs)
+                vel = m.velocity(tc["hand_pos"][s0:e], fs, None)
+                w = m.robot_work(tc["handle_force_cmd"][s0:e], vel, fs)
                 met["robot_work_assisting"] = w["assisting"]
                 met["robot_work_resisting"] = w["resisting"]
+        if gap_s > MAX_BRIDGED_GAP_S:
+            met = dict.fromkeys(met, float("nan"))
         met["assist_level"] = float(level)
         if successes is not None:
             met["success"] = float(k in successes)
@@ -444,8 +448,10 @@ def analyze_trials(
                 "exercise": name,
                 "kind": kind,
                 "t_start_s": float((cols["t_ns"][a] - cols["t_ns"][0]) / 1e9),
-                "duration_s": float((b - a) / fs),
+                "duration_s": float(nb / fs),
                 "analysed_s": float((e - s0) / fs),
+                "frames_filled": filled,
+                "longest_gap_s": gap_s,
                 "assisted": level not in UNASSISTED_LEVELS,
                 "assist_level": level,
                 "metrics": met,
@@ -454,6 +460,48 @@ def analyze_trials(
             }
         )
     return out
+
+
+#: the longest gap [s] in a trial's frames that :func:`analyze_trials` bridges (the loop skips a
+#: deadline when the host stalls it for more than a period); after a longer one the trial's
+#: metrics are nan
+MAX_BRIDGED_GAP_S = 0.04
+
+
+def _uniform_trial(
+    cols: dict[str, np.ndarray], a: int, b: int, fs: float
+) -> tuple[dict[str, np.ndarray], int, float]:
+    """Frames ``a:b`` of ``cols`` on the uniform grid at ``fs`` the metrics assume: where the
+    recording lacks frames (a step of ``t_ns`` longer than 1.5 periods) they are filled in,
+    floats linearly in time, integers (phase, level, ids) with the frame before. Returns the
+    columns, the number of frames filled in and the longest step between recorded frames [s]
+    (0 for one frame). Without a gap the columns are the recorded ones, unchanged."""
+    tc = {n: v[a:b] for n, v in cols.items()}
+    t = tc["t_ns"].astype(np.int64)
+    if t.size < 2:
+        return tc, 0, 0.0
+    steps = np.diff(t)
+    longest = float(steps.max()) * 1e-9
+    period_ns = 1e9 / fs
+    if steps.max() <= 1.5 * period_ns or not np.all(steps > 0):
+        return tc, 0, longest
+    n = int(round((t[-1] - t[0]) / period_ns)) + 1
+    grid = t[0] + np.round(np.arange(n) * period_ns).astype(np.int64)
+    grid[-1] = t[-1]
+    prev = np.searchsorted(t, grid, side="right") - 1
+    out: dict[str, np.ndarray] = {"t_ns": grid}
+    tf = (t - t[0]).astype(float)
+    gf = (grid - t[0]).astype(float)
+    for name, v in tc.items():
+        if name == "t_ns":
+            continue
+        if np.issubdtype(v.dtype, np.floating):
+            flat = v.reshape(len(t), -1)
+            cols2 = [np.interp(gf, tf, flat[:, j]) for j in range(flat.shape[1])]
+            out[name] = np.stack(cols2, axis=1).reshape((n, *v.shape[1:])).astype(v.dtype)
+        else:
+            out[name] = v[prev]
+    return out, n - len(t), longest
 
 
 def _columns(frames) -> dict[str, np.ndarray]:

@@ -221,6 +221,8 @@ def segment_reach(
             before = np.flatnonzero(~above_on[: target_on + 1])
             onset = int(before[-1]) + 1 if before.size else 0
         else:
+            if not above_on[target_on:].any():  # the low-passed speed never crosses its
+                above_on = above  # threshold: the onset is where the speed itself does
             onset = target_on + int(np.argmax(above_on[target_on:]))
         rule = "speed"
     extra = (th_on if vo is not v else None, rule)
@@ -238,6 +240,8 @@ def segment_reach(
     offset = int(starts[np.argmax(ok)])
     final = int(starts[ok][-1])
     complete = bool(long_enough[ok][-1])
+    if above[-1]:  # moving again at the trial's end: the corrections last to the end
+        final, complete = n, False
     # corrections begin only with movement after the primary offset
     if not np.any(above[offset:final]):
         final = offset

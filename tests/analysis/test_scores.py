@@ -33,3 +33,50 @@ def test_healthy_cohort_scores_near_zero_and_split_by_assistance():
     assert med < 1.5
     d = dose(healthy)
     assert d["repetitions"] == 16 and d["active_minutes"] == pytest.approx(16 * 3 / 60)
+
+
+def test_frames_the_recording_lacks_are_filled_in_or_the_trial_is_left_unscored():
+    """A skipped deadline leaves one frame out (the step of t_ns is two periods): the trial is
+    analysed on the uniform grid as if the frame were there (linear in time), so its metrics
+    are those of the whole recording. A gap longer than MAX_BRIDGED_GAP_S leaves that trial's
+    metrics nan, and only that trial's."""
+    import numpy as np
+
+    from rehabdata.analysis import metrics as m
+    from rehabdata.analysis.scores import MAX_BRIDGED_GAP_S
+
+    fs = 250.0
+    fr, _ = reach_sim.session_frames(6, impairment=0.3, seed=11)
+    full = analyze_trials(fr, fs)
+    # in every trial, the frame at its peak speed is lost (the worst place for it)
+    drop = []
+    for k in np.unique(fr["trial_index"][fr["trial_index"] >= 0]):
+        idx = np.flatnonzero(fr["trial_index"] == k)
+        v = m.speed(m.velocity(fr["hand_pos"][idx], fs, None))
+        drop.append(int(idx[int(np.argmax(v))]))
+    keep = np.ones(len(fr), bool)
+    keep[drop] = False
+    thin = analyze_trials(fr[keep], fs)
+    assert [t["frames_filled"] for t in thin] == [1] * len(full)
+    assert all(t["frames_filled"] == 0 and t["longest_gap_s"] < 1.5 / fs for t in full)
+    for a, b in zip(full, thin, strict=True):
+        assert b["longest_gap_s"] == pytest.approx(2 / fs, rel=1e-3)
+        ma, mb = a["metrics"], b["metrics"]
+        assert mb["peak_speed"] == pytest.approx(ma["peak_speed"], rel=0.01)
+        assert mb["movement_time"] == pytest.approx(ma["movement_time"], abs=2 / fs)
+        assert mb["sparc"] == pytest.approx(ma["sparc"], abs=0.02)
+        assert mb["ldlj"] == pytest.approx(ma["ldlj"], abs=0.1)
+        assert b["score"] == pytest.approx(a["score"], abs=0.1)
+        assert b["duration_s"] == pytest.approx(a["duration_s"])
+    # 0.2 s lost in the middle of the third trial's reach
+    idx = np.flatnonzero(fr["trial_index"] == 2)
+    lost = idx[len(idx) // 4 : len(idx) // 4 + 50]
+    keep = np.ones(len(fr), bool)
+    keep[lost] = False
+    gap = analyze_trials(fr[keep], fs)
+    assert gap[2]["longest_gap_s"] > MAX_BRIDGED_GAP_S
+    assert all(math.isnan(gap[2]["metrics"][k]) for k in SCORED)
+    assert math.isnan(gap[2]["score"])
+    for a, b in zip(full, gap, strict=True):
+        if b["trial_index"] != 2:
+            assert b["score"] == a["score"] and b["frames_filled"] == 0

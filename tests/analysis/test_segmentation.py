@@ -94,6 +94,28 @@ def test_no_movement_and_incomplete_and_errors():
     assert segment_reach(v, FS).correction_time == 0
 
 
+def test_a_trial_that_ends_while_moving_again_is_incomplete_to_its_end():
+    """A reach, a 300 ms pause (longer than the 100 ms hold), then a second movement still
+    under way at the trial's end: the corrections last to the end, nothing is a hold."""
+    main = mj(1.0, 0.14)
+    v = np.concatenate([np.zeros(200), main, np.zeros(300), mj(0.6, 0.02)[:400]])
+    s = segment_reach(v, FS)
+    th = 0.1 * main.max()
+    # the primary offset: the first sample of the main reach's own end below the threshold
+    first_end = 200 + int(np.flatnonzero(main > th)[-1]) + 1
+    assert s.offset == first_end
+    assert s.final_offset == s.n and not s.complete
+    assert s.hold_time == 0 and s.correction_time == pytest.approx((s.n - first_end) / FS)
+
+
+def test_an_absolute_threshold_the_low_passed_speed_never_reaches():
+    """A short burst that crosses 0.03 m/s, smoothed by the 5 Hz onset filter to below it: the
+    onset is where the speed itself crosses, not the target's appearance."""
+    v = np.concatenate([np.zeros(400), np.full(12, 0.05), np.zeros(400)])
+    s = segment_reach(v, FS, abs_threshold=0.03, onset_fc=5.0, target_on=100)
+    assert s.onset == 400 and s.reaction_time == pytest.approx(0.3)
+
+
 # ------------------------------------------------------------- onset robust to tremor (pos)
 
 FS_ROBOT = 250.0
