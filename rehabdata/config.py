@@ -269,6 +269,26 @@ IMPEDANCE_OVERRIDE_KEYS = (
     "perturbation_rate",
 )
 
+#: the preset whose range an override keeps, where it depends on the level: a level 3-4
+#: damping override is the transparent damping (at most 50 N s/m), not the attractor's
+_OVERRIDE_FIELD = {
+    ("stiffness", "1"): "attractor_stiffness",
+    ("stiffness", "2"): "channel_stiffness",
+    ("damping", "1"): "attractor_damping",
+    ("damping", "2"): "channel_damping",
+    ("damping", "3"): "transparent_damping",
+    ("damping", "4"): "transparent_damping",
+}
+
+
+def override_meta(key: str, level: int | str) -> dict[str, Any]:
+    """Range, unit and description of override ``key`` at ``level``: those of the preset it
+    replaces (:data:`IMPEDANCE_OVERRIDE_KEYS`)."""
+    name = _OVERRIDE_FIELD.get((key, str(level)))
+    fields = dataclasses.fields(ImpedanceConfig)
+    f = next(f for f in fields if (f.name == name if name else f.name.endswith(key)))
+    return dict(f.metadata)
+
 
 @dataclass(frozen=True)
 class ImpedanceConfig:
@@ -357,8 +377,7 @@ class ImpedanceConfig:
                     if key not in IMPEDANCE_OVERRIDE_KEYS:
                         known = ", ".join(IMPEDANCE_OVERRIDE_KEYS)
                         raise ConfigError(f"{pre}.{ex}.{lvl}.{key}: unknown key; known: {known}")
-                    f = next(f for f in dataclasses.fields(self) if f.name.endswith(key))
-                    _coerce(value, float, f"{pre}.{ex}.{lvl}.{key}", dict(f.metadata))
+                    _coerce(value, float, f"{pre}.{ex}.{lvl}.{key}", override_meta(key, lvl))
 
 
 @dataclass(frozen=True)

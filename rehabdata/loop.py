@@ -496,8 +496,9 @@ class ControlLoop:
             c = self.controller
             kind = msg.get("cmd", "params")
             if kind == "params" and hasattr(c, "set_params"):
-                c.set_params(msg.get("params", {}))
-                self._event(EventKind.PARAMETER_CHANGE, "parameters changed", **msg)
+                # (a controller that refuses says why itself; one that returns nothing took it)
+                if c.set_params(msg.get("params", {})) is not False:
+                    self._event(EventKind.PARAMETER_CHANGE, "parameters changed", **msg)
             elif kind == "stop":
                 self.request_stop("stop command")
             elif kind == "warm":  # diagnostics: warming on or off (benchmarks/bench_warm.py)

@@ -240,8 +240,16 @@ class PlanRunner:
             p = exercise_params(b.exercise, b.params, self.ws)
             gen = generate(b.exercise, p, self.ws, self.dt_ref, self._rng(i))
             n = min(b.repetitions or 16, 16)
+            v_max = self.cfg.safety.max_speed
             for _ in range(n):
-                check_trial_in_workspace(next(gen), self.ws)
+                trial = next(gen)
+                check_trial_in_workspace(trial, self.ws)
+                v = float(np.max(np.hypot(trial.vel[:, 0], trial.vel[:, 1]), initial=0.0))
+                if v > v_max:
+                    raise UserError(
+                        f"its reference moves at up to {v:.2f} m/s, faster than the safety "
+                        f"limit {v_max:g} m/s (safety.max_speed): give it more time"
+                    )
         except UserError as e:
             raise PlanError(f"{where}: {e}") from None
         lp = self._level(b)

@@ -284,6 +284,10 @@ class SessionBackend:
         self.lock = threading.RLock()
         self.session: _Session | None = None
         self.starting = False
+        #: the session being started (its segment made, the loop not yet running), and a STOP
+        #: that came before even that: the loop then starts stopped and never sends torque
+        self._launching: _Session | None = None
+        self._stop_pending = False
         self.messages: collections.deque = collections.deque(maxlen=500)
         self.trial: dict[str, Any] | None = None
         self.last: dict[str, Any] | None = None  # the last finished session
@@ -339,6 +343,7 @@ class SessionBackend:
             if self.session is not None or self.starting:
                 return False, "A session is already running."
             self.starting = True
+            self._stop_pending = False
             self._start_error = ""
             self.last = None
         plan = dict(plan or self.plan)
@@ -370,6 +375,11 @@ class SessionBackend:
         ctx = mp.get_context("spawn")
         s.queue = ctx.Queue()
         s.shm = LoopShm.create(int(cfg.control.ring_frames))
+        with self.lock:
+            self._launching = s
+            if self._stop_pending:
+                s.shm.estop()
+                s.stop_ns = time.monotonic_ns()
         try:
             info = {**plan, "source": "rehab app", "plan_source": self.plan_source}
             s.recorder = ctx.Process(
@@ -396,11 +406,14 @@ class SessionBackend:
             s.control = start_control_process(spec, s.shm)
             s.control.keep_off([s.recorder.pid, s.emu.process.pid])
         except BaseException:
+            with self.lock:
+                self._launching = None
             self._teardown(s)
             raise
         s.started_ns = time.monotonic_ns()
         with self.lock:
             self.session, self.starting, self.trial = s, False, None
+            self._launching = None
         self.messages.append({"type": "trial", "path": [], "targets": [], "channel_width": 0})
         threading.Thread(target=self._monitor, args=(s,), name="rehab-app-monitor",
                          daemon=True).start()  # fmt: skip
@@ -408,7 +421,14 @@ class SessionBackend:
     def stop(self, sent_at_ms: float | None = None) -> tuple[bool, str]:
         """Emergency stop: the e-stop flag (zero torque at the loop's next tick).
         ``sent_at_ms``: the page's clock (epoch ms) when STOP was pressed, to measure the delay."""
-        s = self.session
+        with self.lock:
+            s = self.session
+            if s is None and self.starting:  # STOP while starting: it starts stopped
+                self._stop_pending = True
+                if self._launching is not None:
+                    self._launching.shm.estop()
+                    self._launching.stop_ns = time.monotonic_ns()
+                return True, "Stopped. The session will not start."
         if s is None:
             return False, "No session is running."
         with self.lock:  # never on a closed segment (_teardown); once closed the loop is gone
@@ -423,6 +443,8 @@ class SessionBackend:
     def pause(self) -> tuple[bool, str]:
         s = self.session
         if s is None:
+            if self.starting:
+                return False, "The session is starting: press Pause once it runs, or STOP."
             return False, "No session is running."
         with self.lock:
             if not s.shm_closed:
@@ -477,10 +499,14 @@ class SessionBackend:
         if why:
             return False, f"Refused: {why}. Nothing was changed."
         who = (who or "specialist").strip() or "specialist"
+        why = pfiles.check_who(who)
+        if why:
+            return False, f"Refused: {why}. Nothing was changed."
         try:
-            rec = pfiles.save_preset(self.data_dir, self.patient, exercise, level, stiffness,
-                                     damping, who, self.base_cfg)  # fmt: skip
-            self.cfg = pfiles.patient_config(self.base_cfg, self.data_dir, self.patient)
+            with pfiles.FILES_LOCK:  # (presets from two pages: one after the other)
+                rec = pfiles.save_preset(self.data_dir, self.patient, exercise, level,
+                                         stiffness, damping, who, self.base_cfg)  # fmt: skip
+                self.cfg = pfiles.patient_config(self.base_cfg, self.data_dir, self.patient)
         except UserError as e:
             return False, f"Refused: {e}"
         s = self.session
@@ -691,7 +717,7 @@ class SessionBackend:
     def close(self) -> None:
         """Stop any session (zero torque) and wait for its files to close; give the loop's CPU
         back to this process."""
-        if self.session is not None:
+        if self.session is not None or self.starting:
             self.stop()
         self.wait_ended(30.0)
         if self.control_cpu is not None:

@@ -1,14 +1,15 @@
-"""The controller the session app runs in the control process: the plan runner plus the
-parameter mailbox.
+"""The controller the session app runs in the control process: the plan runner plus the parameter
+mailbox.
 
 :func:`app_controller` is the loop plug-in (``"rehabdata.app.controller:app_controller"``,
 built inside the control process). It wraps :class:`rehabdata.plan.PlanRunner` and adds
 ``set_params``, which the loop calls for each ``{"cmd": "params", ...}`` message of the command
-ring (the loop then logs a PARAMETER_CHANGE event with the message). A preset change
-``{"exercise", "level", "stiffness", "damping"}`` is checked again here against the passivity
-and safety bound (:func:`rehabdata.safety.stiffness_limit`): an unsafe one is refused with a
-NOTE event and changes nothing. A safe one becomes the specialist override of that exercise and
-level, and if the running block is that exercise and level, it takes effect at once.
+ring (the loop then logs a PARAMETER_CHANGE event with the message, unless it was refused). A
+preset change ``{"exercise", "level", "stiffness", "damping"}`` is checked again here against
+the passivity and safety bound (:func:`rehabdata.safety.stiffness_limit`): an unsafe one is
+refused with a NOTE event and changes nothing. A safe one becomes the specialist override of
+that exercise and level, and if the running block is that exercise and level, it takes effect
+at once.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import dataclasses
 import math
 from typing import Any
 
-from rehabdata.config import Config
+from rehabdata.config import Config, override_meta
 from rehabdata.control import ControlOutput, LevelParams
 from rehabdata.plan import PlanRunner, plan_from_dict
 from rehabdata.safety import stiffness_limit
@@ -32,8 +33,9 @@ def check_preset(cfg: Config, level: int, stiffness: float, damping: float) -> s
         return "stiffness and damping must be numbers"
     if stiffness < 0 or damping < 0:
         return "stiffness and damping cannot be negative"
-    if damping > 200.0:
-        return f"damping {damping:g} N s/m is above the allowed 200 N s/m"
+    hi = override_meta("damping", level)["hi"]
+    if damping > hi:
+        return f"damping {damping:g} N s/m is above the allowed {hi:g} N s/m at level {level}"
     if level in (3, 4) and stiffness != 0:
         return f"level {level} is free movement: its stiffness must be 0"
     lim = stiffness_limit(cfg, damping)
@@ -62,23 +64,25 @@ class AppController:
         self.notes: list[dict[str, Any]] = []
         self.tick, self.t_ns = 0, 0
 
-    def set_params(self, params: dict[str, Any]) -> None:
+    def set_params(self, params: dict[str, Any]) -> bool:
+        """Take a preset change; False (and a NOTE event) when it is refused."""
         r = self.runner
         try:
             ex, lvl = str(params["exercise"]), int(params["level"])
             k, b = float(params["stiffness"]), float(params["damping"])
         except (KeyError, TypeError, ValueError) as e:
             self._note(f"parameters refused: {e}")
-            return
+            return False
         why = check_preset(r.cfg, lvl, k, b)
         if why:
             self._note(f"parameters refused: {why}")
-            return
+            return False
         r.cfg = with_override(r.cfg, ex, lvl, k, b)
         r.aan.stiffness.pop((ex, lvl), None)
         if r.block_i >= 0 and r.block.exercise == ex and r.block.level == lvl:
             r.lp = LevelParams(**{**r.lp.__dict__, "stiffness": k, "damping": b})
             self._note(f"{ex} level {lvl}: stiffness {k:g} N/m, damping {b:g} N s/m now")
+        return True
 
     def _note(self, message: str) -> None:
         self.notes.append(

@@ -14,6 +14,9 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
+import re
+import tempfile
+import threading
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -71,13 +74,33 @@ def history(data_dir: str | Path, patient: str) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+#: one writer at a time of a patient's files (the app's specialist commands run in a pool)
+FILES_LOCK = threading.RLock()
+
+#: who set a preset: a name, for the record (letters, digits, spaces, . , ' ( ) -; 1-40)
+WHO_RE = re.compile(r"[\w .,'()-]{1,40}")
+
+
+def check_who(who: str) -> str | None:
+    """Why ``who`` cannot be recorded as the one who set a preset, or None."""
+    if not isinstance(who, str) or not WHO_RE.fullmatch(who):
+        return (
+            f"the name {who!r} must be 1-40 letters, digits, spaces or . , ' ( ) - (no line breaks)"
+        )
+    return None
+
+
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def save_preset(
@@ -91,32 +114,41 @@ def save_preset(
     base: Config | None = None,
 ) -> dict[str, Any]:
     """Write one preset into the patient's ``config.toml`` (with who and when) and the history;
-    returns the history record. The merged file is validated before it is written."""
-    folder = patient_dir(data_dir, patient)
-    folder.mkdir(parents=True, exist_ok=True)
-    data = read_patient_file(data_dir, patient)
-    over = data.setdefault("impedance", {}).setdefault("overrides", {})
-    over.setdefault(exercise, {})[str(level)] = {
-        "stiffness": float(stiffness),
-        "damping": float(damping),
-    }
-    config_from_dict(_merge((base or Config()).to_dict(), data))  # refuse a file we cannot load
-    when = dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
-    rec = {
-        "at": when,
-        "who": who,
-        "key": f"impedance.overrides.{exercise}.{level}",
-        "stiffness": float(stiffness),
-        "damping": float(damping),
-    }
-    with open(folder / HISTORY_NAME, "a", encoding="utf-8") as f:
-        f.write(json.dumps(rec) + "\n")
-    last = {h["key"]: h for h in history(data_dir, patient)}
-    head = [f"# Patient {patient}: settings the session app saved (rehab app).",
-            "# Each preset was set by:"]  # fmt: skip
-    head += [f"#   {k} = {h['stiffness']:g} N/m, {h['damping']:g} N s/m by {h['who']} at {h['at']}"
-             for k, h in sorted(last.items())]  # fmt: skip
-    _atomic_write(folder / CONFIG_NAME, "\n".join(head) + "\n\n" + tomli_w.dumps(data))
+    returns the history record. The whole new file is parsed and validated before anything is
+    written (:class:`ConfigError` otherwise, nothing changed); ``who`` must pass
+    :func:`check_who`."""
+    why = check_who(who)
+    if why:
+        raise ConfigError(why)
+    with FILES_LOCK:
+        folder = patient_dir(data_dir, patient)
+        folder.mkdir(parents=True, exist_ok=True)
+        data = read_patient_file(data_dir, patient)
+        over = data.setdefault("impedance", {}).setdefault("overrides", {})
+        over.setdefault(exercise, {})[str(level)] = {
+            "stiffness": float(stiffness),
+            "damping": float(damping),
+        }
+        when = dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+        rec = {
+            "at": when,
+            "who": who,
+            "key": f"impedance.overrides.{exercise}.{level}",
+            "stiffness": float(stiffness),
+            "damping": float(damping),
+        }
+        last = {h["key"]: h for h in [*history(data_dir, patient), rec]}
+        head = [f"# Patient {patient}: settings the session app saved (rehab app).",
+                "# Each preset was set by:"]  # fmt: skip
+        head += [f"#   {k} = {h['stiffness']:g} N/m, {h['damping']:g} N s/m by "
+                 f"{' '.join(str(h['who']).split())} at {h['at']}"
+                 for k, h in sorted(last.items())]  # fmt: skip
+        text = "\n".join(head) + "\n\n" + tomli_w.dumps(data)
+        # refuse a file we could not load: what is written is what was checked
+        config_from_dict(_merge((base or Config()).to_dict(), tomllib.loads(text)))
+        with open(folder / HISTORY_NAME, "a", encoding="utf-8") as f:
+            f.write(json.dumps(rec) + "\n")
+        _atomic_write(folder / CONFIG_NAME, text)
     return rec
 
 
@@ -131,5 +163,7 @@ def save_plan_text(data_dir: str | Path, patient: str, text: str, who: str = "sp
     path = folder / PLAN_NAME
     when = dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     body = "\n".join(ln for ln in text.splitlines() if not ln.startswith("# saved by the app"))
-    _atomic_write(path, f"# saved by the app: {who} at {when}\n{body.strip()}\n")
+    with FILES_LOCK:
+        _atomic_write(path, f"# saved by the app: {' '.join(who.split())} at {when}\n"
+                            f"{body.strip()}\n")  # fmt: skip
     return path

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
+import math
 import mimetypes
 import secrets
 import sys
@@ -34,6 +35,9 @@ from rehabdata.errors import UserError
 STATIC = resources.files("rehabdata.app") / "static"
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 SPECIALIST_COMMANDS = {"select", "set_preset", "set_plan"}
+#: wrong PINs a connection may send before it is refused; each one waits a little longer
+#: (``PIN_DELAY_S`` times the wrong PINs sent so far on any connection, at most 5 s)
+PIN_TRIES, PIN_DELAY_S = 5, 0.5
 #: the real-time priority of the server's thread, where the OS allows it: STOP comes in there,
 #: and must not wait behind the browser's drawing or the recorder. Below the simulated board's
 #: (40) and the control loop's (50); what the thread starts gets the normal policy.
@@ -42,6 +46,23 @@ SERVER_PRIORITY = 20
 
 class AppError(UserError):
     """The app cannot start (port in use, bad host)."""
+
+
+def _field(msg: dict[str, Any], key: str, kind: str, default: Any = None) -> Any:
+    """``msg[key]`` if it is of ``kind`` ("int", "number" or "str"; a bool is neither number);
+    ``default`` when absent and a default is given; else ValueError naming the field."""
+    if key not in msg and default is not None:
+        return default
+    v = msg.get(key)
+    if kind == "str" and isinstance(v, str):
+        return v
+    if kind in ("int", "number") and isinstance(v, int | float) and not isinstance(v, bool):
+        if kind == "number" and math.isfinite(v):
+            return float(v)
+        if kind == "int" and (isinstance(v, int) or (math.isfinite(v) and v == int(v))):
+            return int(v)
+    want = {"int": "a whole number", "number": "a finite number", "str": "text"}[kind]
+    raise ValueError(f"{key} = {v!r} must be {want}")
 
 
 def _response(status: int, body: bytes, ctype: str) -> Response:
@@ -86,13 +107,27 @@ class AppServer:
         self.sent_states = 0
         self._pump_error = ""  # the last error of the state pump (reported once)
         self.priority_refused: str | None = None  # why the server thread kept the normal policy
+        self._wrong_pins = 0  # on every connection since the last right PIN (each waits longer)
+        self._tasks: set[asyncio.Future] = set()  # login replies under way
 
     # --- HTTP ----------------------------------------------------------------------------
     def _authorised(self, path: str) -> bool:
         if not self.token:
             return True
         given = parse_qs(urlsplit(path).query).get("token", [""])[0]
-        return hmac.compare_digest(given, self.token)
+        return hmac.compare_digest(given.encode(), self.token.encode())
+
+    def _origin_ok(self, request: Request) -> bool:
+        """A browser sends the page's origin with the WebSocket handshake: only a page this
+        server served may drive the robot (not a page of another site open in the same
+        browser). Programs that send no Origin (tests, scripts on this computer) pass."""
+        origin = request.headers.get("Origin")
+        if origin is None:
+            return True
+        hosts = {self.host, *LOCAL_HOSTS}
+        allowed = {f"http://{h}:{self.port}" for h in hosts}
+        allowed |= {f"http://[{h}]:{self.port}" for h in hosts if ":" in h}
+        return origin in allowed
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
@@ -100,6 +135,8 @@ class AppServer:
         if name == "ws":
             if not self._authorised(request.path):
                 return _response(403, b"forbidden: token required", "text/plain")
+            if not self._origin_ok(request):
+                return _response(403, b"forbidden: a page of another site", "text/plain")
             return None  # continue with the WebSocket handshake
         if name == "index.html" and not self._authorised(request.path):
             return _response(
@@ -132,6 +169,16 @@ class AppServer:
             async for raw in ws:
                 try:
                     msg = json.loads(raw)
+                    if not isinstance(msg, dict):
+                        raise ValueError("a command is a JSON object")
+                    if msg.get("cmd") == "stop":  # first, and whatever else the message holds
+                        self._emergency_stop(msg)
+                        continue
+                    if msg.get("cmd") == "login":  # (its reply may wait: never STOP behind it)
+                        task = asyncio.ensure_future(self._login(ws, msg))
+                        self._tasks.add(task)
+                        task.add_done_callback(self._tasks.discard)
+                        continue
                     if msg.get("cmd") in SPECIALIST_COMMANDS:  # (they build plans: slow work)
                         # off this thread (real-time priority): a worker at the normal policy
                         reply = await asyncio.get_running_loop().run_in_executor(
@@ -139,8 +186,15 @@ class AppServer:
                         )
                     else:
                         reply = self._command(ws, msg)
-                except (ValueError, TypeError, KeyError) as e:
+                except (ValueError, TypeError, KeyError, OverflowError) as e:
                     reply = {"type": "result", "ok": False, "message": f"bad request: {e}"}
+                except Exception as e:  # noqa: BLE001 - one bad command never ends the page
+                    traceback.print_exc(file=sys.stderr)
+                    reply = {
+                        "type": "result",
+                        "ok": False,
+                        "message": f"the command failed ({type(e).__name__}: {e})",
+                    }
                 if reply:
                     await self._send(ws, reply)
         except ConnectionClosed:
@@ -149,35 +203,59 @@ class AppServer:
             # closing a tab never stops the session
             self._clients.pop(ws, None)
 
+    def _emergency_stop(self, msg: dict[str, Any]) -> None:
+        """STOP, whatever ``sent_at`` holds (the page's send time, for the latency figure)."""
+        sent_at = msg.get("sent_at")
+        try:
+            t = float(sent_at) if not isinstance(sent_at, bool) else None
+        except (TypeError, ValueError, OverflowError):
+            t = None
+        if t is None or t != t or t in (float("inf"), float("-inf")):
+            self.backend.stop()
+        else:
+            self.backend.stop(sent_at_ms=t)
+
+    async def _login(self, ws: ServerConnection, msg: dict[str, Any]) -> None:
+        """The PIN check and its reply. A wrong PIN is answered after a delay that grows with
+        the wrong PINs sent on every connection (reset by a right one); a connection that sent
+        :data:`PIN_TRIES` wrong ones is refused until the page is reloaded."""
+        client = self._clients.get(ws)
+        if client is None:
+            return
+        if client.get("wrong_pins", 0) >= PIN_TRIES:
+            msg_ = "Too many wrong PINs: reload the page to try again."
+            await self._send(ws, {"type": "login", "ok": False, "message": msg_})
+            return
+        pin = msg.get("pin", "")
+        ok = isinstance(pin, str) and hmac.compare_digest(pin.encode(), self.pin.encode())
+        client["specialist"] = ok
+        if ok:
+            self._wrong_pins = 0
+            await self._send(ws, {"type": "login", "ok": True, "presets": self.backend.presets()})
+            return
+        self._wrong_pins += 1
+        client["wrong_pins"] = client.get("wrong_pins", 0) + 1
+        await asyncio.sleep(min(PIN_DELAY_S * self._wrong_pins, 5.0))
+        await self._send(ws, {"type": "login", "ok": False, "message": "Wrong PIN."})
+
     def _command(self, ws: ServerConnection, msg: dict[str, Any]) -> dict[str, Any] | None:
         cmd = msg.get("cmd")
         b = self.backend
-        if cmd == "stop":
-            sent_at = msg.get("sent_at")
-            try:
-                b.stop(sent_at_ms=float(sent_at)) if sent_at is not None else b.stop()
-            except TypeError:
-                b.stop()
-            return None
         if cmd in ("start", "pause", "resume"):
-            getattr(b, cmd)()
-            return None
-        if cmd == "login":
-            ok = hmac.compare_digest(str(msg.get("pin", "")), self.pin)
-            self._clients[ws]["specialist"] = ok
+            ok, text = getattr(b, cmd)()
             if ok:
-                return {"type": "login", "ok": True, "presets": b.presets()}
-            return {"type": "login", "ok": False, "message": "Wrong PIN."}
+                return None
+            return {"type": "result", "target": "feedback", "ok": False, "message": text}
         if cmd in SPECIALIST_COMMANDS:
             if not self._clients[ws]["specialist"]:
                 return {"type": "result", "ok": False, "message": "Unlock with the PIN first."}
             if cmd == "set_preset":
                 ok, text = b.set_preset(
-                    str(msg["exercise"]),
-                    int(msg["level"]),
-                    float(msg["stiffness"]),
-                    float(msg["damping"]),
-                    str(msg.get("who", "specialist"))[:40],
+                    _field(msg, "exercise", "str"),
+                    _field(msg, "level", "int"),
+                    _field(msg, "stiffness", "number"),
+                    _field(msg, "damping", "number"),
+                    _field(msg, "who", "str", "specialist"),
                 )
                 return {
                     "type": "result",
@@ -188,11 +266,13 @@ class AppServer:
                 }
             if cmd == "select":
                 ok, text = b.select(
-                    str(msg["exercise"]), int(msg["level"]), float(msg.get("seconds", 60))
+                    _field(msg, "exercise", "str"),
+                    _field(msg, "level", "int"),
+                    _field(msg, "seconds", "number", 60.0),
                 )
                 return {"type": "result", "target": "choose-msg", "ok": ok, "message": text}
             if cmd == "set_plan":
-                ok, text = b.set_plan(str(msg["text"]))
+                ok, text = b.set_plan(_field(msg, "text", "str"))
                 return {"type": "result", "target": "plan-msg", "ok": ok, "message": text}
         return {"type": "result", "ok": False, "message": f"unknown command {cmd!r}"}
 
@@ -247,6 +327,8 @@ class AppServer:
         pump = asyncio.create_task(self._pump())
         await self._stop.wait()
         pump.cancel()
+        for task in list(self._tasks):  # login replies still waiting
+            task.cancel()
         server.close()
         await server.wait_closed()
 

@@ -79,6 +79,16 @@ DEFAULTS: dict[str, dict[str, float]] = {
     "game": {"reaction": 0.3, "move_time": 1.2, "time_limit": 2.5, "tolerance": 0.02},
 }
 _SIZE_KEYS = {"radius", "side", "width", "height", "amplitude"}
+#: the range of each parameter a plan may set (sizes [m] also have to fit the workspace);
+#: times [s] short enough to make the reference faster than the safety limit are refused by
+#: the plan's check of the reference speed (rehabdata.plan)
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "radius": (0.01, 1.0), "side": (0.01, 1.0), "width": (0.01, 1.0), "height": (0.01, 1.0),
+    "amplitude": (0.05, 1.0), "tolerance": (0.001, 0.1), "area_fraction": (0.01, 1.0),
+    "speed": (0.05, 5.0), "reaction": (0.05, 10.0), "hold": (0.05, 10.0), "rest": (0.05, 60.0),
+    "move_time": (0.2, 20.0), "edge_time": (0.2, 60.0), "lap_time": (1.0, 300.0),
+    "time_limit": (0.3, 60.0), "duration": (1.0, 1800.0),
+}  # fmt: skip
 
 #: Levels each exercise allows (free exploration has no path to attract to or guide along).
 LEVELS: dict[str, tuple[int, ...]] = {name: (1, 2, 3, 4) for name in TASKS} | {"free": (3, 4)}
@@ -256,6 +266,11 @@ def exercise_params(name: str, params: dict[str, Any] | None, ws: Workspace) -> 
             raise UserError(f"exercise {name}: unknown parameter {k!r}; known: {', '.join(p)}")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
             raise UserError(f"exercise {name}: parameter {k} = {v!r} must be a positive number")
+        lo, hi = PARAM_RANGES[k]
+        if not lo <= v <= hi:
+            raise UserError(
+                f"exercise {name}: parameter {k} = {v!r} is out of range [{lo:g}, {hi:g}]"
+            )
         p[k] = float(v)
     a, b = ws.semi_axes
     fit = {

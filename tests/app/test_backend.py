@@ -262,3 +262,173 @@ def test_state_stays_readable_while_a_session_closes(tmp_path):
     assert any(x["running"] and "Saving" in x["status"]["action"] for x in seen)
     final = b.snapshot()
     assert final["running"] is False and "Stopped" in final["status"]["text"]
+
+
+class _Counting(_Stub):
+    """A stub backend that records the commands it gets."""
+
+    def __init__(self):
+        self.calls = []
+
+    def stop(self, sent_at_ms=None):
+        self.calls.append(("stop", sent_at_ms))
+        return True, "Stopped."
+
+    def start(self):
+        self.calls.append(("start",))
+        return False, "A session is already running."
+
+    def set_preset(self, *a):
+        self.calls.append(("set_preset", *a))
+        return True, "ok"
+
+
+def test_the_server_stops_on_any_stop_and_answers_bad_commands_in_one_line():
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    b = _Counting()
+    srv = AppServer(b, port=0, pin="9999")
+    srv.start()
+    url = f"ws://127.0.0.1:{srv.port}/ws"
+    try:
+        with connect(url) as ws:
+            for sent_at in ("abc", [1], None, True, 1.7e12):
+                ws.send(json.dumps({"cmd": "stop", "sent_at": sent_at}))
+            ws.send(json.dumps({"cmd": "start"}))  # refused: the page is told why
+            r = _recv_type(ws, "result")
+            assert not r["ok"] and "already running" in r["message"]
+            stops = [c for c in b.calls if c[0] == "stop"]
+            assert [c[1] for c in stops] == [None, None, None, None, 1.7e12]
+            ws.send("[1]")
+            assert "JSON object" in _recv_type(ws, "result")["message"]
+            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
+            assert _recv_type(ws, "login")["ok"] is True
+            good = {"cmd": "set_preset", "exercise": "circle", "level": 1, "stiffness": 100,
+                    "damping": 20}  # fmt: skip
+            for key, bad in (("level", 2.9), ("level", "1"), ("level", True), ("stiffness", True),
+                             ("damping", "20"), ("stiffness", 1e999), ("exercise", 3)):  # fmt: skip
+                ws.send(json.dumps({**good, key: bad}).replace("Infinity", "1e999"))
+                r = _recv_type(ws, "result")
+                assert not r["ok"] and r["message"].startswith(f"bad request: {key} ="), r
+            assert not [c for c in b.calls if c[0] == "set_preset"]  # none reached the backend
+            ws.send(json.dumps(good))
+            assert _recv_type(ws, "result")["ok"] is True
+        # a page of another site may not connect; a token that is not ASCII is a 403, not a 500
+        with pytest.raises(InvalidStatus) as e:
+            connect(url, origin="http://evil.example").close()
+        assert e.value.response.status_code == 403
+        connect(url, origin=f"http://localhost:{srv.port}").close()
+    finally:
+        srv.stop()
+    tok = AppServer(_Stub(), port=0, token="tok123")
+    tok.start()
+    try:
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(f"http://127.0.0.1:{tok.port}/?token=%C3%A9")
+        assert e.value.code == 403
+    finally:
+        tok.stop()
+
+
+def test_wrong_pins_wait_longer_and_never_hold_up_a_stop():
+    import time
+
+    from websockets.sync.client import connect
+
+    from rehabdata.app.server import PIN_TRIES
+
+    b = _Counting()
+    srv = AppServer(b, port=0, pin="9999")
+    srv.start()
+    url = f"ws://127.0.0.1:{srv.port}/ws"
+    try:
+        with connect(url) as ws:
+            waits = []
+            for k in range(PIN_TRIES):
+                t0 = time.monotonic()
+                ws.send(json.dumps({"cmd": "login", "pin": f"{k:04d}"}))
+                if k == PIN_TRIES - 1:  # a STOP behind a wrong PIN is served at once
+                    ws.send(json.dumps({"cmd": "stop"}))
+                    time.sleep(0.3)
+                    assert ("stop", None) in b.calls
+                r = _recv_type(ws, "login")
+                waits.append(time.monotonic() - t0)
+                assert r["ok"] is False and r["message"] == "Wrong PIN."
+            assert all(b > a for a, b in zip(waits, waits[1:], strict=False)), waits
+            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))  # this page: no more tries
+            r = _recv_type(ws, "login")
+            assert r["ok"] is False and "reload" in r["message"]
+        with connect(url) as ws:  # a new page may try again, and the right PIN opens it
+            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
+            assert _recv_type(ws, "login")["ok"] is True
+    finally:
+        srv.stop()
+
+
+def test_who_set_a_preset_cannot_write_into_the_settings(tmp_path):
+    b = SessionBackend(Config(), tmp_path, "P001")
+    for who in ("dr\nsafety.max_stiffness = 20000.0 #", "a" * 41, "", "x\x00y"):
+        ok, text = b.set_preset("circle", 1, 100.0, 20.0, who)
+        if who == "":  # (empty: recorded as "specialist")
+            continue
+        assert not ok and "Nothing was changed" in text, text
+    cfg = tmp_path / "P001" / "config.toml"
+    data = tomllib.loads(cfg.read_text())
+    assert "safety" not in data and b.cfg.safety.max_stiffness == Config().safety.max_stiffness
+    assert [h["who"] for h in pfiles.history(tmp_path, "P001")] == ["specialist"]
+
+
+def test_presets_set_at_once_from_several_pages_are_all_kept(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    b = SessionBackend(Config(), tmp_path, "P001")
+    exercises = ["centre_out", "circle", "square", "figure_eight", "tracking", "game"]
+    with ThreadPoolExecutor(len(exercises)) as pool:
+        replies = list(pool.map(lambda ex: b.set_preset(ex, 1, 100.0, 20.0, "physio"), exercises))
+    assert all(ok for ok, _ in replies), replies
+    over = tomllib.loads((tmp_path / "P001" / "config.toml").read_text())["impedance"]["overrides"]
+    assert sorted(over) == sorted(exercises) == sorted(b.cfg.impedance.overrides)
+    assert len(pfiles.history(tmp_path, "P001")) == len(exercises)
+    assert not list((tmp_path / "P001").glob("*.tmp"))
+
+
+def test_damping_of_free_movement_keeps_the_transparent_damping_bound():
+    from rehabdata.config import config_from_dict
+    from rehabdata.errors import ConfigError
+
+    cfg = Config()
+    hi = 50.0  # impedance.transparent_damping's range, [0, 50] N s/m
+    assert check_preset(cfg, 3, 0.0, hi) is None
+    for level in (3, 4):
+        assert "above the allowed 50" in check_preset(cfg, level, 0.0, hi + 1)
+    assert check_preset(cfg, 1, 100.0, 150.0) is None  # the attractor's range is [0, 200]
+    with pytest.raises(ConfigError, match="free.3.damping"):
+        config_from_dict({"impedance": {"overrides": {"free": {"3": {"damping": 200.0}}}}})
+    with pytest.raises(ConfigError, match="transparent_damping"):
+        config_from_dict({"impedance": {"transparent_damping": 200.0}})
+
+
+def test_stop_while_a_session_starts_means_it_never_pushes(tmp_path):
+    import time
+
+    b = SessionBackend(Config(), tmp_path, "P001", sim=True, lerobot=False, realtime=False)
+    ok, _ = b.start()
+    assert ok and b.starting
+    ok, text = b.stop()
+    assert ok and "will not start" in text
+    assert not b.pause()[0]
+    t0 = time.monotonic()
+    while (b.starting or b.session is not None) and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    r = b.last
+    assert r is not None and r["stopped"], r
+    pushed = [x for x in r["torque_log"] if x[3] and (x[1] or x[2])]
+    assert pushed == []
+    # and Ctrl-C (close) while starting stops it too, without waiting for it to run out
+    ok, _ = b.start()
+    assert ok
+    t0 = time.monotonic()
+    b.close()
+    assert b.session is None and not b.starting and time.monotonic() - t0 < 25
+    assert [x for x in b.last["torque_log"] if x[3] and (x[1] or x[2])] == []

@@ -396,3 +396,33 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     for k in range(11):
         warmer.take(dt, 2.0, 1.0, 0.0, k)
     assert warmer.dropped == 3 and [p[4] for p in warmer.pending] == list(range(3, 11))
+
+
+class _Mailbox(HoldController):
+    """Takes a preset change only when it says ``"ok": True``."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.seen = []
+
+    def set_params(self, params):
+        self.seen.append(params)
+        return bool(params.get("ok"))
+
+
+def test_a_parameter_change_is_logged_only_when_the_controller_takes_it():
+    cfg = Config()
+    ctl = _Mailbox(cfg)
+    emu, shm, loop = _virtual(cfg, ctl, 0.5)
+    for ok in (False, True):
+        shm.send_command({"cmd": "params", "params": {"ok": ok, "stiffness": 1.0}, "who": "x"})
+    try:
+        res = loop.run()
+        events = shm.events.pop_json()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.error == "" and len(ctl.seen) == 2
+    changes = [e for e in events if e["kind"] == "PARAMETER_CHANGE"]
+    assert [e["data"]["params"]["ok"] for e in changes] == [True]

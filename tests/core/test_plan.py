@@ -229,3 +229,24 @@ def test_the_warming_pass_changes_nothing(level):
         )
     assert a.done and n > 10
     assert len(laws["warmed"]) - len(laws["cold"]) > 0.9 * tick  # the warming ran the law
+
+
+@pytest.mark.parametrize(
+    "block, match",
+    [
+        ({"exercise": "free", "level": 3, "seconds": 3, "params": {"duration": 1e12}}, "out of"),
+        ({"exercise": "centre_out", "level": 3, "repetitions": 1, "params": {"hold": 0.0}},
+         "positive"),
+        ({"exercise": "centre_out", "level": 3, "repetitions": 1, "params": {"move_time": 0.25}},
+         "safety limit"),
+        ({"exercise": "tracking", "level": 3, "seconds": 5, "params": {"speed": 37.3}},
+         "out of"),
+    ],
+)  # fmt: skip
+def test_exercise_parameters_out_of_range_or_too_fast_are_refused(block, match):
+    """A parameter out of its range (a 1e12 s block would allocate petabytes), or a reference
+    faster than safety.max_speed, is refused before any torque."""
+    from rehabdata.plan import PlanRunner
+
+    with pytest.raises(PlanError, match=match):
+        PlanRunner(Config(), plan_from_dict({"block": [block]}))

@@ -72,6 +72,7 @@ function handle(msg) {
       loadPreset();
     }
   } else if (msg.type === "result") {
+    if (msg.target === "feedback") { showFeedback(msg.message); return; }
     const el = $(msg.target || "imp-msg");
     if (el) { el.textContent = msg.message; el.className = "msg " + (msg.ok ? "ok" : "err"); }
     if (msg.presets) view.presets = msg.presets;
