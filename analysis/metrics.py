@@ -5,8 +5,10 @@ Units are SI (m, s, m/s, N, J, rad). Conventions for awkward inputs, the same ev
 - empty input, fewer samples than the metric needs, a non-positive sampling rate or arrays of
   mismatched shape raise :class:`MetricError` (a ``ValueError``) with a clear message;
 - input holding NaN gives ``nan`` (a gap in the recording is never silently bridged);
-- input without movement (all-zero or constant speed) gives ``nan`` for the smoothness metrics
-  (smoothness of no movement is undefined) and the natural value elsewhere (0 path length, ...).
+- input without movement (all-zero speed) gives ``nan`` for the smoothness metrics (smoothness
+  of no movement is undefined) and the natural value elsewhere (0 path length, ...); a constant
+  non-zero speed is a box: LDLJ ``nan`` (no jerk inside it), SPARC finite (its spectrum is a
+  sinc).
 
 Filtering: positions are low-passed with a zero-phase Butterworth filter (:func:`lowpass`,
 ``scipy.signal.filtfilt``, 2nd order, 10 Hz by default) before differentiating, the Kinarm

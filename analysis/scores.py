@@ -96,6 +96,8 @@ MIN_SD: dict[str, float] = {"path_length_ratio": 0.02}
 
 #: Handle force above which the robot counts as "taking over" for the active movement index.
 ROBOT_ACTIVE_FORCE_N = 1.0
+#: the shortest movement (onset to final offset) whose SPARC and LDLJ are given [s]
+MIN_SMOOTHNESS_S = 0.1
 #: assist levels whose trials count as unassisted: 0 (no controller) and 3 (transparent: the
 #: plan's unassisted assessment level, :mod:`rehabdata.plan`); 1, 2 guide, 4 perturbs
 UNASSISTED_LEVELS = (0, 3)
@@ -160,9 +162,12 @@ def trial_metrics(
     sl = slice(seg.onset, seg.final_offset)
     vs, ps = v[sl], pos[sl]
     dev = m.perpendicular_deviations(ps, start, target)
+    # a movement shorter than MIN_SMOOTHNESS_S leaves one or two spectral bins below 10 Hz:
+    # its SPARC (0 or -1) and LDLJ read smoother than a minimum-jerk reach; none is given
+    smooth = (seg.final_offset - seg.onset) / fs >= MIN_SMOOTHNESS_S
     out.update(
-        sparc=m.sparc(vs, fs),
-        ldlj=m.ldlj(vs, fs),
+        sparc=m.sparc(vs, fs) if smooth else nan,
+        ldlj=m.ldlj(vs, fs) if smooth else nan,
         n_speed_peaks=m.n_speed_peaks(vs),
         speed_metric=m.speed_metric(vs),
         time_to_peak=m.time_to_peak(vs),
@@ -251,12 +256,14 @@ def _nanmedian(x: list[float]) -> float:
 
 
 def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
-    """Median of each metric and mean task score over a set of scored trials."""
+    """Median of each metric and of the task score over a set of trials; ``n_scored``: the
+    trials with a score (not those without movement or with a gap too long to bridge)."""
     if not trials:
-        return {"n_trials": 0, "score": float("nan"), "metrics": {}}
+        return {"n_trials": 0, "n_scored": 0, "score": float("nan"), "metrics": {}}
     names = sorted({k for t in trials for k in t["metrics"]})
     return {
         "n_trials": len(trials),
+        "n_scored": sum(1 for t in trials if math.isfinite(t.get("score", math.nan))),
         "score": _nanmedian([t["score"] for t in trials]),
         "metrics": {k: _nanmedian([t["metrics"].get(k, np.nan) for t in trials]) for k in names},
     }

@@ -40,7 +40,7 @@ def test_minimum_jerk_reference_values():
 def test_sparc_of_minimum_jerk_independent_of_duration(duration):
     fs = 1000
     n = int(round(duration * fs)) + 1
-    assert m.sparc(mj_speed(n) / duration, fs) == pytest.approx(-1.40243, abs=2e-3)
+    assert m.sparc(mj_speed(n) / duration, fs) == pytest.approx(-1.40243, abs=1e-5)
 
 
 def test_submovements_are_less_smooth():

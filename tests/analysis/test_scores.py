@@ -80,3 +80,29 @@ def test_frames_the_recording_lacks_are_filled_in_or_the_trial_is_left_unscored(
     for a, b in zip(full, gap, strict=True):
         if b["trial_index"] != 2:
             assert b["score"] == a["score"] and b["frames_filled"] == 0
+
+
+def test_a_movement_too_short_for_smoothness_gets_none_and_summaries_count_scored_trials():
+    """SPARC of 3-5 samples keeps one or two spectral bins: 0 or -1.0, smoother than a perfect
+    minimum-jerk reach (-1.40). Below MIN_SMOOTHNESS_S no smoothness is given."""
+    import numpy as np
+
+    from rehabdata.analysis import metrics as m
+    from rehabdata.analysis.scores import MIN_SMOOTHNESS_S, summarise, trial_metrics
+
+    fs = 250.0
+    assert m.sparc(np.array([0.0, 0.3, 0.3, 0.0]), fs) > -1.40243  # the artefact itself
+
+    def reach(move_s: float):
+        t = np.arange(0, move_s + 1.0, 1 / fs)
+        s = np.clip((t - 0.3) / move_s, 0, 1)
+        s = 10 * s**3 - 15 * s**4 + 6 * s**5
+        return trial_metrics(t, np.c_[0.02 * s, np.zeros_like(t)], [0.02, 0.0], fc=1e9)
+
+    short, long = reach(0.016), reach(0.9)  # 4 samples; a normal reach
+    assert math.isnan(short["sparc"]) and math.isnan(short["ldlj"])
+    assert math.isfinite(short["peak_speed"])
+    assert math.isfinite(long["sparc"]) and long["sparc"] < -1.3 and MIN_SMOOTHNESS_S < 0.9
+    rows = [{"metrics": {"x": 1.0}, "score": 2.0}, {"metrics": {"x": 3.0}, "score": math.nan}]
+    s = summarise(rows)
+    assert s["n_trials"] == 2 and s["n_scored"] == 1 and s["score"] == 2.0
