@@ -192,13 +192,14 @@ def _distance_to_polyline(p: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[:, None] - near, axis=2).min(1)
 
 
-def test_the_channel_walls_are_each_trials_own_and_only_where_it_had_a_channel(tmp_path):
+def _channel_session():
+    """Demo frames at level 2 whose second trial had a specialist's 3 cm channel and whose
+    third ran at level 3 (no channel); the other trials' events carry no width. A config with
+    a 1.4 cm channel. Returns (frames, events, trials, cfg)."""
     fr = demo_frames(int(16 * 250), assist_level=2, trial_s=3.0)
     trials = sorted(set(fr["trial_index"][fr["trial_index"] >= 0].tolist()))
     assert len(trials) >= 3
     events = demo_events(fr)
-    # the second trial: level 2 with a specialist's 3 cm channel; the third: level 3 (none);
-    # the others carry no width (no event, or a dataset's derived events): the config's
     for e in events:
         if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[1]:
             e["data"] = {"level": 2, "channel_width": 0.03}
@@ -207,6 +208,12 @@ def test_the_channel_walls_are_each_trials_own_and_only_where_it_had_a_channel(t
     fr["assist_level"][fr["trial_index"] == trials[2]] = 3
     c = Config()
     cfg = dataclasses.replace(c, impedance=dataclasses.replace(c.impedance, channel_width=0.014))
+    return fr, events, trials, cfg
+
+
+def test_the_channel_walls_are_each_trials_own_and_only_where_it_had_a_channel(tmp_path):
+    # the trials without a width (no event, or a dataset's derived events): the config's
+    fr, events, trials, cfg = _channel_session()
     data = R.ReplayInput.from_frames(fr, events, cfg)
     rrd = tmp_path / "walls.rrd"
     R.replay(data, save=rrd)
@@ -233,17 +240,7 @@ def test_a_lerobot_dataset_keeps_each_trials_channel_width(tmp_path):
     from rehabdata.datasets.loaders import load_session_lerobot
     from rehabdata.session import write_session_from_frames
 
-    fr = demo_frames(int(16 * 250), assist_level=2, trial_s=3.0)
-    trials = sorted(set(fr["trial_index"][fr["trial_index"] >= 0].tolist()))
-    events = demo_events(fr)
-    for e in events:
-        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[1]:
-            e["data"] = {"level": 2, "channel_width": 0.03}
-        if e["kind"] == "TRIAL_START" and e["trial_index"] == trials[2]:
-            e["data"] = {"level": 3, "channel_width": 0.0}
-    fr["assist_level"][fr["trial_index"] == trials[2]] = 3
-    c = Config()
-    cfg = dataclasses.replace(c, impedance=dataclasses.replace(c.impedance, channel_width=0.014))
+    fr, events, trials, cfg = _channel_session()
     folder = write_session_from_frames(tmp_path, "P001", fr, events, cfg, session_id="s")
     inp = R.load_replay_input(folder, "lerobot")
     paths = R._trial_paths(inp.columns)

@@ -283,44 +283,50 @@ class _Counting(_Stub):
         return True, "ok"
 
 
-def test_the_server_stops_on_any_stop_and_answers_bad_commands_in_one_line():
-    from websockets.exceptions import InvalidStatus
-    from websockets.sync.client import connect
-
+@pytest.fixture
+def counting_server():
+    """An app server (PIN 9999) on a :class:`_Counting` backend: (backend, server, ws URL)."""
     b = _Counting()
     srv = AppServer(b, port=0, pin="9999")
     srv.start()
-    url = f"ws://127.0.0.1:{srv.port}/ws"
     try:
-        with connect(url) as ws:
-            for sent_at in ("abc", [1], None, True, 1.7e12):
-                ws.send(json.dumps({"cmd": "stop", "sent_at": sent_at}))
-            ws.send(json.dumps({"cmd": "start"}))  # refused: the page is told why
-            r = _recv_type(ws, "result")
-            assert not r["ok"] and "already running" in r["message"]
-            stops = [c for c in b.calls if c[0] == "stop"]
-            assert [c[1] for c in stops] == [None, None, None, None, 1.7e12]
-            ws.send("[1]")
-            assert "JSON object" in _recv_type(ws, "result")["message"]
-            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
-            assert _recv_type(ws, "login")["ok"] is True
-            good = {"cmd": "set_preset", "exercise": "circle", "level": 1, "stiffness": 100,
-                    "damping": 20}  # fmt: skip
-            for key, bad in (("level", 2.9), ("level", "1"), ("level", True), ("stiffness", True),
-                             ("damping", "20"), ("stiffness", 1e999), ("exercise", 3)):  # fmt: skip
-                ws.send(json.dumps({**good, key: bad}).replace("Infinity", "1e999"))
-                r = _recv_type(ws, "result")
-                assert not r["ok"] and r["message"].startswith(f"bad request: {key} ="), r
-            assert not [c for c in b.calls if c[0] == "set_preset"]  # none reached the backend
-            ws.send(json.dumps(good))
-            assert _recv_type(ws, "result")["ok"] is True
-        # a page of another site may not connect; a token that is not ASCII is a 403, not a 500
-        with pytest.raises(InvalidStatus) as e:
-            connect(url, origin="http://evil.example").close()
-        assert e.value.response.status_code == 403
-        connect(url, origin=f"http://localhost:{srv.port}").close()
+        yield b, srv, f"ws://127.0.0.1:{srv.port}/ws"
     finally:
         srv.stop()
+
+
+def test_the_server_stops_on_any_stop_and_answers_bad_commands_in_one_line(counting_server):
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    b, srv, url = counting_server
+    with connect(url) as ws:
+        for sent_at in ("abc", [1], None, True, 1.7e12):
+            ws.send(json.dumps({"cmd": "stop", "sent_at": sent_at}))
+        ws.send(json.dumps({"cmd": "start"}))  # refused: the page is told why
+        r = _recv_type(ws, "result")
+        assert not r["ok"] and "already running" in r["message"]
+        stops = [c for c in b.calls if c[0] == "stop"]
+        assert [c[1] for c in stops] == [None, None, None, None, 1.7e12]
+        ws.send("[1]")
+        assert "JSON object" in _recv_type(ws, "result")["message"]
+        ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
+        assert _recv_type(ws, "login")["ok"] is True
+        good = {"cmd": "set_preset", "exercise": "circle", "level": 1, "stiffness": 100,
+                "damping": 20}  # fmt: skip
+        for key, bad in (("level", 2.9), ("level", "1"), ("level", True), ("stiffness", True),
+                         ("damping", "20"), ("stiffness", 1e999), ("exercise", 3)):  # fmt: skip
+            ws.send(json.dumps({**good, key: bad}).replace("Infinity", "1e999"))
+            r = _recv_type(ws, "result")
+            assert not r["ok"] and r["message"].startswith(f"bad request: {key} ="), r
+        assert not [c for c in b.calls if c[0] == "set_preset"]  # none reached the backend
+        ws.send(json.dumps(good))
+        assert _recv_type(ws, "result")["ok"] is True
+    # a page of another site may not connect; a token that is not ASCII is a 403, not a 500
+    with pytest.raises(InvalidStatus) as e:
+        connect(url, origin="http://evil.example").close()
+    assert e.value.response.status_code == 403
+    connect(url, origin=f"http://localhost:{srv.port}").close()
     tok = AppServer(_Stub(), port=0, token="tok123")
     tok.start()
     try:
@@ -331,39 +337,33 @@ def test_the_server_stops_on_any_stop_and_answers_bad_commands_in_one_line():
         tok.stop()
 
 
-def test_wrong_pins_wait_longer_and_never_hold_up_a_stop():
+def test_wrong_pins_wait_longer_and_never_hold_up_a_stop(counting_server):
     import time
 
     from websockets.sync.client import connect
 
     from rehabdata.app.server import PIN_TRIES
 
-    b = _Counting()
-    srv = AppServer(b, port=0, pin="9999")
-    srv.start()
-    url = f"ws://127.0.0.1:{srv.port}/ws"
-    try:
-        with connect(url) as ws:
-            waits = []
-            for k in range(PIN_TRIES):
-                t0 = time.monotonic()
-                ws.send(json.dumps({"cmd": "login", "pin": f"{k:04d}"}))
-                if k == PIN_TRIES - 1:  # a STOP behind a wrong PIN is served at once
-                    ws.send(json.dumps({"cmd": "stop"}))
-                    time.sleep(0.3)
-                    assert ("stop", None) in b.calls
-                r = _recv_type(ws, "login")
-                waits.append(time.monotonic() - t0)
-                assert r["ok"] is False and r["message"] == "Wrong PIN."
-            assert all(b > a for a, b in zip(waits, waits[1:], strict=False)), waits
-            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))  # this page: no more tries
+    b, _, url = counting_server
+    with connect(url) as ws:
+        waits = []
+        for k in range(PIN_TRIES):
+            t0 = time.monotonic()
+            ws.send(json.dumps({"cmd": "login", "pin": f"{k:04d}"}))
+            if k == PIN_TRIES - 1:  # a STOP behind a wrong PIN is served at once
+                ws.send(json.dumps({"cmd": "stop"}))
+                time.sleep(0.3)
+                assert ("stop", None) in b.calls
             r = _recv_type(ws, "login")
-            assert r["ok"] is False and "reload" in r["message"]
-        with connect(url) as ws:  # a new page may try again, and the right PIN opens it
-            ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
-            assert _recv_type(ws, "login")["ok"] is True
-    finally:
-        srv.stop()
+            waits.append(time.monotonic() - t0)
+            assert r["ok"] is False and r["message"] == "Wrong PIN."
+        assert all(y > x for x, y in zip(waits, waits[1:], strict=False)), waits
+        ws.send(json.dumps({"cmd": "login", "pin": "9999"}))  # this page: no more tries
+        r = _recv_type(ws, "login")
+        assert r["ok"] is False and "reload" in r["message"]
+    with connect(url) as ws:  # a new page may try again, and the right PIN opens it
+        ws.send(json.dumps({"cmd": "login", "pin": "9999"}))
+        assert _recv_type(ws, "login")["ok"] is True
 
 
 def test_who_set_a_preset_cannot_write_into_the_settings(tmp_path):
