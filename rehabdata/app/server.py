@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import json
 import math
 import mimetypes
@@ -120,14 +121,25 @@ class AppServer:
     def _origin_ok(self, request: Request) -> bool:
         """A browser sends the page's origin with the WebSocket handshake: only a page this
         server served may drive the robot (not a page of another site open in the same
-        browser). Programs that send no Origin (tests, scripts on this computer) pass."""
-        origin = request.headers.get("Origin")
-        if origin is None:
+        browser). The origin must be the address the browser connected to (``Host``), and
+        that address this server's own: its host, a local name, or (listening on every
+        address) an IP address, never a name another site's DNS could point here. Programs
+        that send no Origin (tests, scripts on this computer) pass."""
+        origins = request.headers.get_all("Origin")
+        if not origins:
             return True
-        hosts = {self.host, *LOCAL_HOSTS}
-        allowed = {f"http://{h}:{self.port}" for h in hosts}
-        allowed |= {f"http://[{h}]:{self.port}" for h in hosts if ":" in h}
-        return origin in allowed
+        origin = origins[0]
+        hosts = request.headers.get_all("Host")
+        if len(origins) != 1 or len(hosts) != 1 or origin != f"http://{hosts[0]}":
+            return False
+        name = urlsplit(origin).hostname or ""
+        if self.host in ("0.0.0.0", "::", ""):
+            try:
+                ipaddress.ip_address(name)
+                return True
+            except ValueError:
+                return name == "localhost"
+        return name in {self.host.strip("[]"), *LOCAL_HOSTS}
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
@@ -205,15 +217,11 @@ class AppServer:
 
     def _emergency_stop(self, msg: dict[str, Any]) -> None:
         """STOP, whatever ``sent_at`` holds (the page's send time, for the latency figure)."""
-        sent_at = msg.get("sent_at")
-        try:
-            t = float(sent_at) if not isinstance(sent_at, bool) else None
-        except (TypeError, ValueError, OverflowError):
-            t = None
-        if t is None or t != t or t in (float("inf"), float("-inf")):
-            self.backend.stop()
+        t = msg.get("sent_at")
+        if isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t):
+            self.backend.stop(sent_at_ms=float(t))
         else:
-            self.backend.stop(sent_at_ms=t)
+            self.backend.stop()
 
     async def _login(self, ws: ServerConnection, msg: dict[str, Any]) -> None:
         """The PIN check and its reply. A wrong PIN is answered after a delay that grows with

@@ -322,11 +322,33 @@ def test_the_server_stops_on_any_stop_and_answers_bad_commands_in_one_line(count
         assert not [c for c in b.calls if c[0] == "set_preset"]  # none reached the backend
         ws.send(json.dumps(good))
         assert _recv_type(ws, "result")["ok"] is True
-    # a page of another site may not connect; a token that is not ASCII is a 403, not a 500
+    # a page of another site may not connect; this server's own page may
     with pytest.raises(InvalidStatus) as e:
-        connect(url, origin="http://evil.example").close()
+        connect(url, origin="http://evil.example")
     assert e.value.response.status_code == 403
-    connect(url, origin=f"http://localhost:{srv.port}").close()
+    connect(url, origin=f"http://127.0.0.1:{srv.port}").close()
+    # the rule: the origin is the address the browser connected to, and that address is ours
+    # (not a name another site's DNS points here); on every address, any IP literal
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    def ok(origin, host, listen="127.0.0.1"):
+        h = Headers()
+        h["Origin"], h["Host"] = origin, host
+        srv.host = listen
+        return srv._origin_ok(Request("/ws", h))
+
+    p = srv.port
+    assert ok(f"http://localhost:{p}", f"localhost:{p}")
+    assert ok(f"http://[::1]:{p}", f"[::1]:{p}")
+    assert not ok(f"http://evil.example:{p}", f"evil.example:{p}")  # DNS rebinding
+    assert not ok(f"http://localhost:{p}", f"127.0.0.1:{p}")  # not where it connected
+    assert ok(f"http://192.168.1.20:{p}", f"192.168.1.20:{p}", listen="192.168.1.20")
+    assert not ok(f"http://192.168.1.21:{p}", f"192.168.1.21:{p}", listen="192.168.1.20")
+    assert ok(f"http://192.168.1.21:{p}", f"192.168.1.21:{p}", listen="0.0.0.0")
+    assert not ok(f"http://evil.example:{p}", f"evil.example:{p}", listen="0.0.0.0")
+    srv.host = "127.0.0.1"
+    # a token that is not ASCII is a 403, not a 500
     tok = AppServer(_Stub(), port=0, token="tok123")
     tok.start()
     try:
