@@ -499,16 +499,13 @@ class SessionBackend:
         if why:
             return False, f"Refused: {why}. Nothing was changed."
         who = (who or "specialist").strip() or "specialist"
-        why = pfiles.check_who(who)
-        if why:
-            return False, f"Refused: {why}. Nothing was changed."
         try:
             with pfiles.FILES_LOCK:  # (presets from two pages: one after the other)
                 rec = pfiles.save_preset(self.data_dir, self.patient, exercise, level,
                                          stiffness, damping, who, self.base_cfg)  # fmt: skip
                 self.cfg = pfiles.patient_config(self.base_cfg, self.data_dir, self.patient)
-        except UserError as e:
-            return False, f"Refused: {e}"
+        except UserError as e:  # (save_preset checks everything before it writes)
+            return False, f"Refused: {e}. Nothing was changed."
         s = self.session
         where = f"saved to {self.patient}'s settings"
         if s is not None and not s.ended:
