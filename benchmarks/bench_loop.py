@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from rehabdata import rt
 from rehabdata.commands.run import TIMING_KEYS, run_sim
 from rehabdata.config import Config
 from rehabdata.loop import timing_summary
@@ -69,6 +70,7 @@ def run_rate(rate: float, seconds: float, limiter: str, controller=None) -> dict
     s["ring_overflows"] = info["status"].get("ring_overflows", 0)
     s["realtime"] = res.get("rt", {})
     s["error"] = res.get("error", "")
+    s["host"] = info["host"]
     return s
 
 
@@ -84,7 +86,12 @@ def run_baseline(rate: float, seconds: float) -> dict:
     try:
         board.open()
         board.zero()
-        return relative_sleep_baseline(rate, seconds, _board_work(board))
+        steal = rt.StealMeter()  # over the whole run only (nothing else runs here meanwhile)
+        steal.sample()
+        s = relative_sleep_baseline(rate, seconds, _board_work(board))
+        steal.sample()
+        s["host"] = {"steal_pct": steal.figures([], [], [], [], rate, None)["steal_pct"]}
+        return s
     finally:
         board.close()
         emu.stop()
@@ -125,5 +132,22 @@ def main(argv: list[str]) -> dict:
             a, b = loop.get(k, float("nan")), base.get(k, float("nan"))
             ratio = b / a if a else float("inf")
             print(f"  {k:26s} {a:12.4f} {b:12.4f} {ratio:8.1f}")
+        a, b = loop["host"].get("steal_pct"), base["host"].get("steal_pct")
+        if a is not None and b is not None:  # the host's share of the CPUs (Linux guests)
+            print(f"  {'host_steal_pct':26s} {a:12.4f} {b:12.4f}")
+            h = loop["host"]
+            q, w = h.get("missed_deadline_pct_no_steal"), h.get("missed_deadline_pct_with_steal")
+            if q is not None:
+                print(
+                    f"  the loop's {h['intervals'] - h['intervals_with_steal']} of "
+                    f"{h['intervals']} tenths of a second without steal on its CPU: "
+                    f"missed_deadline_pct {q:.4f}, tick_compute_median_us "
+                    f"{h['tick_compute_median_us_no_steal']:.1f}"
+                    + (
+                        f" (with steal: {w:.4f}, {h['tick_compute_median_us_with_steal']:.1f})"
+                        if w is not None
+                        else ""
+                    )
+                )
         print(f"  ring_overflows {loop['ring_overflows']}; real-time {loop['realtime']}")
     return out

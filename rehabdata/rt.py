@@ -29,7 +29,9 @@ import select
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
+from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
@@ -384,3 +386,119 @@ def _mlockall() -> str | None:
         err = ctypes.get_errno()
         return os.strerror(err) if err else "failed"
     return None
+
+
+# --- the host's share of the CPUs ---------------------------------------------------------------
+#: the kernel's CPU accounting (proc(5)): per CPU, clock ticks since boot in user, nice, system,
+#: idle, iowait, irq, softirq and steal (then guest and guest_nice, counted in user already)
+PROC_STAT = "/proc/stat"
+
+
+def cpu_times(path: str = PROC_STAT) -> dict[str, tuple[int, int]]:
+    """Steal and total time of each CPU since boot, in clock ticks: ``{"cpu": (steal, total)``
+    for all CPUs, ``"cpu0"``, ``"cpu1"``, ...}. Steal is the time a virtual CPU was ready to run
+    while its hypervisor ran something else (0 on bare metal). Empty where there is no such
+    file, or it is not in that form."""
+    out: dict[str, tuple[int, int]] = {}
+    try:
+        with open(path, encoding="ascii") as f:
+            lines = f.read().splitlines()
+    except (OSError, ValueError):
+        return out
+    for line in lines:
+        if not line.startswith("cpu"):
+            continue
+        name, *fields = line.split()
+        try:
+            ticks = [int(x) for x in fields[:8]]
+        except ValueError:
+            continue
+        if len(ticks) == 8:
+            out[name] = (ticks[7], sum(ticks))
+    return out
+
+
+def steal_pct(before: dict[str, tuple[int, int]], after: dict[str, tuple[int, int]],
+              cpu: int | None = None) -> float | None:  # fmt: skip
+    """The share of CPU time (%) the hypervisor took between two :func:`cpu_times`, of one CPU
+    or (``cpu=None``) of all of them; None when either reading lacks it or no time passed."""
+    name = "cpu" if cpu is None else f"cpu{cpu}"
+    if name not in before or name not in after:
+        return None
+    steal = after[name][0] - before[name][0]
+    total = after[name][1] - before[name][1]
+    return 100.0 * steal / total if total > 0 else None
+
+
+class StealMeter:
+    """:func:`cpu_times` read now and then (about once a second, off the control process: the
+    caller's loop), with the monotonic time of each reading; :meth:`figures` then tells how
+    much of a run the host took, and how the loop kept time in the seconds it took none."""
+
+    def __init__(self, path: str = PROC_STAT) -> None:
+        self.path = path
+        self.samples: list[tuple[int, dict[str, tuple[int, int]]]] = []
+
+    def sample(self) -> None:
+        t = time.monotonic_ns()
+        times = cpu_times(self.path)
+        if times:
+            self.samples.append((t, times))
+
+    def figures(self, t_ns: Any, late: Any, period_us: Any, compute_us: Any, rate_hz: float,
+                loop_cpu: int | None) -> dict[str, Any]:  # fmt: skip
+        """Over the run (the first reading to the last): ``steal_pct`` of all CPUs and
+        ``steal_pct_loop_cpu`` of the loop's; between each two readings, whether the loop's CPU
+        (all CPUs when it has none) lost time to the host: ``intervals`` and
+        ``intervals_with_steal``, and the missed deadlines (late ticks, skipped deadlines) in
+        those without and with, as a percentage of their deadlines
+        (``missed_deadline_pct_no_steal``, ``..._with_steal``), and the median compute time of
+        their ticks (``tick_compute_median_us_no_steal``, ``..._with_steal``). ``t_ns``,
+        ``late``, ``period_us`` and ``compute_us``: the frames' fields (``late``: the overrun
+        flags). Nones where there are fewer than two readings."""
+        import numpy as np
+
+        out: dict[str, Any] = {
+            "steal_pct": None,
+            "steal_pct_loop_cpu": None,
+            "intervals": 0,
+            "intervals_with_steal": 0,
+            "missed_deadline_pct_no_steal": None,
+            "missed_deadline_pct_with_steal": None,
+            "tick_compute_median_us_no_steal": None,
+            "tick_compute_median_us_with_steal": None,
+        }
+        s = self.samples
+        if len(s) < 2:
+            return out
+        out["steal_pct"] = steal_pct(s[0][1], s[-1][1])
+        out["steal_pct_loop_cpu"] = (
+            steal_pct(s[0][1], s[-1][1], loop_cpu) if loop_cpu is not None else None
+        )
+        name = "cpu" if loop_cpu is None or f"cpu{loop_cpu}" not in s[0][1] else f"cpu{loop_cpu}"
+        t = np.asarray(t_ns, dtype=np.int64)
+        late = np.asarray(late) != 0
+        period = np.asarray(period_us, dtype=float)
+        compute = np.asarray(compute_us, dtype=float)
+        nominal_us = 1e6 / rate_hz
+        # deadlines skipped before a tick: the whole periods its measured period spans, less one
+        skips = np.zeros(len(t))
+        if len(t) > 1:
+            skips[1:] = np.maximum(0.0, np.round(period[1:] / nominal_us) - 1.0)
+        deadlines, missed = [0.0, 0.0], [0.0, 0.0]  # in intervals without steal, with
+        which = np.full(len(t), -1)  # per tick: 0 in an interval without steal, 1 with
+        for (t0, a), (t1, b) in zip(s[:-1], s[1:], strict=True):
+            if name not in a or name not in b:
+                continue
+            out["intervals"] += 1
+            k = int(b[name][0] > a[name][0])
+            out["intervals_with_steal"] += k
+            m = (t >= t0) & (t < t1)
+            which[m] = k
+            deadlines[k] += np.count_nonzero(m) + skips[m].sum()
+            missed[k] += np.count_nonzero(late[m]) + skips[m].sum()
+        for k, key in enumerate(("no_steal", "with_steal")):
+            if deadlines[k]:
+                out[f"missed_deadline_pct_{key}"] = float(100.0 * missed[k] / deadlines[k])
+                out[f"tick_compute_median_us_{key}"] = float(np.median(compute[which == k]))
+        return out

@@ -35,6 +35,9 @@ from rehabdata.loop import (
 )
 from rehabdata.ring import LoopShm
 
+#: how often the run reads the host's steal time (its resolution: the kernel's clock tick, 10 ms)
+STEAL_EVERY_S = 0.1
+
 #: the longest run ``rehab run`` takes (a day)
 MAX_RUN_SECONDS = 86400.0
 
@@ -163,6 +166,7 @@ def run_sim(
     )
     url = emu.start()
     shm = LoopShm.create(cfg.control.ring_frames)
+    steal = rt.StealMeter()  # the host's share of the CPUs, read here every STEAL_EVERY_S
     chunks: list[np.ndarray] = []
     events: list[dict[str, Any]] = []
     proc = None
@@ -180,13 +184,18 @@ def run_sim(
             sections=sections,
         )
         proc = start_control_process(spec, shm)
+        steal.sample()
         st = shm.status
         screen_on = False
         t_report = t_second = time.monotonic() + 1.0
+        t_steal = time.monotonic() + STEAL_EVERY_S
         second = 0
         while True:
             try:
                 alive = proc.alive
+                if time.monotonic() > t_steal:
+                    t_steal += STEAL_EVERY_S
+                    steal.sample()
                 chunks.append(shm.frames.read())
                 events += shm.events.pop_json()
                 on = bool(st["screen_on"])
@@ -207,6 +216,7 @@ def run_sim(
             except KeyboardInterrupt:
                 shm.request_stop()
         result = proc.join(5.0) or {}
+        steal.sample()
         chunks.append(shm.frames.read())
         events += shm.events.pop_json()
         status = shm.status_dict()
@@ -219,7 +229,16 @@ def run_sim(
         shm.close()
         shm.unlink()
     frames = np.concatenate(chunks) if chunks else np.zeros(0)
+    loop_cpu = (result.get("rt") or {}).get("affinity") or [None]
     info = {
+        "host": steal.figures(
+            frames["t_ns"] if len(frames) else [],
+            frames["overrun"] if len(frames) else [],
+            frames["period_us"] if len(frames) else [],
+            frames["compute_us"] if len(frames) else [],
+            cfg.control.rate_hz,
+            loop_cpu[0],
+        ),
         "result": result,
         "status": status,
         "emulator": emu.report(),
@@ -285,6 +304,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             "reason": res.get("reason", ""),
             "error": res.get("error", ""),
             "realtime": res.get("rt", {}),
+            "host": info["host"],
             "events": len(events),
             "torque_zero_at_end": not info["torque_enabled_at_end"],
             "link": {
@@ -355,6 +375,16 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
             f"  real-time          fifo={rtd.get('sched_fifo')} cpu={rtd.get('affinity')} "
             f"mlock={rtd.get('mlockall')} gc={rtd.get('gc_frozen')} "
             f"awake={rtd.get('keep_awake')}" + (f"  not granted: {refused}" if refused else "")
+        )
+    host = result.get("host") or {}
+    if host.get("steal_pct") is not None:
+        loop = host.get("steal_pct_loop_cpu")
+        quiet = host.get("missed_deadline_pct_no_steal")
+        print(
+            f"  host steal         {host['steal_pct']:.2f} % of all CPUs"
+            + (f", {loop:.2f} % of the loop's" if loop is not None else "")
+            + f"; {host['intervals_with_steal']} of {host['intervals']} seconds with steal"
+            + (f", {quiet:.3f} % missed deadlines in the rest" if quiet is not None else "")
         )
     if result.get("error"):
         print(f"  error: {result['error']}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -27,6 +28,15 @@ def test_run_exercise_reports_plan_figures():
     assert 0 < d["tracking_rms_mm"] <= 10.0
     assert d["trials"] >= 1
     assert d["max_torque_nm"] <= Config().safety.max_joint_torque + 1e-6
+    # the host's share of the CPUs, read about every 0.1 s over the run (a Linux guest)
+    h = d["host"]
+    if os.path.exists("/proc/stat"):
+        assert 0.0 <= h["steal_pct"] <= 100.0
+        assert 0.0 <= h["steal_pct_loop_cpu"] <= 100.0
+        assert 60 <= h["intervals"] <= 20 * 12 and 0 <= h["intervals_with_steal"] <= h["intervals"]
+        parts = [h[f"missed_deadline_pct_{k}"] for k in ("no_steal", "with_steal")]
+        assert any(p is not None for p in parts)
+        assert all(p is None or 0.0 <= p <= 100.0 for p in parts)
 
 
 def test_run_rejects_a_bad_exercise_before_starting():
