@@ -257,13 +257,21 @@ def _nanmedian(x: list[float]) -> float:
 
 def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
     """Median of each metric and of the task score over a set of trials; ``n_scored``: the
-    trials with a score (not those without movement or with a gap too long to bridge)."""
+    trials with a score (not those without movement or with a gap too long to bridge);
+    ``n_no_movement``: the point-to-point trials in which the hand made no reach."""
     if not trials:
-        return {"n_trials": 0, "n_scored": 0, "score": float("nan"), "metrics": {}}
+        return {
+            "n_trials": 0,
+            "n_scored": 0,
+            "n_no_movement": 0,
+            "score": float("nan"),
+            "metrics": {},
+        }
     names = sorted({k for t in trials for k in t["metrics"]})
     return {
         "n_trials": len(trials),
         "n_scored": sum(1 for t in trials if math.isfinite(t.get("score", math.nan))),
+        "n_no_movement": sum(1 for t in trials if t.get("moved") is False),
         "score": _nanmedian([t["score"] for t in trials]),
         "metrics": {k: _nanmedian([t["metrics"].get(k, np.nan) for t in trials]) for k in names},
     }
@@ -464,6 +472,13 @@ def analyze_trials(
                 "metrics": met,
                 "z": z,
                 "score": score,
+                # a point-to-point trial in which the hand never went the start zone's size
+                # (segmentation: held still, a tremor, a drift) has no movement
+                "moved": (
+                    None
+                    if kind not in ("reach", "game") or gap_s > MAX_BRIDGED_GAP_S
+                    else bool(math.isfinite(met["reaction_time"]))
+                ),
             }
         )
     return out

@@ -21,8 +21,13 @@ METRICS.md (after Kinarm Standard Tests, Visually Guided Reaching):
   Repair 24(6) 2010, Kinarm VGR: onset searched back from the movement, reaction time from
   target appearance). The onset speed is taken from positions low-passed at ``onset_fc``
   (zero-phase Butterworth, :data:`ONSET_FC` = 5 Hz in ``trial_metrics``), for the onset only:
-  the metrics keep the 10 Hz filter. If the hand never leaves the start zone the speed-only
-  rule applies. The search may go back before the target appeared (negative reaction time);
+  the metrics keep the 10 Hz filter. A hand that never goes as far as the start zone's size
+  from where it was at the trial's first sample made no reach, whatever its speed did (held
+  still with sensor noise, a tremor, a drift of a few millimetres): the trial has no
+  movement (``onset_rule`` "in_zone"), rather than an "onset" in noise whose path-length
+  ratio and smoothness read hundreds of standard deviations off. A hand that goes that far
+  but never along the start -> target direction (the wrong way) gets the speed-only rule. The
+  search may go back before the target appeared (negative reaction time);
 - primary offset: the first sample after onset from which the speed stays below the threshold
   for ``hold_s`` (100 ms);
 - final offset: the start of the last sub-threshold stretch that lasts ``hold_s`` (or the trial
@@ -61,7 +66,7 @@ class Segments:
     threshold: float
     complete: bool
     onset_threshold: float | None = None  # threshold of the onset speed (None: ``threshold``)
-    onset_rule: str = "speed"  # "speed" or "start_zone" (module doc)
+    onset_rule: str = "speed"  # "speed", "start_zone" or "in_zone" (no reach; module doc)
 
     @property
     def moved(self) -> bool:
@@ -131,9 +136,22 @@ def _onset_speed(v, pos, fs, onset_fc) -> np.ndarray:
     return np.linalg.norm(np.gradient(p, 1.0 / fs, axis=0), axis=1)
 
 
-def _zone_exit(pos, start, target, start_zone) -> int | None:
-    """First sample whose displacement from ``start`` along start -> target exceeds the zone
+def _zone_size(start, target, start_zone) -> float | None:
+    """The start zone [m]: ``start_zone``, else :data:`START_ZONE_FRACTION` of the start-target
+    distance; None without either."""
+    if start_zone is not None:
+        return float(start_zone)
+    if target is None:
+        return None
+    dist = float(np.linalg.norm(np.asarray(target, float).reshape(2) - start))
+    return START_ZONE_FRACTION * dist if dist else None
+
+
+def _zone_exit(pos, start, target, zone) -> int | None:
+    """First sample whose displacement from ``start`` along start -> target exceeds ``zone``
     (the radial distance when there is no target direction); None if the hand stays inside."""
+    if zone is None:
+        return None
     d = pos - start
     dist = None
     if target is not None:
@@ -143,11 +161,7 @@ def _zone_exit(pos, start, target, start_zone) -> int | None:
         along = d @ (u / dist)
     else:
         along = np.linalg.norm(d, axis=1)
-    if start_zone is None:
-        if not dist:
-            return None
-        start_zone = START_ZONE_FRACTION * dist
-    out = np.flatnonzero(along > start_zone)
+    out = np.flatnonzero(along > zone)
     return int(out[0]) if out.size and out[0] > 0 else None
 
 
@@ -175,7 +189,9 @@ def segment_reach(
     the trial start) and ``target`` give the start -> target direction; ``start_zone`` [m]
     (default 10 % of the start-target distance; needed when ``target`` is None, then radial);
     ``onset_fc`` [Hz] low-passes the onset speed (positions if given, else the speed). A hand
-    that never leaves the zone, or is outside it at the first sample, gets the speed-only rule.
+    that never goes the zone's size from its first position has no movement; one that never
+    leaves the zone toward the target, or is outside it at the first sample, gets the
+    speed-only rule.
     """
     v = np.asarray(speed, dtype=float).reshape(-1)
     n = v.size
@@ -209,7 +225,12 @@ def segment_reach(
     exit_ = None
     if pos is not None:
         p0 = pos[0] if start is None else np.asarray(start, float).reshape(2)
-        exit_ = _zone_exit(pos, p0, target, start_zone)
+        zone = _zone_size(p0, target, start_zone)
+        # a hand that never went a start zone's size from where it was (held still, a
+        # tremor, a drift) made no reach, however its speed crossed a threshold
+        if zone is not None and float(np.linalg.norm(pos - pos[0], axis=1).max()) <= zone:
+            return Segments(n, float(fs), target_on, None, None, None, th, False, None, "in_zone")
+        exit_ = _zone_exit(pos, p0, target, zone)
     if exit_ is not None:
         # the last sample at or below threshold before the hand left the start zone
         before = np.flatnonzero(vo[: exit_ + 1] <= th_on)

@@ -106,3 +106,32 @@ def test_a_movement_too_short_for_smoothness_gets_none_and_summaries_count_score
     rows = [{"metrics": {"x": 1.0}, "score": 2.0}, {"metrics": {"x": 3.0}, "score": math.nan}]
     s = summarise(rows)
     assert s["n_trials"] == 2 and s["n_scored"] == 1 and s["score"] == 2.0
+
+
+def test_a_trial_in_which_the_hand_stayed_still_has_no_movement_and_no_score():
+    """The patient holds still through one trial (encoder-like noise of 0.05 mm): no movement,
+    no score, counted apart; the other trials are as before. It once scored 13 457."""
+    import numpy as np
+
+    from rehabdata.analysis.scores import summarise
+
+    fs = 250.0
+    fr, _ = reach_sim.session_frames(5, impairment=0.3, seed=4)
+    before = analyze_trials(fr, fs)
+    idx = np.flatnonzero(fr["trial_index"] == 2)
+    rng = np.random.default_rng(0)
+    still = fr.copy()
+    hold = fr["hand_pos"][idx[0]].astype(float)
+    still["hand_pos"][idx] = hold + rng.normal(0, 5e-5, (idx.size, 2))
+    after = analyze_trials(still, fs)
+    t = after[2]
+    assert t["moved"] is False and math.isnan(t["score"])
+    assert all(math.isnan(t["metrics"][k]) for k in SCORED)
+    for a, b in zip(before, after, strict=True):
+        if b["trial_index"] != 2:
+            assert b["moved"] is True and b["score"] == a["score"]
+    s = summarise(after)
+    assert s["n_trials"] == 5 and s["n_scored"] == 4 and s["n_no_movement"] == 1
+    assert s["score"] == pytest.approx(
+        float(np.median([b["score"] for b in before if b["trial_index"] != 2]))
+    )

@@ -219,12 +219,44 @@ def test_absolute_threshold_with_positions():
     assert s.reaction_time == pytest.approx(0.5 + tc, abs=0.030)
 
 
+@pytest.mark.parametrize(
+    "what",
+    ["still", "noise", "tremor", "drift"],
+)
+def test_a_hand_that_never_goes_the_start_zone_size_made_no_reach(what):
+    """Held still (encoder quantisation), with 0.3 mm of sensor noise, a 2 mm 6 Hz tremor
+    (0.075 m/s peak speed, above any relative threshold) or a 10 mm drift, all under the
+    14 mm start zone: no movement, not an onset in the noise."""
+    t = np.arange(int(3.0 * FS_ROBOT)) / FS_ROBOT
+    rng = np.random.default_rng(7)
+    pos = np.tile(START, (t.size, 1))
+    if what == "still":
+        pos = np.round(pos / 5e-5) * 5e-5  # one count of a fine encoder: constant
+        pos[::97] += 5e-5
+    elif what == "noise":
+        pos = pos + rng.normal(0, 3e-4, pos.shape)
+    elif what == "tremor":
+        pos = pos + tremor(t, 2e-3, 6.0, 0.4, 0.0)
+    else:
+        pos = pos + np.outer(np.clip(t - 1.0, 0, 1), (TARGET - START) / 0.14 * 0.010)
+    s = seg_pos(pos, target_on=25)
+    assert not s.moved and s.onset_rule == "in_zone"
+    assert np.isnan(s.reaction_time) and np.isnan(s.movement_time)
+    # while the speed-only rule, without positions, finds an "onset" in it
+    assert segment_reach(speed_of(pos), FS_ROBOT, target_on=25).moved
+    # the same hand going 15 mm (past the zone, toward the target) moved
+    reach = pos + np.outer(np.clip(t - 1.0, 0, 1), (TARGET - START) / 0.14 * 0.015)
+    assert seg_pos(reach, target_on=25).moved
+
+
 def test_start_zone_fallbacks():
     t = np.arange(int(2.0 * FS_ROBOT)) / FS_ROBOT
-    # tremor only: the hand never leaves the start zone, the speed-only rule applies
-    pos = START + tremor(t, 1e-3, 5.0, 0.0, 0.0)
-    s = seg_pos(pos)
-    assert s.onset_rule == "speed"
+    # the wrong way: the hand leaves the zone (14 mm) but never toward the target, the
+    # speed-only rule applies
+    away = START - (mj_reach(t, 0.4, 1.0) - START) * 0.3  # 42 mm back from the start
+    s = seg_pos(away)
+    assert s.onset_rule == "speed" and s.moved
+    assert s.reaction_time == pytest.approx(0.4 + tau10(), abs=0.030)
     # an explicit zone, radial (no target): 5 mm
     pos = mj_reach(t, 0.4, 1.0)
     s = segment_reach(speed_of(pos), FS_ROBOT, pos=pos, start_zone=0.005)
