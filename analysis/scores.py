@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rehabdata.analysis import metrics as m
-from rehabdata.analysis.segmentation import ONSET_FC, segment_reach
+from rehabdata.analysis.segmentation import ONSET_FC, START_ZONE_FRACTION, segment_reach
 from rehabdata.config import PatientConfig
 from rehabdata.schema import Phase
 
@@ -165,6 +165,8 @@ def trial_metrics(
     # a movement shorter than MIN_SMOOTHNESS_S leaves one or two spectral bins below 10 Hz:
     # its SPARC (0 or -1) and LDLJ read smoother than a minimum-jerk reach; none is given
     smooth = (seg.final_offset - seg.onset) / fs >= MIN_SMOOTHNESS_S
+    chord = float(np.linalg.norm(ps[-1] - ps[0]))
+    min_chord = max(START_ZONE_FRACTION * float(np.linalg.norm(target - start)), 1e-9)
     out.update(
         sparc=m.sparc(vs, fs) if smooth else nan,
         ldlj=m.ldlj(vs, fs) if smooth else nan,
@@ -174,8 +176,10 @@ def trial_metrics(
         peak_speed=m.peak_speed(vs),
         mean_speed=m.mean_speed(vs),
         # Kinarm VGR: hand path from onset to final offset over the straight distance between
-        # the hand at those two samples (>= 1; a reach that stops short shows in endpoint_error)
-        path_length_ratio=m.path_length(ps) / max(float(np.linalg.norm(ps[-1] - ps[0])), 1e-9),
+        # the hand at those two samples (>= 1; a reach that stops short shows in endpoint_error);
+        # none over a distance shorter than the start zone (a reach aborted and pulled back:
+        # the ratio of a path to almost nothing, thousands)
+        path_length_ratio=m.path_length(ps) / chord if chord >= min_chord else nan,
         max_perpendicular_deviation=dev["max"],
         mean_perpendicular_deviation=dev["mean"],
         rmse_perpendicular_deviation=dev["rmse"],

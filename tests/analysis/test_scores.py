@@ -135,3 +135,34 @@ def test_a_trial_in_which_the_hand_stayed_still_has_no_movement_and_no_score():
     assert s["score"] == pytest.approx(
         float(np.median([b["score"] for b in before if b["trial_index"] != 2]))
     )
+
+
+def test_a_reach_aborted_and_pulled_back_has_no_path_length_ratio():
+    """4 cm toward a 14 cm target and back: the chord from onset to final offset is ~0, and the
+    ratio of the path (8 cm) to it was 1704 (a score of 28 390). Below the start zone's size
+    (1.4 cm) there is no ratio; the trial is scored on the rest, its endpoint error first. A
+    reach pulled back 2 cm of its 4 keeps its ratio (a 6 cm path over a 2 cm chord: 3)."""
+    import numpy as np
+
+    from rehabdata.analysis.scores import default_cohort, trial_metrics
+
+    fs = 250.0
+    t = np.arange(0, 3, 1 / fs)
+    start, target = np.array([0.0, 0.3]), np.array([0.0, 0.44])
+
+    def mj(t0: float, d: float) -> np.ndarray:
+        s = np.clip((t - t0) / d, 0, 1)
+        return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+    def trial(back: float) -> dict:
+        y = 0.04 * mj(0.5, 0.6) - back * 0.04 * mj(1.2, 0.6)
+        return trial_metrics(t, np.c_[0 * t, 0.3 + y], target, start=start, fs=fs)
+
+    aborted, half = trial(1.0), trial(0.5)
+    assert math.isnan(aborted["path_length_ratio"])
+    assert aborted["endpoint_error"] == pytest.approx(0.14, abs=1e-3)
+    z, score = score_trial(aborted, default_cohort())
+    assert math.isnan(z["path_length_ratio"])
+    assert z["endpoint_error"] > 10 and math.isfinite(score) and score < 100
+    # path 4 + 2 cm over the 2 cm chord (filtered: within a few %)
+    assert half["path_length_ratio"] == pytest.approx(3.0, rel=0.03)
