@@ -383,7 +383,8 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
         print(
             f"  host steal         {host['steal_pct']:.2f} % of all CPUs"
             + (f", {loop:.2f} % of the loop's" if loop is not None else "")
-            + f"; {host['intervals_with_steal']} of {host['intervals']} seconds with steal"
+            + f"; {host['intervals_with_steal']} of {host['intervals']} tenths of a second "
+            + ("with steal on its CPU" if loop is not None else "with steal")
             + (f", {quiet:.3f} % missed deadlines in the rest" if quiet is not None else "")
         )
     if result.get("error"):
