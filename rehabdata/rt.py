@@ -448,8 +448,9 @@ class StealMeter:
     def figures(self, t_ns: Any, late: Any, period_us: Any, compute_us: Any, rate_hz: float,
                 loop_cpu: int | None) -> dict[str, Any]:  # fmt: skip
         """Over the run (the first reading to the last): ``steal_pct`` of all CPUs and
-        ``steal_pct_loop_cpu`` of the loop's; between each two readings, whether the loop's CPU
-        (all CPUs when it has none) lost time to the host: ``intervals`` and
+        ``steal_pct_loop_cpu`` of the loop's; between each two readings with ticks between
+        them, whether the loop's CPU (all CPUs when it has none) lost time to the host:
+        ``intervals`` and
         ``intervals_with_steal``, and the missed deadlines (late ticks, skipped deadlines) in
         those without and with, as a percentage of their deadlines
         (``missed_deadline_pct_no_steal``, ``..._with_steal``), and the median compute time of
@@ -488,12 +489,12 @@ class StealMeter:
         deadlines, missed = [0.0, 0.0], [0.0, 0.0]  # in intervals without steal, with
         which = np.full(len(t), -1)  # per tick: 0 in an interval without steal, 1 with
         for (t0, a), (t1, b) in zip(s[:-1], s[1:], strict=True):
-            if name not in a or name not in b:
+            m = (t >= t0) & (t < t1)
+            if name not in a or name not in b or not m.any():  # (no tick: start-up, the end)
                 continue
             out["intervals"] += 1
             k = int(b[name][0] > a[name][0])
             out["intervals_with_steal"] += k
-            m = (t >= t0) & (t < t1)
             which[m] = k
             deadlines[k] += np.count_nonzero(m) + skips[m].sum()
             missed[k] += np.count_nonzero(late[m]) + skips[m].sum()

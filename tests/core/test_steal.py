@@ -83,6 +83,12 @@ def test_figures_split_the_missed_deadlines_and_compute_by_intervals_with_and_wi
     assert f["missed_deadline_pct_with_steal"] == pytest.approx(100.0 * 3 / 100)
     assert f["tick_compute_median_us_no_steal"] == pytest.approx(50.0)  # 200 of 50, 100 of 80
     assert f["tick_compute_median_us_with_steal"] == pytest.approx(80.0)
+    # readings around no tick (the loop's start-up, its end) are no interval of it
+    late_start = t >= t0 + 1_000_000_000
+    f1 = m.figures(t[late_start], late[late_start], period[late_start], compute[late_start],
+                   rate, 1)  # fmt: skip
+    assert f1["intervals"] == 3 and f1["intervals_with_steal"] == 1
+    assert f1["missed_deadline_pct_no_steal"] == pytest.approx(100.0 * 3 / 202)
     # no loop CPU: all CPUs decide
     g = m.figures(t, late, period, compute, rate, None)
     assert g["steal_pct_loop_cpu"] is None and g["intervals_with_steal"] == 1
