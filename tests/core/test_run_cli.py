@@ -32,7 +32,8 @@ def test_run_exercise_reports_plan_figures():
     h = d["host"]
     if os.path.exists("/proc/stat"):
         assert 0.0 <= h["steal_pct"] <= 100.0
-        assert 0.0 <= h["steal_pct_loop_cpu"] <= 100.0
+        loop = h["steal_pct_loop_cpu"]  # (None when the loop has no CPU of its own)
+        assert loop is None or 0.0 <= loop <= 100.0
         assert 60 <= h["intervals"] <= 20 * 12 and 0 <= h["intervals_with_steal"] <= h["intervals"]
         parts = [h[f"missed_deadline_pct_{k}"] for k in ("no_steal", "with_steal")]
         assert any(p is not None for p in parts)
