@@ -441,7 +441,9 @@ def analyze_trials(
                 patient_force=tc["interaction_force"][:e],
             )
             met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
+            whole = pos.shape[0] >= 8 and bool(np.all(np.isfinite(pos)))  # (trial_metrics')
         else:
+            whole = False
             mv = np.flatnonzero(phase == int(Phase.MOVEMENT))
             s0, e = (int(mv[0]), int(mv[-1]) + 1) if mv.size >= 8 else (0, nb)
             met = shape_metrics(tc["hand_pos"][s0:e], tc["target_pos"][s0:e], exercise=name, fs=fs)
@@ -478,10 +480,11 @@ def analyze_trials(
                 "score": score,
                 # a point-to-point trial in which the hand never went the start zone's size
                 # (segmentation: held still, a tremor, a drift) has no movement
+                # (None where that cannot be told: shapes, a gap, positions missing)
                 "moved": (
-                    None
-                    if kind not in ("reach", "game") or gap_s > MAX_BRIDGED_GAP_S
-                    else bool(math.isfinite(met["reaction_time"]))
+                    bool(math.isfinite(met["reaction_time"]))
+                    if kind in ("reach", "game") and gap_s <= MAX_BRIDGED_GAP_S and whole
+                    else None
                 ),
             }
         )

@@ -132,6 +132,12 @@ def test_a_trial_in_which_the_hand_stayed_still_has_no_movement_and_no_score():
             assert b["moved"] is True and b["score"] == a["score"]
     s = summarise(after)
     assert s["n_trials"] == 5 and s["n_scored"] == 4 and s["n_no_movement"] == 1
+    # positions lost (NaN) in another trial: whether the hand moved there is not known
+    lost = still.copy()
+    lost["hand_pos"][np.flatnonzero(fr["trial_index"] == 3)[40]] = np.nan
+    t3 = analyze_trials(lost, fs)[3]
+    assert t3["moved"] is None and math.isnan(t3["score"])
+    assert summarise(analyze_trials(lost, fs))["n_no_movement"] == 1
     assert s["score"] == pytest.approx(
         float(np.median([b["score"] for b in before if b["trial_index"] != 2]))
     )
