@@ -103,6 +103,11 @@ MIN_SMOOTHNESS_S = 0.1
 UNASSISTED_LEVELS = (0, 3)
 
 
+def analysable(pos: np.ndarray) -> bool:
+    """Positions a trial's metrics can be taken from: 8 samples or more, none NaN."""
+    return pos.shape[0] >= 8 and bool(np.all(np.isfinite(pos)))
+
+
 def trial_metrics(
     t_s: np.ndarray,
     pos: np.ndarray,
@@ -129,7 +134,7 @@ def trial_metrics(
         fs = 1.0 / float(np.median(dt)) if dt.size else float("nan")
     nan = float("nan")
     out: dict[str, float] = dict.fromkeys(SCORED, nan)
-    if pos.shape[0] < 8 or not np.all(np.isfinite(pos)):
+    if not analysable(pos):
         return out
     vel = m.velocity(pos, fs, fc if fc < fs / 2 else None)
     v = m.speed(vel)
@@ -330,7 +335,7 @@ def shape_metrics(
     nan = float("nan")
     pos = np.asarray(pos, float)
     out: dict[str, float] = {"workspace_area": nan, "path_length": nan}
-    if pos.shape[0] < 8 or not np.all(np.isfinite(pos)):
+    if not analysable(pos):
         return out
     p = m.lowpass(pos, fs, fc) if fc < fs / 2 else pos
     out["workspace_area"] = m.workspace_area(p)
@@ -441,9 +446,11 @@ def analyze_trials(
                 patient_force=tc["interaction_force"][:e],
             )
             met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
-            whole = pos.shape[0] >= 8 and bool(np.all(np.isfinite(pos)))  # (trial_metrics')
+            # no movement: the hand never went the start zone's size (segmentation: held
+            # still, a tremor, a drift); None where that cannot be told (positions missing)
+            moved = bool(math.isfinite(met["reaction_time"])) if analysable(pos) else None
         else:
-            whole = False
+            moved = None  # (shapes)
             mv = np.flatnonzero(phase == int(Phase.MOVEMENT))
             s0, e = (int(mv[0]), int(mv[-1]) + 1) if mv.size >= 8 else (0, nb)
             met = shape_metrics(tc["hand_pos"][s0:e], tc["target_pos"][s0:e], exercise=name, fs=fs)
@@ -456,6 +463,7 @@ def analyze_trials(
                 met["robot_work_resisting"] = w["resisting"]
         if gap_s > MAX_BRIDGED_GAP_S:
             met = dict.fromkeys(met, float("nan"))
+            moved = None
         met["assist_level"] = float(level)
         if successes is not None:
             met["success"] = float(k in successes)
@@ -478,14 +486,7 @@ def analyze_trials(
                 "metrics": met,
                 "z": z,
                 "score": score,
-                # a point-to-point trial in which the hand never went the start zone's size
-                # (segmentation: held still, a tremor, a drift) has no movement
-                # (None where that cannot be told: shapes, a gap, positions missing)
-                "moved": (
-                    bool(math.isfinite(met["reaction_time"]))
-                    if kind in ("reach", "game") and gap_s <= MAX_BRIDGED_GAP_S and whole
-                    else None
-                ),
+                "moved": moved,
             }
         )
     return out

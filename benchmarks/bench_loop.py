@@ -86,11 +86,9 @@ def run_baseline(rate: float, seconds: float) -> dict:
     try:
         board.open()
         board.zero()
-        steal = rt.StealMeter()  # over the whole run only (nothing else runs here meanwhile)
-        steal.sample()
+        before = rt.cpu_times()  # over the whole run only (nothing else runs here meanwhile)
         s = relative_sleep_baseline(rate, seconds, _board_work(board))
-        steal.sample()
-        s["host"] = {"steal_pct": steal.figures([], [], [], [], rate, None)["steal_pct"]}
+        s["host"] = {"steal_pct": rt.steal_pct(before, rt.cpu_times())}
         return s
     finally:
         board.close()

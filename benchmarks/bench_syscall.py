@@ -5,9 +5,9 @@ against back to back (the baseline, in the same process), at SCHED_FIFO on the l
 The pauses: 4 ms asleep; 3.6 ms of the loop's kind of spin (a non-blocking read of the port every
 100 us up to 200 us before the write); and that spin with an idle delimiter (a lone 0x00, which
 the board skips) written ``--idle-lead-us`` (300) before. Back to back is 50 us after the last
-write (the reader keeps up). On the VM of 2026-12-19 a write after a
-pause took 35-47 us and back to back 1.3-2.5 us; ``getpid`` 13 us after 4 ms asleep and 0.3 us
-back to back (docs/realtime.md). Linux only (ptys, CPU affinity); about 20 s.
+write (the reader keeps up). On the VM of 2026-12-19 a write took 46-51 us after 4 ms asleep
+and 1.6-6.3 us back to back; ``getpid`` 15-17 us after 4 ms asleep and 0.34-0.38 us back to
+back (docs/realtime.md). Linux only (ptys, CPU affinity); about 20 s.
 """
 
 from __future__ import annotations

@@ -431,9 +431,9 @@ def steal_pct(before: dict[str, tuple[int, int]], after: dict[str, tuple[int, in
 
 
 class StealMeter:
-    """:func:`cpu_times` read now and then (about once a second, off the control process: the
-    caller's loop), with the monotonic time of each reading; :meth:`figures` then tells how
-    much of a run the host took, and how the loop kept time in the seconds it took none."""
+    """:func:`cpu_times` read now and then (every 0.1 s in ``rehab run``, by the parent, off the
+    control process), with the monotonic time of each reading; :meth:`figures` then tells how
+    much of a run the host took, and how the loop kept time in the intervals it took none."""
 
     def __init__(self, path: str = PROC_STAT) -> None:
         self.path = path
@@ -445,18 +445,16 @@ class StealMeter:
         if times:
             self.samples.append((t, times))
 
-    def figures(self, t_ns: Any, late: Any, period_us: Any, compute_us: Any, rate_hz: float,
-                loop_cpu: int | None) -> dict[str, Any]:  # fmt: skip
+    def figures(self, frames: Any, rate_hz: float, loop_cpu: int | None) -> dict[str, Any]:
         """Over the run (the first reading to the last): ``steal_pct`` of all CPUs and
-        ``steal_pct_loop_cpu`` of the loop's; between each two readings with ticks between
-        them, whether the loop's CPU (all CPUs when it has none) lost time to the host:
-        ``intervals`` and
-        ``intervals_with_steal``, and the missed deadlines (late ticks, skipped deadlines) in
-        those without and with, as a percentage of their deadlines
-        (``missed_deadline_pct_no_steal``, ``..._with_steal``), and the median compute time of
-        their ticks (``tick_compute_median_us_no_steal``, ``..._with_steal``). ``t_ns``,
-        ``late``, ``period_us`` and ``compute_us``: the frames' fields (``late``: the overrun
-        flags). Nones where there are fewer than two readings."""
+        ``steal_pct_loop_cpu`` of the loop's. Between each two readings with ticks of
+        ``frames`` (the loop's frames: ``t_ns``, ``overrun``, ``period_us``, ``compute_us``)
+        between them, whether the loop's CPU (all CPUs when it has none) lost time to the host:
+        ``intervals`` and ``intervals_with_steal``; in those without and with, the missed
+        deadlines (late ticks and skipped deadlines, as a percentage of their deadlines:
+        ``missed_deadline_pct_no_steal``, ``..._with_steal``) and the median compute time
+        (``tick_compute_median_us_no_steal``, ``..._with_steal``). Nones where there are fewer
+        than two readings."""
         import numpy as np
 
         out: dict[str, Any] = {
@@ -473,33 +471,34 @@ class StealMeter:
         if len(s) < 2:
             return out
         out["steal_pct"] = steal_pct(s[0][1], s[-1][1])
-        out["steal_pct_loop_cpu"] = (
-            steal_pct(s[0][1], s[-1][1], loop_cpu) if loop_cpu is not None else None
-        )
-        name = "cpu" if loop_cpu is None or f"cpu{loop_cpu}" not in s[0][1] else f"cpu{loop_cpu}"
-        t = np.asarray(t_ns, dtype=np.int64)
-        late = np.asarray(late) != 0
-        period = np.asarray(period_us, dtype=float)
-        compute = np.asarray(compute_us, dtype=float)
-        nominal_us = 1e6 / rate_hz
+        if loop_cpu is not None:
+            out["steal_pct_loop_cpu"] = steal_pct(s[0][1], s[-1][1], loop_cpu)
+        if len(frames) == 0 or frames.dtype.names is None:
+            return out
+        name = f"cpu{loop_cpu}" if f"cpu{loop_cpu}" in s[0][1] else "cpu"
+        at = np.array([ts for ts, _ in s], dtype=np.int64)
+        stolen = np.diff([c.get(name, (0, 0))[0] for _, c in s]) > 0  # per interval
+        t = frames["t_ns"].astype(np.int64)
+        # each tick's interval: readings i and i + 1 with at[i] <= t < at[i + 1]
+        i = np.searchsorted(at, t, side="right") - 1
+        inside = (i >= 0) & (i < len(stolen))
+        i = i[inside]
+        late = frames["overrun"][inside] != 0
+        compute = frames["compute_us"][inside].astype(float)
         # deadlines skipped before a tick: the whole periods its measured period spans, less one
+        period = frames["period_us"].astype(float)
         skips = np.zeros(len(t))
-        if len(t) > 1:
-            skips[1:] = np.maximum(0.0, np.round(period[1:] / nominal_us) - 1.0)
-        deadlines, missed = [0.0, 0.0], [0.0, 0.0]  # in intervals without steal, with
-        which = np.full(len(t), -1)  # per tick: 0 in an interval without steal, 1 with
-        for (t0, a), (t1, b) in zip(s[:-1], s[1:], strict=True):
-            m = (t >= t0) & (t < t1)
-            if name not in a or name not in b or not m.any():  # (no tick: start-up, the end)
-                continue
-            out["intervals"] += 1
-            k = int(b[name][0] > a[name][0])
-            out["intervals_with_steal"] += k
-            which[m] = k
-            deadlines[k] += np.count_nonzero(m) + skips[m].sum()
-            missed[k] += np.count_nonzero(late[m]) + skips[m].sum()
-        for k, key in enumerate(("no_steal", "with_steal")):
-            if deadlines[k]:
-                out[f"missed_deadline_pct_{key}"] = float(100.0 * missed[k] / deadlines[k])
-                out[f"tick_compute_median_us_{key}"] = float(np.median(compute[which == k]))
+        skips[1:] = np.maximum(0.0, np.round(period[1:] * rate_hz * 1e-6) - 1.0)
+        skips = skips[inside]
+        used = np.unique(i)
+        out["intervals"] = int(used.size)
+        out["intervals_with_steal"] = int(stolen[used].sum())
+        k = stolen[i]
+        for side, key in ((False, "no_steal"), (True, "with_steal")):
+            m = k == side
+            if m.any():
+                deadlines = np.count_nonzero(m) + skips[m].sum()
+                missed = np.count_nonzero(late[m]) + skips[m].sum()
+                out[f"missed_deadline_pct_{key}"] = float(100.0 * missed / deadlines)
+                out[f"tick_compute_median_us_{key}"] = float(np.median(compute[m]))
         return out

@@ -229,16 +229,9 @@ def run_sim(
         shm.close()
         shm.unlink()
     frames = np.concatenate(chunks) if chunks else np.zeros(0)
-    loop_cpu = (result.get("rt") or {}).get("affinity") or [None]
+    loop_cpu = ((result.get("rt") or {}).get("affinity") or [None])[0]
     info = {
-        "host": steal.figures(
-            frames["t_ns"] if len(frames) else [],
-            frames["overrun"] if len(frames) else [],
-            frames["period_us"] if len(frames) else [],
-            frames["compute_us"] if len(frames) else [],
-            cfg.control.rate_hz,
-            loop_cpu[0],
-        ),
+        "host": steal.figures(frames, cfg.control.rate_hz, loop_cpu),
         "result": result,
         "status": status,
         "emulator": emu.report(),

@@ -69,12 +69,15 @@ def test_figures_split_the_missed_deadlines_and_compute_by_intervals_with_and_wi
     late[[250, 260, 270]] = 1  # second 2: steal
     period[350] = 30_000.0  # second 3 (no steal): two deadlines skipped before tick 350
     late[350] = 1
+    fr = np.zeros(n, dtype=[("t_ns", "i8"), ("overrun", "u1"), ("period_us", "f4"),
+                            ("compute_us", "f4")])  # fmt: skip
+    fr["t_ns"], fr["overrun"], fr["period_us"], fr["compute_us"] = t, late, period, compute
     steals = [0, 0, 0, 5, 5]  # loop CPU 1's steal at each reading: only second 2 has any
     m = rt.StealMeter()
     for k, s in enumerate(steals):
         times = {"cpu": (2 * s, 200 * k), "cpu0": (s, 100 * k), "cpu1": (s, 100 * k)}
         m.samples.append((t0 + k * 1_000_000_000, times))
-    f = m.figures(t, late, period, compute, rate, 1)
+    f = m.figures(fr, rate, 1)
     assert f["intervals"] == 4 and f["intervals_with_steal"] == 1
     assert f["steal_pct"] == pytest.approx(100.0 * 10 / 800)
     assert f["steal_pct_loop_cpu"] == pytest.approx(100.0 * 5 / 400)
@@ -85,16 +88,18 @@ def test_figures_split_the_missed_deadlines_and_compute_by_intervals_with_and_wi
     assert f["tick_compute_median_us_with_steal"] == pytest.approx(80.0)
     # readings around no tick (the loop's start-up, its end) are no interval of it
     late_start = t >= t0 + 1_000_000_000
-    f1 = m.figures(t[late_start], late[late_start], period[late_start], compute[late_start],
-                   rate, 1)  # fmt: skip
+    f1 = m.figures(fr[late_start], rate, 1)
     assert f1["intervals"] == 3 and f1["intervals_with_steal"] == 1
     assert f1["missed_deadline_pct_no_steal"] == pytest.approx(100.0 * 3 / 202)
     # no loop CPU: all CPUs decide
-    g = m.figures(t, late, period, compute, rate, None)
+    g = m.figures(fr, rate, None)
     assert g["steal_pct_loop_cpu"] is None and g["intervals_with_steal"] == 1
     # fewer than two readings: nothing to tell
     one = rt.StealMeter()
     one.samples = m.samples[:1]
-    h = one.figures(t, late, period, compute, rate, 1)
+    h = one.figures(fr, rate, 1)
     assert h["steal_pct"] is None and h["intervals"] == 0
     assert h["missed_deadline_pct_no_steal"] is None
+    # no frames (a loop that never ticked): the steal only
+    e = m.figures(np.zeros(0), rate, 1)
+    assert e["steal_pct"] == f["steal_pct"] and e["intervals"] == 0
