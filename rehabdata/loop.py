@@ -100,6 +100,14 @@ class LoopError(RehabError):
     """The control loop could not start or ended on a fault."""
 
 
+# the flags the tick sets, as plain ints (an IntFlag `|` costs 1.8 us in a tight loop)
+_CONTROLLER_EXCEPTION = int(Fault.CONTROLLER_EXCEPTION)
+_ESTIMATE_OUT_OF_BOUNDS = int(Fault.ESTIMATE_OUT_OF_BOUNDS)
+_RAMP = int(Safety.RAMP)
+_TORQUE_LIMIT = int(Safety.TORQUE_LIMIT)
+_ZERO_TORQUE = int(Safety.ZERO_TORQUE)
+
+
 # --- what the controller sees and returns --------------------------------------------------------
 class LoopState:
     """The estimate handed to the controller and the limiter each tick (updated in place).
@@ -110,6 +118,11 @@ class LoopState:
     q_dot``), ``faults`` (schema.Fault bits), ``paused``, ``fresh`` (a new board sample arrived),
     and ``kin``, the loop's :class:`rehabdata.estimation.HandleKinematics` evaluated at ``q``:
     the same numbers as plain floats (``kin.ok`` False where the estimate left the workspace).
+
+    The loop hands its tick's estimate over as floats (:meth:`publish`); the arrays (the same
+    objects throughout a run) are filled from them when a plug-in first reads one of them in
+    that tick. The plan runner and the limiter read ``kin`` and never the arrays, so the tick
+    does not pay for 16 NumPy item writes it has no reader for (docs/realtime.md).
     """
 
     __slots__ = (
@@ -117,28 +130,87 @@ class LoopState:
         "t_ns",
         "tick",
         "dt",
-        "q",
-        "qd",
-        "qdd",
-        "hand_pos",
-        "hand_vel",
-        "hand_acc",
+        "_q",
+        "_qd",
+        "_qdd",
+        "_hand_pos",
+        "_hand_vel",
+        "_hand_acc",
         "interaction_force",
-        "jacobian",
+        "_jacobian",
         "faults",
         "paused",
         "fresh",
         "kin",
+        "_pending",
     )
 
     def __init__(self) -> None:
         self.t, self.t_ns, self.tick, self.dt = 0.0, 0, 0, 0.0
-        self.q, self.qd, self.qdd = np.zeros(2), np.zeros(2), np.zeros(2)
-        self.hand_pos, self.hand_vel, self.hand_acc = np.zeros(2), np.zeros(2), np.zeros(2)
+        self._q, self._qd, self._qdd = np.zeros(2), np.zeros(2), np.zeros(2)
+        self._hand_pos, self._hand_vel, self._hand_acc = np.zeros(2), np.zeros(2), np.zeros(2)
         self.interaction_force = np.zeros(2)
-        self.jacobian = np.zeros((2, 2))
+        self._jacobian = np.zeros((2, 2))
         self.faults, self.paused, self.fresh = 0, False, False
         self.kin: Any = None
+        #: the joint estimate of :meth:`publish` not yet written into the arrays, or None
+        self._pending: tuple[float, ...] | None = None
+
+    def publish(self, q1: float, q2: float, w1: float, w2: float, a1: float, a2: float) -> None:
+        """This tick's joint estimate; the handle's is ``kin``'s, updated at it. The arrays show
+        them from the next read on (until the next :meth:`publish`)."""
+        self._pending = (q1, q2, w1, w2, a1, a2)
+
+    def _fill(self) -> None:
+        v, self._pending = self._pending, None
+        k = self.kin
+        q, qd, qdd = self._q, self._qd, self._qdd
+        q[0], q[1], qd[0], qd[1], qdd[0], qdd[1] = v
+        p, pv, pa, j = self._hand_pos, self._hand_vel, self._hand_acc, self._jacobian
+        p[0], p[1], pv[0], pv[1], pa[0], pa[1] = k.x, k.y, k.vx, k.vy, k.ax, k.ay
+        j[0, 0], j[0, 1], j[1, 0], j[1, 1] = k.j00, k.j01, k.j10, k.j11
+
+    @property
+    def q(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._q
+
+    @property
+    def qd(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._qd
+
+    @property
+    def qdd(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._qdd
+
+    @property
+    def hand_pos(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._hand_pos
+
+    @property
+    def hand_vel(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._hand_vel
+
+    @property
+    def hand_acc(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._hand_acc
+
+    @property
+    def jacobian(self) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return self._jacobian
 
     @property
     def time_ns(self) -> int:
@@ -647,9 +719,8 @@ class ControlLoop:
         push_values = ring.push_values
         rest = np.full((rest_ticks, 2), np.nan)
         tau = np.zeros(2)
-        sq, sqd, sqdd = state.q, state.qd, state.qdd
         q1 = q2 = w1 = w2 = al1 = al2 = 0.0  # the joint estimate of the tick, as floats
-        sp, sv, sa, sj = state.hand_pos, state.hand_vel, state.hand_acc, state.jacobian
+        publish = state.publish
 
         monotonic_ns = time.monotonic_ns
         sleep = time.sleep
@@ -876,23 +947,15 @@ class ControlLoop:
             else:
                 res.missed_samples += 1
                 q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
-            # the arrays of the state, for plug-ins; the loop itself goes on in plain floats
-            # (NumPy scalars out of the arrays would make every later sum a NumPy call)
-            sq[0], sq[1], sqd[0], sqd[1], sqdd[0], sqdd[1] = q1, q2, w1, w2, al1, al2
             state.fresh = fresh
             ok = hand.update(q1, q2, w1, w2, al1, al2)
-            sp[0], sp[1], sv[0], sv[1], sa[0], sa[1] = (
-                hand.x,
-                hand.y,
-                hand.vx,
-                hand.vy,
-                hand.ax,
-                hand.ay,
-            )
-            sj[0, 0], sj[0, 1], sj[1, 0], sj[1, 1] = hand.j00, hand.j01, hand.j10, hand.j11
+            # the state's arrays, for plug-ins, from these floats when one is read (LoopState);
+            # the loop itself goes on in plain floats (NumPy scalars out of the arrays would
+            # make every later sum a NumPy call)
+            publish(q1, q2, w1, w2, al1, al2)
             faults = int(getattr(board, "faults", 0))
             if not ok:
-                faults |= Fault.ESTIMATE_OUT_OF_BOUNDS
+                faults |= _ESTIMATE_OUT_OF_BOUNDS
             state.faults, state.dt, state.paused = faults, period_meas * 1e-9, paused
             if prof:
                 p2 = p3 = p4 = pc()
@@ -911,7 +974,7 @@ class ControlLoop:
                 try:
                     out = controller.step(state, state.dt)
                 except Exception as e:
-                    faults |= Fault.CONTROLLER_EXCEPTION
+                    faults |= _CONTROLLER_EXCEPTION
                     self._zero_torque()
                     self._event(EventKind.FAULT, f"controller raised {type(e).__name__}: {e}")
                     raise
@@ -921,7 +984,7 @@ class ControlLoop:
                 c1, c2 = float(ct[0]), float(ct[1])
                 if c1 != c1 or c2 != c2:
                     c1 = c2 = 0.0
-                    safety |= Safety.ZERO_TORQUE
+                    safety |= _ZERO_TORQUE
                 safety |= int(getattr(out, "flags", 0))
                 if limit_xy is not None:
                     t1, t2, lf = limit_xy(c1, c2, state)
@@ -933,27 +996,27 @@ class ControlLoop:
                     p4 = pc()
                 safety |= int(lf)
                 if t1 > max_tau:
-                    t1, safety = max_tau, safety | Safety.TORQUE_LIMIT
+                    t1, safety = max_tau, safety | _TORQUE_LIMIT
                 elif t1 < -max_tau:
-                    t1, safety = -max_tau, safety | Safety.TORQUE_LIMIT
+                    t1, safety = -max_tau, safety | _TORQUE_LIMIT
                 if t2 > max_tau:
-                    t2, safety = max_tau, safety | Safety.TORQUE_LIMIT
+                    t2, safety = max_tau, safety | _TORQUE_LIMIT
                 elif t2 < -max_tau:
-                    t2, safety = -max_tau, safety | Safety.TORQUE_LIMIT
+                    t2, safety = -max_tau, safety | _TORQUE_LIMIT
                 k = tick - ramp_start
                 if k < ramp_ticks:
                     g = max(0.0, k / ramp_ticks)
                     t1, t2 = t1 * g, t2 * g
-                    safety |= Safety.RAMP
+                    safety |= _RAMP
                 elif k == ramp_ticks:
                     self._phase(LoopPhase.RUNNING)
                 if paused or faults:
                     t1 = t2 = 0.0
-                    safety |= Safety.ZERO_TORQUE
+                    safety |= _ZERO_TORQUE
                 enable = not paused
             else:
                 t1 = t2 = 0.0
-                safety |= Safety.ZERO_TORQUE
+                safety |= _ZERO_TORQUE
                 enable = False
             # ---- torques out ------------------------------------------------------------------
             sent_faults = board.send_torque((t1, t2), enable)

@@ -51,6 +51,18 @@ from rehabdata.exercises.workspace import Workspace, user_workspace
 from rehabdata.kinematics import robot_from_config
 from rehabdata.schema import Safety
 
+# the flags of the per-tick path as plain ints (an IntFlag member costs 0.25 us to read and
+# convert, and an IntFlag `|` 1.8 us, in a tight loop)
+_ESTOP = int(Safety.ESTOP)
+_FORCE_LIMIT = int(Safety.FORCE_LIMIT)
+_JOINT_WALL = int(Safety.JOINT_WALL)
+_SINGULARITY_GUARD = int(Safety.SINGULARITY_GUARD)
+_SPEED_LIMIT = int(Safety.SPEED_LIMIT)
+_STOP_WALL = int(Safety.STOP_WALL)
+_TORQUE_LIMIT = int(Safety.TORQUE_LIMIT)
+_WORKSPACE_WALL = int(Safety.WORKSPACE_WALL)
+_ZERO_TORQUE = int(Safety.ZERO_TORQUE)
+
 Array = np.ndarray
 
 
@@ -521,13 +533,13 @@ class SafetyLimiter:
         z = t0 + t1 + q0 + q1 + w0 + w1 + x0 + x1 + v0 + v1  # NaN if any is NaN or infinite
         bad = z - z != 0.0
         if bad:
-            fl = int(Safety.ZERO_TORQUE)
+            fl = _ZERO_TORQUE
             t0 = t1 = w0 = w1 = x0 = x1 = v0 = v1 = 0.0
             q0, q1 = self._centre_q
             jx = None
         if self.estopped:
             self.count += 1
-            return 0.0, 0.0, fl | int(Safety.ESTOP)
+            return 0.0, 0.0, fl | _ESTOP
         s = self.cfg.safety
         if jx is None:
             jx, fk = self._jac1(q0, q1)
@@ -545,7 +557,7 @@ class SafetyLimiter:
         if fn > s.max_handle_force:
             k = s.max_handle_force / fn
             f0, f1 = f0 * k, f1 * k
-            fl |= int(Safety.FORCE_LIMIT)
+            fl |= _FORCE_LIMIT
         e0 = e1 = 0.0
         speed = math.sqrt(v0 * v0 + v1 * v1)
         sd = speed if speed > 0 else 1.0
@@ -557,7 +569,7 @@ class SafetyLimiter:
                 f0, f1 = f0 - along * h0, f1 - along * h1
             bb = self.b_brake * (speed - s.max_speed)
             e0, e1 = e0 - bb * h0, e1 - bb * h1
-            fl |= int(Safety.SPEED_LIMIT)
+            fl |= _SPEED_LIMIT
         # 2c. singularity guard
         fro2 = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11
         adet = abs(det)
@@ -573,7 +585,7 @@ class SafetyLimiter:
             f0, f1 = f0 * ratio, f1 * ratio
             b = self.b_brake * (1.0 - ratio) * (1.0 if speed > self.SLOW_SPEED else 0.25)
             e0, e1 = e0 - b * v0, e1 - b * v1
-            fl |= int(Safety.SINGULARITY_GUARD)
+            fl |= _SINGULARITY_GUARD
         # 2d. workspace wall (Workspace.outside for one point)
         a, b = self._ws_ab
         dx, dy = x0 - self._ws_c[0], x1 - self._ws_c[1]
@@ -589,7 +601,7 @@ class SafetyLimiter:
                 f0, f1 = f0 - out_push * n0, f1 - out_push * n1
             fw = max(self.k_ws * depth + self.b_ws * (v0 * n0 + v1 * n1), 0.0)
             e0, e1 = e0 - fw * n0, e1 - fw * n1
-            fl |= int(Safety.WORKSPACE_WALL)
+            fl |= _WORKSPACE_WALL
         if ok:
             F0, F1 = f0 + e0, f1 + e1
             t0, t1 = j00 * F0 + j10 * F1, j01 * F0 + j11 * F1
@@ -598,12 +610,12 @@ class SafetyLimiter:
         m = max(abs(t0), abs(t1))
         if m > tm:
             t0, t1 = t0 * (tm / m), t1 * (tm / m)
-            fl |= int(Safety.TORQUE_LIMIT)
+            fl |= _TORQUE_LIMIT
         # 4. joint walls, stop walls, per-joint clip
         # (a joint wall is a no-op outside it unless moving towards the limit faster than
         # 0.8 v_max: that cheap test first, the same floats as _brake1, then the full wall)
         mg, lo, hi = self.margin, self._lo, self._hi
-        jw = int(Safety.JOINT_WALL)
+        jw = _JOINT_WALL
         ja, rsv, sqrt = 2.0 * self._acc_joint, self.reserve, math.sqrt
         d = lo[0] + mg - q0
         if d > 0 or (w0 < 0 and -w0 > 0.8 * sqrt(ja * max(mg - d - rsv, 0.0))):
@@ -621,7 +633,7 @@ class SafetyLimiter:
             t0, t1, fl = self._stop_walls1(t0, t1, fl, fk, (j00, j01, j10, j11), w0, w1)
         if t0 > tm or t0 < -tm or t1 > tm or t1 < -tm:
             t0, t1 = min(max(t0, -tm), tm), min(max(t1, -tm), tm)
-            fl |= int(Safety.TORQUE_LIMIT)
+            fl |= _TORQUE_LIMIT
         if bad:
             t0 = t1 = 0.0
         if fl:
@@ -633,7 +645,7 @@ class SafetyLimiter:
         if not (math.isfinite(px) and math.isfinite(py)):
             return t0, t1, fl
         smin, smax = self._stops
-        mg, sw = self.margin, int(Safety.STOP_WALL)
+        mg, sw = self.margin, _STOP_WALL
         j00, j01, j10, j11 = jx
         for k, (ex, ey) in enumerate(((e1x, e1y), (e2x, e2y))):
             bx, by = px - ex, py - ey
@@ -652,6 +664,11 @@ class SafetyLimiter:
             else:
                 g0 = g1 = 0.0
             rate = g0 * w0 + g1 * w1
-            t0, t1, fl = self._wall1(t0, t1, fl, sw, smin + mg - gam, g0, g1, rate)
-            t0, t1, fl = self._wall1(t0, t1, fl, sw, gam - (smax - mg), -g0, -g1, -rate)
+            # (_wall1's own no-op test first: one of the two is a no-op unless inside it)
+            d = smin + mg - gam
+            if not rate >= 0.0 or d > 0:
+                t0, t1, fl = self._wall1(t0, t1, fl, sw, d, g0, g1, rate)
+            d = gam - (smax - mg)
+            if not -rate >= 0.0 or d > 0:
+                t0, t1, fl = self._wall1(t0, t1, fl, sw, d, -g0, -g1, -rate)
         return t0, t1, fl

@@ -82,6 +82,58 @@ def test_virtual_time_run_records_nominal_timing_and_tracks_the_sim(rate):
     assert res.estimator["joint1"]["fast_steps"] > 0.9 * n
 
 
+class _ArrayReader(HoldController):
+    """Reads the state's arrays every other tick (some ticks none), as a plug-in would."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg, mode="hold")
+        self.seen: dict[int, dict] = {}
+
+    def step(self, state, dt):
+        if state.tick % 2 == 0:
+            self.seen[state.tick] = {
+                "joint_angle": state.q.copy(),
+                "joint_velocity": state.qd.copy(),
+                "joint_acceleration": state.qdd.copy(),
+                "hand_pos": state.hand_pos.copy(),
+                "hand_vel": state.hand_vel.copy(),
+                "hand_acc": state.hand_acc.copy(),
+                "j": state.jacobian.copy(),
+                "kin": (state.kin.j00, state.kin.j01, state.kin.j10, state.kin.j11),
+            }
+        return super().step(state, dt)
+
+
+def test_the_states_arrays_show_the_ticks_estimate_when_read():
+    """The loop hands its estimate over as floats and the arrays are filled when read: a
+    plug-in reading them sees the tick's estimate (the frame's), also after ticks without a
+    read, and the Jacobian of the loop's kinematics."""
+    cfg = Config()
+    reader = _ArrayReader(cfg)
+    emu, shm, loop = _virtual(cfg, reader, 2.0)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.error == ""
+    by_tick = {int(t): i for i, t in enumerate(frames["tick"])}
+    checked = 0
+    for tick, seen in reader.seen.items():
+        f = frames[by_tick[tick]]
+        for name in ("joint_angle", "joint_velocity", "joint_acceleration", "hand_pos",
+                     "hand_vel", "hand_acc"):  # fmt: skip
+            # (the frame holds float32)
+            np.testing.assert_allclose(seen[name], f[name], rtol=1e-6, atol=1e-9, err_msg=name)
+        np.testing.assert_array_equal(seen["j"].ravel(), seen["kin"])
+        checked += 1
+    assert checked >= 200
+    moving = [s["joint_velocity"] for s in reader.seen.values()]
+    assert np.ptp(np.array(moving)[:, 0]) > 0  # the values change from tick to tick
+
+
 def test_exception_in_the_controller_leaves_the_emulator_at_zero_torque():
     cfg = Config()
     emu, shm, loop = _virtual(cfg, FailingController(cfg, after=200, torque=0.4), 5.0)
