@@ -22,11 +22,14 @@ from rehabdata.commands.run import run_sim
 from rehabdata.config import Config
 
 
-def _switch(shm, second: int) -> None:
-    shm.send_command({"cmd": "warm", "on": second % 2 == 0})
+def _switcher(what: str):
+    def switch(shm, second: int) -> None:
+        shm.send_command({"cmd": what, "on": second % 2 == 0})
+
+    return switch
 
 
-def run(rate: float, seconds: float, exercise: str, level: int) -> dict:
+def run(rate: float, seconds: float, exercise: str, level: int, what: str = "warm") -> dict:
     cfg = Config()
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=rate))
     plan = {"exercise": exercise, "level": level, "seconds": seconds + 30}
@@ -35,7 +38,7 @@ def run(rate: float, seconds: float, exercise: str, level: int) -> dict:
         seconds,
         controller=("rehabdata.plan:build_plan", plan),
         limiter="rehabdata.safety:SafetyLimiter",
-        each_second=_switch,
+        each_second=_switcher(what),
     )
     res = info["result"]
     if res.get("error"):
@@ -56,6 +59,8 @@ def run(rate: float, seconds: float, exercise: str, level: int) -> dict:
         "rate_hz": rate,
         "warm_passes": res.get("warm_passes", 0),
         "warm_late_passes": res.get("warm_late_passes", 0),
+        "warm_touches": res.get("warm_touches", 0),
+        "warm_touch_pieces": res.get("warm_touch_pieces", 0),
         "warm_error": res.get("warm_error", ""),
     }
     comp, late = frames["compute_us"], frames["overrun"].astype(bool)
@@ -89,10 +94,11 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--rates", default="250")  # (none above 250 Hz: WARM_MIN_PERIOD_NS)
     ap.add_argument("--exercise", default="centre_out")
     ap.add_argument("--level", type=int, default=2)
+    ap.add_argument("--what", default="warm", choices=["warm", "warm_touch"])
     args, _ = ap.parse_known_args(argv)
     out: dict = {}
     for rate in (float(r) for r in args.rates.split(",")):
-        r = run(rate, args.seconds, args.exercise, args.level)
+        r = run(rate, args.seconds, args.exercise, args.level, args.what)
         out[f"{rate:g}Hz"] = r
         print(f"{rate:g} Hz, {args.seconds:g} s, warming off and on every other second")
         if r.get("error"):
@@ -108,4 +114,9 @@ def main(argv: list[str]) -> dict:
             f"  warmed second lower in {r['warm_lower_in']} of {r['pairs']} neighbouring pairs;"
             f" {r['warm_passes']} warming passes, {r['warm_late_passes']} into the last stretch"
         )
+        if r["warm_touches"]:
+            print(
+                f"  {r['warm_touches']} last touches, "
+                f"{r['warm_touch_pieces'] / r['warm_touches']:.2f} of their 5 pieces on average"
+            )
     return out

@@ -171,6 +171,12 @@ class ControlConfig:
         "in the CPU's caches (the host evicts it within a millisecond); takes no CPU time the "
         "spin would not burn",
     )
+    warm_touch: bool = spec(
+        True,
+        doc="with warm: a last, shorter touch of the same code just before the deadline, in "
+        "the stretch without polls, each piece only while it fits before the deadline (took "
+        "10-15 % off the tick's p99 in A/B runs)",
+    )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 
 

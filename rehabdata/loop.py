@@ -83,6 +83,12 @@ POLL_EVERY_NS, POLL_GUARD_NS, POLL_GUARD_MAX_NS = 100_000, 80_000, 400_000
 #: the warming pass starts this long (twice the longest recent pass, within these bounds)
 #: before the stretch without polls, and not at all once less than three quarters are left
 WARM_GUARD_NS, WARM_GUARD_MAX_NS = 200_000, 1_000_000
+#: the last touch (control.warm_touch) starts this long before the deadline (TickWarmer.
+#: touch_lead, within these bounds), and runs a piece only if, at twice its recent longest
+#: duration (first TOUCH_PIECE_FIRST_NS, never taken as less than TOUCH_PIECE_NS), it ends
+#: TOUCH_STOP_NS before the deadline
+TOUCH_LEAD_NS, TOUCH_LEAD_MAX_NS, TOUCH_STOP_NS = 120_000, 250_000, 10_000
+TOUCH_PIECE_FIRST_NS, TOUCH_PIECE_NS = 20_000, 2_000
 #: the warming pass runs only at periods this long or longer (250 Hz and slower): at 500 Hz
 #: and 1 kHz it took 0-8 % off the median tick and made more ticks late (docs/realtime.md)
 WARM_MIN_PERIOD_NS = 4_000_000
@@ -344,6 +350,9 @@ class LoopResult:
     #: without polls (or past the deadline), and why warming stopped, if it did
     warm_passes: int = 0
     warm_late_passes: int = 0
+    #: last touches run (control.warm_touch) and the pieces of them run, of five each
+    warm_touches: int = 0
+    warm_touch_pieces: int = 0
     warm_twin_dropped: int = 0
     warm_error: str = ""
 
@@ -363,7 +372,11 @@ class TickWarmer:
     takes the same paths), a copy of the handle kinematics, the controller's and the limiter's
     ``warm`` hooks (which change nothing), the board's ``warm`` (the last command encoded
     again into the encoder's buffer, not sent) and the tick's frame list packed into a scratch
-    buffer. Everything it needs is made here, before the first tick."""
+    buffer. Everything it needs is made here, before the first tick.
+
+    The last touch (:meth:`touch`, ``control.warm_touch``) runs the same pieces once more, as
+    late as leaves room for them, in the stretch before the deadline without polls: the pass
+    leaves it the newest sample, so that it runs the estimator's step too."""
 
     def __init__(
         self,
@@ -385,6 +398,9 @@ class TickWarmer:
         #: has not yet (normally one: a pass or :meth:`catch_up` takes them each period)
         self.pending: list[tuple[float, float, float, float, float]] = []
         self.passes = self.late_passes = 0
+        self.touches = self.touch_pieces = 0
+        self._pieces = (self._step, self._hand, self._law, self._limit, self._out)
+        self._dur = [TOUCH_PIECE_FIRST_NS] * len(self._pieces)  # their decaying maxima, ns
         self.dropped = 0  # samples the twin never took (WARM_MAX_PENDING)
 
     def take(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:
@@ -396,31 +412,77 @@ class TickWarmer:
             self.dropped += 1
         p.append((dt, angle1, angle2, tan1, tan2))
 
-    def catch_up(self) -> None:
-        """The twin takes the samples pending, in order."""
+    def catch_up(self, keep: int = 0) -> None:
+        """The twin takes the samples pending, in order (all but the last ``keep``)."""
         p = self.pending
-        if p:
+        if len(p) > keep:
             step = self.est.step
-            for s in p:
+            n = len(p) - keep
+            for s in p[:n]:
                 step(s[0], s[1], s[2], s[3], s[4])
-            p.clear()
+            del p[:n]
 
     def follow(self, method: str, *args: Any) -> None:
         """What the real estimator just did (``reset``, ``settle``), done to the twin, in order."""
         self.catch_up()
         getattr(self.est, method)(*args)
 
-    def __call__(self, state: Any, tau1: float, tau2: float) -> None:
+    def touch(self, state: Any, tau1: float, tau2: float, deadline_ns: int) -> int:
+        """The pass once more, piece by piece (the sample the pass left for it, the twin
+        kinematics, the law, the limiter, the encoder and frame), each only if it ends, at
+        twice its recent duration, :data:`TOUCH_STOP_NS` before ``deadline_ns``: the last
+        touch, in the stretch without polls. Returns the pieces run."""
+        now = time.monotonic_ns
+        dur = self._dur
+        t = now()
+        n = 0
+        for piece in self._pieces:
+            d = dur[n]
+            if t + 2 * d + TOUCH_STOP_NS > deadline_ns:
+                for i in range(n, len(dur)):  # (an estimate once high must come down)
+                    dur[i] = max(dur[i] - dur[i] // 16, TOUCH_PIECE_NS)
+                break
+            piece(state, tau1, tau2)
+            t2 = now()
+            dur[n] = max(d - d // 16, t2 - t, TOUCH_PIECE_NS)
+            t = t2
+            n += 1
+        self.touches += 1
+        self.touch_pieces += n
+        return n
+
+    def touch_lead(self) -> int:
+        """How long before the deadline the last touch should start: its pieces' recent
+        durations, half as much again, and the stop margin."""
+        return sum(self._dur) * 3 // 2 + TOUCH_STOP_NS
+
+    def _step(self, state: Any, tau1: float, tau2: float) -> None:
         self.catch_up()
+
+    def _hand(self, state: Any, tau1: float, tau2: float) -> None:
         e = self.est
         self.hand.update(e.q1, e.q2, e.qd1, e.qd2, e.qdd1, e.qdd2)
+
+    def _law(self, state: Any, tau1: float, tau2: float) -> None:
         if self.controller is not None:
             self.controller(state)
+
+    def _limit(self, state: Any, tau1: float, tau2: float) -> None:
         if self.limiter is not None:
             self.limiter(tau1, tau2, state)
+
+    def _out(self, state: Any, tau1: float, tau2: float) -> None:
         if self.board is not None:
             self.board()
         self._pack(self._buf, 0, *self._frame)
+
+    def __call__(self, state: Any, tau1: float, tau2: float, keep: int = 0) -> None:
+        """The pass; ``keep=1`` leaves the newest sample to the last touch (:meth:`touch`)."""
+        self.catch_up(keep)
+        self._hand(state, tau1, tau2)
+        self._law(state, tau1, tau2)
+        self._limit(state, tau1, tau2)
+        self._out(state, tau1, tau2)
         self.passes += 1
 
 
@@ -530,6 +592,7 @@ class ControlLoop:
         self.phase_lock = cfg.control.phase_lock
         #: run the warming pass (TickWarmer) in wall-clock time; a ``warm`` command sets it
         self.warm = cfg.control.warm
+        self.warm_touch = cfg.control.warm_touch
         self._warmer: TickWarmer | None = None  # the run's, kept for its counts
 
     # -- control from outside --------------------------------------------------------------
@@ -573,6 +636,9 @@ class ControlLoop:
                     self._event(EventKind.PARAMETER_CHANGE, "parameters changed", **msg)
             elif kind == "stop":
                 self.request_stop("stop command")
+            elif kind == "warm_touch":  # diagnostics: the last touch on or off (bench_warm)
+                w = self.warm_touch = bool(msg.get("on", True))
+                self._event(EventKind.NOTE, f"last touch {'on' if w else 'off'}", warm=w)
             elif kind == "warm":  # diagnostics: warming on or off (benchmarks/bench_warm.py)
                 w = self.warm = bool(msg.get("on", True))
                 err = self.result.warm_error
@@ -657,6 +723,8 @@ class ControlLoop:
             if self._warmer is not None:
                 self.result.warm_passes = self._warmer.passes
                 self.result.warm_late_passes = self._warmer.late_passes
+                self.result.warm_touches = self._warmer.touches
+                self.result.warm_touch_pieces = self._warmer.touch_pieces
                 self.result.warm_twin_dropped = self._warmer.dropped
             self.result.ring_overflows = self.shm.frames.overflows
             if self.rt_report is not None:
@@ -691,6 +759,7 @@ class ControlLoop:
         half_period_ns = period_ns // 2
         spin_ns = self.spin_ns
         warm_guard_ns = WARM_GUARD_NS
+        touch_lead_ns = TOUCH_LEAD_NS
         c1 = c2 = 0.0  # the controller's last torques, for the limiter's warming
         axis = self.axis
         max_tau = self.max_tau
@@ -802,6 +871,13 @@ class ControlLoop:
                 # reach the phase lock (warm_hid)
                 warm_guard_ns = max(WARM_GUARD_NS, warm_guard_ns - warm_guard_ns // 256)
                 warm_at = t_next - poll_guard_ns - warm_guard_ns if will_warm else 0
+                # the last touch, as late as leaves room for it, but not before the poll before
+                # the last (the phase lock's reads stay timed, see timed below)
+                touch_at = (
+                    max(t_next - touch_lead_ns, last_poll - POLL_EVERY_NS)
+                    if will_warm and self.warm_touch
+                    else 0
+                )
                 warm_end = 0
                 warm_hid = False
                 while now < t_next:
@@ -821,7 +897,7 @@ class ControlLoop:
                         now = monotonic_ns()  # (a poll may have just run)
                         if now < warm_at + warm_guard_ns // 4:  # else: too late for it
                             try:
-                                warmer(state, c1, c2)
+                                warmer(state, c1, c2, 1 if touch_at else 0)
                             except Exception as e:  # noqa: BLE001 - never the tick's business
                                 warmer.pending.clear()
                                 warmer = None
@@ -835,6 +911,19 @@ class ControlLoop:
                                 warmer.late_passes += 1
                             now = warm_end
                         warm_at = 0
+                    elif touch_at and now >= touch_at and warmer is not None:
+                        touch_at = 0
+                        try:
+                            warmer.touch(state, c1, c2, t_next)
+                            touch_lead_ns = min(
+                                max(warmer.touch_lead(), TOUCH_LEAD_NS), TOUCH_LEAD_MAX_NS
+                            )
+                        except Exception as e:  # noqa: BLE001 - as the pass's
+                            warmer.pending.clear()
+                            warmer = None
+                            res.warm_error = f"{type(e).__name__}: {e}"
+                            self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
+                        warm_end = now = monotonic_ns()  # (a state the touch hid, as a pass's)
                     now = monotonic_ns()
                 lateness = now - t_next
                 # only then does the time a state was read tell when it arrived: one the loop

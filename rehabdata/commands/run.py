@@ -292,6 +292,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
             "phase_lock": res.get("phase_lock", {}),
             "warm_passes": res.get("warm_passes", 0),
             "warm_late_passes": res.get("warm_late_passes", 0),
+            "warm_touches": res.get("warm_touches", 0),
+            "warm_touch_pieces": res.get("warm_touch_pieces", 0),
             "warm_twin_dropped": res.get("warm_twin_dropped", 0),
             "warm_error": res.get("warm_error", ""),
             "reason": res.get("reason", ""),
@@ -350,6 +352,10 @@ def _render(result: dict[str, Any], args: argparse.Namespace) -> None:
             f"  warming            {result['warm_passes']} passes before the deadline, "
             f"{result.get('warm_late_passes', 0)} of them into the last stretch{why}"
         )
+        n = result.get("warm_touches", 0)
+        if n:
+            pieces = result.get("warm_touch_pieces", 0) / n
+            print(f"  last touch         {n} touches, {pieces:.2f} of their 5 pieces on average")
     pl = result.get("phase_lock") or {}
     if pl and not pl.get("locked", True):
         print("  phase lock         off: the board streams at another rate than the loop")

@@ -335,34 +335,54 @@ def _wall_run(controller, seconds: float, commands=(), **control):
     return res, events
 
 
-@pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0])
-def test_the_warming_pass_runs_once_a_period_between_ticks(rate):
+@pytest.mark.parametrize(
+    ("rate", "touch"), [(250.0, False), (250.0, True), (500.0, True), (1000.0, True)]
+)
+def test_the_warming_pass_runs_once_a_period_between_ticks(rate, touch):
     cfg = _rated(rate)
     ctl = _WarmedController(cfg)
-    res, _ = _wall_run(ctl, 2.0, rate_hz=rate)
+    res, _ = _wall_run(ctl, 2.0, rate_hz=rate, warm_touch=touch)
     assert res.error == "" and res.reason == "duration reached"
     assert res.warm_error == ""
     if rate > 250:  # no warming above 250 Hz (WARM_MIN_PERIOD_NS)
-        assert res.warm_passes == 0 and all(kind == "step" for kind, _ in ctl.calls)
+        assert res.warm_passes == res.warm_touches == 0
+        assert all(kind == "step" for kind, _ in ctl.calls)
         return
     warms = [t for kind, t in ctl.calls if kind == "warm"]
     steps = [t for kind, t in ctl.calls if kind == "step"]
-    # once a period after the rest window, on the last tick's state, never inside a tick;
-    # a few are skipped when the spin begins too late for them (a host stall)
-    assert res.warm_passes == len(warms) >= 0.2 * len(steps)
-    assert len(warms) == len(set(warms))
+    # once a period after the rest window (and the last touch once more), on the last tick's
+    # state, never inside a tick; a few are skipped when the spin begins too late for them (a
+    # host stall)
+    assert len(warms) >= res.warm_passes >= 0.2 * len(steps)
+    per_tick = [warms.count(t) for t in set(warms)]
+    if touch:
+        assert max(per_tick) <= 2
+        assert res.warm_touches >= 0.5 * res.warm_passes
+        assert res.warm_touches < res.warm_touch_pieces <= 5 * res.warm_touches
+        assert sum(n == 2 for n in per_tick) >= 0.2 * res.warm_touches
+    else:
+        assert res.warm_passes == len(warms) and max(per_tick) == 1
+        assert res.warm_touches == res.warm_touch_pieces == 0
     for j, (kind, t) in enumerate(ctl.calls):  # each right after the tick whose state it has
         if kind == "warm":
-            assert ctl.calls[j - 1] == ("step", t), (j, t)
+            assert ctl.calls[j - 1] in (("step", t), ("warm", t)), (j, t)
 
 
 def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_off():
     cfg = Config()
     # a warming hook that raises: the run goes on, unwarmed, and says why
     ctl = _WarmedController(cfg, raise_after=20)
-    res, events = _wall_run(ctl, 1.5)
+    res, events = _wall_run(ctl, 1.5, warm_touch=False)
     assert res.error == "" and res.reason == "duration reached"
     assert res.warm_passes == 20 and res.warm_error == "RuntimeError: warming broke"
+    assert any(e["message"] == "warming off: RuntimeError: warming broke" for e in events)
+    # the same in a last touch, or a pass, whichever calls it the 21st time
+    ctl = _WarmedController(cfg, raise_after=20)
+    res, events = _wall_run(ctl, 1.5)
+    assert res.error == "" and res.reason == "duration reached"
+    assert res.warm_error == "RuntimeError: warming broke"
+    assert sum(kind == "warm" for kind, _ in ctl.calls) == 21
+    assert 10 <= res.warm_passes <= 21
     assert any(e["message"] == "warming off: RuntimeError: warming broke" for e in events)
     # and control.warm off, or a warm command off: none
     ctl = _WarmedController(cfg)
@@ -400,7 +420,7 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
         e.reset((2.0, 1.0))
     warmer.follow("reset", (2.0, 1.0))
     before = (real.q1, real.q2)
-    passes = 0
+    passes = touches = 0
 
     def same() -> bool:
         tw = warmer.est
@@ -428,10 +448,22 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
             continue  # no time this period: the samples wait
         if k < 50 or k % 13 == 0:
             warmer.catch_up()  # the rest window, or warming off: no pass
-        else:
-            warmer(None, 0.0, 0.0)
+        elif k % 5 == 0:
+            warmer(None, 0.0, 0.0)  # a pass, and no last touch
             passes += 1
             assert (warmer.hand.x, warmer.hand.y) != (0.0, 0.0)
+        else:  # a pass that leaves the newest sample to the last touch
+            n0 = len(hooks)
+            warmer(None, 0.0, 0.0, keep=1)
+            passes += 1
+            assert len(warmer.pending) == 1 and hooks[n0:] == ["controller", "limiter", "board"]
+            if k % 7 == 0:  # a touch with no time left: no piece, the sample waits
+                assert warmer.touch(None, 0.0, 0.0, time.monotonic_ns()) == 0
+                assert len(warmer.pending) == 1
+                continue
+            assert warmer.touch(None, 0.0, 0.0, time.monotonic_ns() + 10**9) == 5
+            assert hooks[n0:] == ["controller", "limiter", "board"] * 2
+            touches += 1
         assert not warmer.pending and same(), k
     warmer.catch_up()  # the samples of the last periods, which had no time
     assert same()
@@ -442,7 +474,8 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     j1 = real.stats()["joint1"]
     assert j1["full_steps"] > 20 and j1["fast_steps"] > 20 and j1["gated"] > 0  # both paths
     assert passes > 200 and warmer.passes == passes
-    assert hooks == ["controller", "limiter", "board"] * passes
+    assert touches > 100 and warmer.touches > touches
+    assert hooks == ["controller", "limiter", "board"] * (passes + touches)
     assert warmer.dropped == 0
     # a loop with no time to spare for many periods: the twin keeps the newest samples only
     for k in range(11):
