@@ -457,7 +457,11 @@ class TickWarmer:
         return sum(self._dur) * 3 // 2 + TOUCH_STOP_NS
 
     def _step(self, state: Any, tau1: float, tau2: float) -> None:
-        self.catch_up()
+        # the oldest sample only: after a stall many may wait, and the touch must stay short
+        # (the next pass takes the rest)
+        n = len(self.pending)
+        if n:
+            self.catch_up(n - 1)
 
     def _hand(self, state: Any, tau1: float, tau2: float) -> None:
         e = self.est

@@ -394,6 +394,33 @@ def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_o
     assert any(e["message"] == "warming off" and e["data"]["warm"] is False for e in events)
 
 
+def test_the_last_touch_steps_the_twin_by_the_oldest_sample_only():
+    """After a stall several samples wait; the last touch takes only the oldest (it must stay
+    short), in order, and the next pass the rest."""
+    from rehabdata.estimation import HandleKinematics, JointEstimator
+    from rehabdata.ring import frame_struct
+
+    cfg = Config()
+    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    one = JointEstimator(cfg, 250.0)
+    packer, _ = frame_struct()
+    frame = [0] * len(packer.unpack(bytes(packer.size)))
+    warmer = TickWarmer(real, kin, None, None, None, packer, frame)
+    for e in (real, one):
+        e.reset((2.0, 1.0))
+    warmer.follow("reset", (2.0, 1.0))
+    samples = [(0.004, 2.0 + 1e-4 * k, 1.0 - 1e-4 * k, 0.01 * k, 0.0) for k in range(1, 4)]
+    for s_ in samples:
+        real.step(*s_)
+        warmer.take(*s_)
+    one.step(*samples[0])
+    assert warmer.touch(None, 0.0, 0.0, time.monotonic_ns() + 10**9) == 5
+    assert warmer.pending == samples[1:]
+    assert (warmer.est.q1, warmer.est.qd1) == (one.q1, one.qd1) != (real.q1, real.qd1)
+    warmer(None, 0.0, 0.0)
+    assert not warmer.pending and (warmer.est.q1, warmer.est.qd1) == (real.q1, real.qd1)
+
+
 @pytest.mark.parametrize("robot", ["fivebar", "serial2r"])
 def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     """TickWarmer's estimator twin, reset, settled and given each sample as the loop does
