@@ -5,6 +5,9 @@ quarter within seconds, so runs one after the other compare the host more than t
 side by side in one run compare the code. The first two seconds (rest window and ramp) and
 the tick each switch took effect in are left out.
 
+``--what warm`` (the default) switches the whole warming, the pass and its last touch;
+``--what warm_touch`` only the last touch (``control.warm_touch``), the pass running throughout.
+
 Prints, for each side, the compute time's median and p99, the p99 of the period's error (a
 pass that held up the start of a tick shows there) and the late ticks (begun more than a tenth
 of a period late), their ratios, and in how many pairs of neighbouring seconds (each second is
@@ -100,7 +103,8 @@ def main(argv: list[str]) -> dict:
     for rate in (float(r) for r in args.rates.split(",")):
         r = run(rate, args.seconds, args.exercise, args.level, args.what)
         out[f"{rate:g}Hz"] = r
-        print(f"{rate:g} Hz, {args.seconds:g} s, warming off and on every other second")
+        what = "warming" if args.what == "warm" else "the last touch"
+        print(f"{rate:g} Hz, {args.seconds:g} s, {what} off and on every other second")
         if r.get("error"):
             print(f"  loop error: {r['error']}")
             continue
