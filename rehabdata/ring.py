@@ -126,16 +126,22 @@ def _attach_untracked(name: str) -> shared_memory.SharedMemory:
 
 
 class _Indices:
-    """Write index, read index and overflow counter of one ring, each on its own cache line."""
+    """Write index, read index and overflow counter of one ring, each on its own cache line.
+    ``a`` is a memoryview of unsigned 64-bit words: its items are Python ints, without the
+    NumPy scalars (and NumPy's code paths) an array's would cost the tick."""
 
     __slots__ = ("a",)
 
     def __init__(self, buf: memoryview, offset: int) -> None:
-        self.a = np.ndarray((3 * _IDX_STRIDE,), np.uint64, buf, offset)
+        self.a = memoryview(buf)[offset : offset + 3 * _ALIGN].cast("Q")
 
     @staticmethod
     def nbytes() -> int:
         return 3 * _ALIGN
+
+    def release(self) -> None:
+        """Let go of the segment (its mmap will not close while a view of it lives)."""
+        self.a.release()
 
 
 _STRUCT_CODES = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "i8": "q",
@@ -341,7 +347,7 @@ class LoopShm:
         n_cmd, cmd_b = int(h[_H_NCMDS]), int(h[_H_CMDBYTES])
         off = _up(_HEADER_WORDS * 8)
         self.control = np.ndarray((4,), np.uint8, buf, off)
-        self._control_word = np.ndarray((1,), np.uint32, buf, off)
+        self._control_word = buf[off : off + 4].cast("I")  # (a Python int per read)
         off += _ALIGN
         self._status = np.ndarray((1,), STATUS_DTYPE, buf, off)
         self._status_offset = off
@@ -475,7 +481,14 @@ class LoopShm:
 
     # --- life -----------------------------------------------------------------------------------
     def close(self) -> None:
-        # drop our views first, or the mmap refuses to close
+        # drop our views first, or the mmap refuses to close; the memoryviews are released, as
+        # someone may still hold the ring or the word
+        for ring in (self.__dict__.get(k) for k in ("frames", "events", "commands")):
+            if ring is not None:
+                ring._idx.release()
+        word = self.__dict__.get("_control_word")
+        if word is not None:
+            word.release()
         for attr in ("_header", "control", "_control_word", "_status", "frames", "events"):
             self.__dict__.pop(attr, None)
         self.__dict__.pop("commands", None)
