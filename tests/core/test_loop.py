@@ -394,6 +394,46 @@ def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_o
     assert any(e["message"] == "warming off" and e["data"]["warm"] is False for e in events)
 
 
+def test_the_last_touch_runs_a_piece_only_where_it_fits_before_the_deadline():
+    """Each piece of the last touch runs only if, at twice its recent longest duration, it
+    ends TOUCH_STOP_NS before the deadline; an estimate a slow piece raised comes down again
+    in touches that skip it, and the lead it asks for follows the pieces."""
+    from rehabdata.estimation import HandleKinematics, JointEstimator
+    from rehabdata.loop import TOUCH_LEAD_MAX_NS, TOUCH_PIECE_NS
+    from rehabdata.ring import frame_struct
+
+    def busy(ns: int) -> None:
+        end = time.monotonic_ns() + ns
+        while time.monotonic_ns() < end:
+            pass
+
+    law_ns = [2_000_000]
+    calls: list[str] = []
+    ctl = type("C", (), {"warm": lambda self, s: calls.append("law") or busy(law_ns[0])})()
+    lim = type("L", (), {"warm": lambda self, t0, t1, s: calls.append("limiter")})()
+    cfg = Config()
+    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    packer, _ = frame_struct()
+    frame = [0] * len(packer.unpack(bytes(packer.size)))
+    warmer = TickWarmer(real, kin, ctl, lim, None, packer, frame)
+    now = time.monotonic_ns
+    # ample time: all five run, and the law's 2 ms is what the touch now expects of it
+    assert warmer.touch(None, 0.0, 0.0, now() + 10**9) == 5
+    assert calls == ["law", "limiter"] and warmer._dur[2] >= 2_000_000
+    assert warmer.touch_lead() >= 3_000_000 > TOUCH_LEAD_MAX_NS  # (the loop caps it)
+    # 3 ms left: twice 2 ms does not fit, so neither the law nor what follows it runs
+    calls.clear()
+    second = warmer.touch(None, 0.0, 0.0, now() + 3_000_000)
+    assert second <= 2 and calls == []
+    # the law got quick; skipped, its estimate comes down until it fits again
+    law_ns[0] = 0
+    runs = [warmer.touch(None, 0.0, 0.0, now() + 1_000_000) for _ in range(60)]
+    assert runs[0] <= 2 and runs[-1] == 5
+    assert calls.count("law") == sum(n >= 3 for n in runs) > 0
+    assert TOUCH_PIECE_NS <= warmer._dur[2] < 1_000_000
+    assert warmer.touches == 62 and warmer.touch_pieces == 5 + second + sum(runs)
+
+
 def test_the_last_touch_steps_the_twin_by_the_oldest_sample_only():
     """After a stall several samples wait; the last touch takes only the oldest (it must stay
     short), in order, and the next pass the rest."""
