@@ -175,7 +175,7 @@ class ControlConfig:
         True,
         doc="with warm: a last, shorter touch of the same code just before the deadline, in "
         "the stretch without polls, each piece only while it fits before the deadline (took "
-        "10-16 % off the tick's p99 in A/B runs)",
+        "7-16 % off the tick's p99 in A/B runs)",
     )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
 
