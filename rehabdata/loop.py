@@ -49,6 +49,7 @@ import dataclasses
 import importlib
 import math
 import multiprocessing as mp
+import operator
 import os
 import signal
 import struct
@@ -115,6 +116,18 @@ _ZERO_TORQUE = int(Safety.ZERO_TORQUE)
 
 
 # --- what the controller sees and returns --------------------------------------------------------
+def _filled(slot: str) -> property:
+    """A LoopState array, filled from the tick's published estimate at its first read."""
+    get = operator.attrgetter(slot)
+
+    def read(self: LoopState) -> np.ndarray:
+        if self._pending is not None:
+            self._fill()
+        return get(self)
+
+    return property(read)
+
+
 class LoopState:
     """The estimate handed to the controller and the limiter each tick (updated in place).
 
@@ -176,47 +189,13 @@ class LoopState:
         p[0], p[1], pv[0], pv[1], pa[0], pa[1] = k.x, k.y, k.vx, k.vy, k.ax, k.ay
         j[0, 0], j[0, 1], j[1, 0], j[1, 1] = k.j00, k.j01, k.j10, k.j11
 
-    @property
-    def q(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._q
-
-    @property
-    def qd(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._qd
-
-    @property
-    def qdd(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._qdd
-
-    @property
-    def hand_pos(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._hand_pos
-
-    @property
-    def hand_vel(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._hand_vel
-
-    @property
-    def hand_acc(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._hand_acc
-
-    @property
-    def jacobian(self) -> np.ndarray:
-        if self._pending is not None:
-            self._fill()
-        return self._jacobian
+    q = _filled("_q")
+    qd = _filled("_qd")
+    qdd = _filled("_qdd")
+    hand_pos = _filled("_hand_pos")
+    hand_vel = _filled("_hand_vel")
+    hand_acc = _filled("_hand_acc")
+    jacobian = _filled("_jacobian")
 
     @property
     def time_ns(self) -> int:
@@ -620,6 +599,12 @@ class ControlLoop:
             }
         )
 
+    def _warming_off(self, warmer: TickWarmer, e: Exception) -> None:
+        """A warming hook raised: no more warming this run (the loop goes on); says why."""
+        warmer.pending.clear()
+        self.result.warm_error = f"{type(e).__name__}: {e}"
+        self._event(EventKind.NOTE, f"warming off: {self.result.warm_error}")
+
     def _phase(self, p: LoopPhase) -> None:
         self.shm.status["phase"] = int(p)
 
@@ -903,10 +888,8 @@ class ControlLoop:
                             try:
                                 warmer(state, c1, c2, 1 if touch_at else 0)
                             except Exception as e:  # noqa: BLE001 - never the tick's business
-                                warmer.pending.clear()
+                                self._warming_off(warmer, e)
                                 warmer = None
-                                res.warm_error = f"{type(e).__name__}: {e}"
-                                self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
                             warm_end = monotonic_ns()
                             took = warm_end - now
                             if 2 * took > warm_guard_ns:
@@ -923,10 +906,8 @@ class ControlLoop:
                                 max(warmer.touch_lead(), TOUCH_LEAD_NS), TOUCH_LEAD_MAX_NS
                             )
                         except Exception as e:  # noqa: BLE001 - as the pass's
-                            warmer.pending.clear()
+                            self._warming_off(warmer, e)
                             warmer = None
-                            res.warm_error = f"{type(e).__name__}: {e}"
-                            self._event(EventKind.NOTE, f"warming off: {res.warm_error}")
                         warm_end = now = monotonic_ns()  # (a state the touch hid, as a pass's)
                     now = monotonic_ns()
                 lateness = now - t_next

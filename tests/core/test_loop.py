@@ -47,6 +47,34 @@ def _virtual(cfg: Config, controller, seconds: float, **kw):
     return emu, shm, loop
 
 
+def _run_virtual(cfg: Config, controller, seconds: float, commands=()):
+    """:func:`_virtual` run to its end (``commands`` wait on the ring from the start): the
+    result, the frames and the events."""
+    emu, shm, loop = _virtual(cfg, controller, seconds)
+    for c in commands:
+        shm.send_command(c)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+        events = shm.events.pop_json()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    return res, frames, events
+
+
+def _warmer(cfg: Config, controller=None, limiter=None, board=None):
+    """A real estimator and the TickWarmer beside it, over a fresh kinematics and frame."""
+    from rehabdata.estimation import HandleKinematics, JointEstimator
+    from rehabdata.ring import frame_struct
+
+    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    packer, _ = frame_struct()
+    frame = [0] * len(packer.unpack(bytes(packer.size)))
+    return real, TickWarmer(real, kin, controller, limiter, board, packer, frame)
+
+
 @pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0])
 def test_virtual_time_run_records_nominal_timing_and_tracks_the_sim(rate):
     cfg = _rated(rate)
@@ -110,14 +138,7 @@ def test_the_states_arrays_show_the_ticks_estimate_when_read():
     read, and the Jacobian of the loop's kinematics."""
     cfg = Config()
     reader = _ArrayReader(cfg)
-    emu, shm, loop = _virtual(cfg, reader, 2.0)
-    try:
-        res = loop.run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    res, frames, _ = _run_virtual(cfg, reader, 2.0)
     assert res.error == ""
     by_tick = {int(t): i for i, t in enumerate(frames["tick"])}
     checked = 0
@@ -398,9 +419,7 @@ def test_the_last_touch_runs_a_piece_only_where_it_fits_before_the_deadline():
     """Each piece of the last touch runs only if, at twice its recent longest duration, it
     ends TOUCH_STOP_NS before the deadline; an estimate a slow piece raised comes down again
     in touches that skip it, and the lead it asks for follows the pieces."""
-    from rehabdata.estimation import HandleKinematics, JointEstimator
     from rehabdata.loop import TOUCH_LEAD_MAX_NS, TOUCH_PIECE_NS
-    from rehabdata.ring import frame_struct
 
     def busy(ns: int) -> None:
         end = time.monotonic_ns() + ns
@@ -411,11 +430,7 @@ def test_the_last_touch_runs_a_piece_only_where_it_fits_before_the_deadline():
     calls: list[str] = []
     ctl = type("C", (), {"warm": lambda self, s: calls.append("law") or busy(law_ns[0])})()
     lim = type("L", (), {"warm": lambda self, t0, t1, s: calls.append("limiter")})()
-    cfg = Config()
-    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
-    packer, _ = frame_struct()
-    frame = [0] * len(packer.unpack(bytes(packer.size)))
-    warmer = TickWarmer(real, kin, ctl, lim, None, packer, frame)
+    _, warmer = _warmer(Config(), ctl, lim)
     now = time.monotonic_ns
     # ample time: all five run, and the law's 2 ms is what the touch now expects of it
     assert warmer.touch(None, 0.0, 0.0, now() + 10**9) == 5
@@ -437,15 +452,11 @@ def test_the_last_touch_runs_a_piece_only_where_it_fits_before_the_deadline():
 def test_the_last_touch_steps_the_twin_by_the_oldest_sample_only():
     """After a stall several samples wait; the last touch takes only the oldest (it must stay
     short), in order, and the next pass the rest."""
-    from rehabdata.estimation import HandleKinematics, JointEstimator
-    from rehabdata.ring import frame_struct
+    from rehabdata.estimation import JointEstimator
 
     cfg = Config()
-    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
+    real, warmer = _warmer(cfg)
     one = JointEstimator(cfg, 250.0)
-    packer, _ = frame_struct()
-    frame = [0] * len(packer.unpack(bytes(packer.size)))
-    warmer = TickWarmer(real, kin, None, None, None, packer, frame)
     for e in (real, one):
         e.reset((2.0, 1.0))
     warmer.follow("reset", (2.0, 1.0))
@@ -469,19 +480,15 @@ def test_the_estimator_twin_of_the_warming_pass_follows_the_real_one(robot):
     through the rest window, a dropped sample, an outlier and skipped periods, and takes the
     same paths; the real estimator beside it equals one alone."""
     from rehabdata.config import serial2r_config
-    from rehabdata.estimation import HandleKinematics, JointEstimator
-    from rehabdata.ring import frame_struct
+    from rehabdata.estimation import JointEstimator
 
     cfg = Config() if robot == "fivebar" else serial2r_config("tabletop")
-    real, kin = JointEstimator(cfg, 250.0), HandleKinematics.from_config(cfg)
     alone = JointEstimator(cfg, 250.0)  # the same samples, and no warmer beside it
     hooks: list[str] = []
     ctl = type("C", (), {"warm": lambda self, s: hooks.append("controller")})()
     lim = type("L", (), {"warm": lambda self, t0, t1, s: hooks.append("limiter")})()
     brd = type("B", (), {"warm": lambda self: hooks.append("board")})()
-    packer, _ = frame_struct()
-    frame = [0] * len(packer.unpack(bytes(packer.size)))
-    warmer = TickWarmer(real, kin, ctl, lim, brd, packer, frame)
+    real, warmer = _warmer(cfg, ctl, lim, brd)
     dt, rng = 0.004, np.random.default_rng(5)
     for e in (real, alone):
         e.reset((2.0, 1.0))
@@ -565,16 +572,9 @@ class _Mailbox(HoldController):
 def test_a_parameter_change_is_logged_only_when_the_controller_takes_it():
     cfg = Config()
     ctl = _Mailbox(cfg)
-    emu, shm, loop = _virtual(cfg, ctl, 0.5)
-    for ok in (False, True):
-        shm.send_command({"cmd": "params", "params": {"ok": ok, "stiffness": 1.0}, "who": "x"})
-    try:
-        res = loop.run()
-        events = shm.events.pop_json()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    cmds = [{"cmd": "params", "params": {"ok": ok, "stiffness": 1.0}, "who": "x"}
+            for ok in (False, True)]  # fmt: skip
+    res, _, events = _run_virtual(cfg, ctl, 0.5, cmds)
     assert res.error == "" and len(ctl.seen) == 2
     changes = [e for e in events if e["kind"] == "PARAMETER_CHANGE"]
     assert [e["data"]["params"]["ok"] for e in changes] == [True]
