@@ -403,7 +403,9 @@ def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_o
     assert res.error == "" and res.reason == "duration reached"
     assert res.warm_error == "RuntimeError: warming broke"
     assert sum(kind == "warm" for kind, _ in ctl.calls) == 21
-    assert 10 <= res.warm_passes <= 21
+    # the 20 calls before were passes or touches (a touch may run in a period whose pass
+    # came too late), and the raising one is counted as neither
+    assert res.warm_passes <= 20 <= res.warm_passes + res.warm_touches
     assert any(e["message"] == "warming off: RuntimeError: warming broke" for e in events)
     # and control.warm off, or a warm command off: none
     ctl = _WarmedController(cfg)
