@@ -166,7 +166,8 @@ def render_fivebar(result: dict, args: argparse.Namespace | None = None) -> None
             f"{result['best_global_dexterity']:.4f}"
         )
     if "ellipse_center_m" in result:
-        print()
+        if "ratios" in result:
+            print()
         print(f"Five-bar L = {_fmt(result['link_length_m'])} m, user ellipse 600 x 280 mm")
         for k in (
             "ellipse_center_m",
