@@ -312,6 +312,7 @@ def collect(
                     "duration_min": (_num(s.get("duration_s")) or 0.0) / 60,
                     "active_minutes": _num(s.get("active_minutes")),
                     "repetitions": s.get("repetitions"),
+                    "mean_assistance": _num(s.get("mean_assistance")),
                     "mean_assist_level": _num(s.get("mean_assist_level")),
                     "safety_events": s.get("n_safety_events", 0),
                     "score_unassisted": _num(s.get("score_unassisted")),
@@ -506,7 +507,8 @@ SESSION_COLUMNS = (
     ("duration_min", "Duration (min)"),
     ("active_minutes", "Active movement (min)"),
     ("repetitions", "Repetitions"),
-    ("mean_assist_level", "Mean assistance level (0-4)"),
+    ("mean_assistance", "Mean assistance (0-2)"),
+    ("mean_assist_level", "Mean level number"),
     ("mean_stiffness_N_per_m", "Mean stiffness (N/m)"),
     ("workspace_area_cm2", "Workspace area (cm²)"),
     ("safety_events", "Safety events"),
@@ -762,15 +764,17 @@ def render_patient(p: Mapping[str, Any], out: Path) -> None:
     dates = [s["date"] for s in sess]
     fig_assist = _figure(
         "fig-assistance",
-        "Assistance level and stiffness",
-        "Mean assistance level (0 none to 4 most) and the mean virtual stiffness per session.",
+        "Assistance and stiffness",
+        "Mean assistance per session (per trial 2 when the robot moved the hand, level 1; 1 when "
+        "virtual walls guided it, level 2; 0 without help, levels 0, 3 and 4) and the mean "
+        "virtual stiffness.",
         [
             {
                 "type": "scatter",
                 "mode": "lines+markers",
-                "name": "Assistance level (0-4)",
+                "name": "Assistance (0 none to 2 most)",
                 "x": dates,
-                "y": [s["mean_assist_level"] for s in sess],
+                "y": [s["mean_assistance"] for s in sess],
                 "line": {"color": PALETTE["orange"], "width": 3},
                 "marker": {"size": 10},
             },
@@ -787,7 +791,7 @@ def render_patient(p: Mapping[str, Any], out: Path) -> None:
         ],
         {
             "xaxis": _axis("Session date"),
-            "yaxis": _axis("Assistance level (0-4)", range=[-0.2, 4.2]),
+            "yaxis": _axis("Assistance (0 none to 2 most)", range=[-0.1, 2.1]),
             "yaxis2": _axis("Stiffness (N/m)", overlaying="y", side="right", rangemode="tozero"),
             "legend": {"orientation": "h", "y": -0.25},
         },
@@ -817,7 +821,8 @@ def render_patient(p: Mapping[str, Any], out: Path) -> None:
             table_id="notes",
         )
         if p["notes"]
-        else "<p>No notes yet. Add one with <code>rehab notes add</code>.</p>"
+        else "<p>No notes yet. Add one with <code>rehab catalog note DATA "
+        f"{_e(pid)} &quot;text&quot;</code>, then build the dashboard again.</p>"
     )
     body = (
         f'<p class="meta">Prescription: {_fmt(pres["sessions_per_week"])} sessions per week, '

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from rehabdata import schema
+from rehabdata.analysis.scores import ASSISTANCE_GRADE, assistance_grade
 from rehabdata.config import Config
 from rehabdata.kinematics import robot_from_config
 
@@ -95,14 +96,15 @@ def demo_frames(
         schema.Phase.REST,
     )
     level = np.where(k < unassisted_trials, 0, assist_level)
-    force = stiffness * (target - hand) * (level > 0)[:, None]
+    helped = np.isin(level, tuple(ASSISTANCE_GRADE))  # levels 1 and 2 guide the hand
+    force = stiffness * (target - hand) * helped[:, None]
     f["handle_force_cmd"] = force
     f["interaction_force"] = -0.3 * force + rng.normal(0, 0.05, (n, 2))
     with np.errstate(all="ignore"):
         f["joint_torque_cmd"] = np.nan_to_num(robot.joint_torques(q, force))
     f["motor_current"] = f["joint_torque_cmd"] / 0.2
     f["assist_level"] = level
-    f["stiffness"] = np.where(level > 0, stiffness, 0.0)
+    f["stiffness"] = np.where(helped, stiffness, 0.0)
     f["damping"] = 5.0
     f["imu_accel"] = rng.normal(0, 0.05, (n, 6))
     f["period_us"] = 4000 + rng.normal(0, 5, n)
@@ -180,14 +182,17 @@ def write_demo_dataset(
     for pi, pid in enumerate(patients):
         for si in range(sessions):
             improving = pi == 0
-            level = max(0, 3 - si) if improving else min(4, 1 + si)
+            # the improving patient moves on from the robot moving the hand (level 1) to free
+            # movement (3); the other needs more help session by session
+            level = min(3, 1 + si) if improving else max(1, 3 - si)
             slowness = 1.6 - 0.25 * si if improving else 1.2 + 0.1 * si
             day = si * 2 if improving else si * 2 + (7 if si == sessions - 1 else 0)
             started = t_start + dt.timedelta(days=day, hours=pi)
             sid = f"{started.strftime('%Y%m%dT%H%M%S')}-{pi:02d}{si:04d}"
             fr = demo_frames(
                 n, cfg, seed=seed + 10 * pi + si, assist_level=level,
-                stiffness=60.0 + 40.0 * level, slowness=slowness, unassisted_trials=4,
+                stiffness=60.0 + 70.0 * assistance_grade(level), slowness=slowness,
+                unassisted_trials=4,
             )  # fmt: skip
             events = _trial_events(fr, cfg, 0.08, seed + si)
             if not improving and si > 0:

@@ -20,8 +20,10 @@
   two sessions is "significant" only when it exceeds MDC95.
 - Alerts: ``missed_days`` (fewer sessions than prescribed since the first session),
   ``decline_beyond_mdc`` (the last session worse than the mean of the previous three by more than
-  the MDC), ``rising_assistance`` (assist level trending up: Spearman rho > 0.5, p < 0.05, and a
-  positive Theil-Sen slope), ``safety_events`` (safety, e-stop, fault or spasm events).
+  the MDC), ``rising_assistance`` (the help trending up: the sessions' mean
+  ``scores.ASSISTANCE_GRADE`` of their trials, 0 none to 2 the robot moves the hand, with
+  Spearman rho > 0.5, p < 0.05, and a positive Theil-Sen slope), ``safety_events`` (safety,
+  e-stop, fault or spasm events).
 """
 
 from __future__ import annotations
@@ -249,8 +251,9 @@ def progress_from_tables(
                     "session_id": None,
                 }
             )
-    # assistance
-    lv = np.array([s.get("mean_assist_level") for s in sessions], float)
+    # assistance: the mean grade of help (scores.ASSISTANCE_GRADE), not the level number, which
+    # rises as a patient moves on from guided to free movement
+    lv = np.array([s.get("mean_assistance") for s in sessions], float)  # (None: NaN)
     if np.isfinite(lv).sum() >= 3 and np.nanstd(lv) > 0:
         slope, rho = theil_sen(lv)
         ok = np.isfinite(lv)
@@ -260,7 +263,8 @@ def progress_from_tables(
                 {
                     "kind": "rising_assistance",
                     "severity": "warning",
-                    "message": f"assistance rising ({slope:+.2f} level/session, rho {rho:.2f})",
+                    "message": f"assistance rising ({slope:+.2f} grade/session on 0 none to "
+                    f"2 the robot moves the hand, rho {rho:.2f})",
                     "session_id": sessions[-1]["session_id"],
                 }
             )
@@ -325,7 +329,16 @@ def patient_progress(
     )
     out["patient_id"] = patient_id
     out["sessions"] = [
-        {k: s[k] for k in ("session_id", "started_at", "score_unassisted", "mean_assist_level")}
+        {
+            k: s.get(k)
+            for k in (
+                "session_id",
+                "started_at",
+                "score_unassisted",
+                "mean_assist_level",
+                "mean_assistance",
+            )
+        }  # fmt: skip
         for s in sessions
     ]
     return out

@@ -101,6 +101,17 @@ MIN_SMOOTHNESS_S = 0.1
 #: assist levels whose trials count as unassisted: 0 (no controller) and 3 (transparent: the
 #: plan's unassisted assessment level, :mod:`rehabdata.plan`); 1, 2 guide, 4 perturbs
 UNASSISTED_LEVELS = (0, 3)
+#: how much the robot helps in a trial of each assist level (the dashboard's assistance trend
+#: and its ``rising_assistance`` alert): 2 the robot moves the hand (level 1), 1 virtual walls
+#: guide it (level 2), 0 no help (0 off, 3 free movement, 4 free movement with perturbations,
+#: which make the task harder, not easier). The level numbers themselves do not order the help:
+#: going from level 1 to 3 is progress, yet the number rises.
+ASSISTANCE_GRADE: dict[int, int] = {1: 2, 2: 1}
+
+
+def assistance_grade(level: int) -> int:
+    """:data:`ASSISTANCE_GRADE` of an assist level (0 for the levels without help)."""
+    return ASSISTANCE_GRADE.get(int(level), 0)
 
 
 def analysable(pos: np.ndarray) -> bool:

@@ -24,9 +24,11 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    case,
     create_engine,
     delete,
     event,
+    func,
     insert,
     select,
 )
@@ -429,7 +431,8 @@ class Catalog:
             if patient_id is not None:
                 q = q.where(SessionRow.patient_id == patient_id)
             rows = db.execute(q).scalars().all()
-            out = [_session_dict(r) for r in rows]
+            grades = _assistance(db, patient_id=patient_id)
+            out = [_session_dict(r, grades.get(r.session_id)) for r in rows]
         out.sort(key=lambda r: (r["started_at"] or "", r["session_id"]))
         return out
 
@@ -438,7 +441,7 @@ class Catalog:
             r = db.get(SessionRow, session_id)
             if r is None:
                 raise CatalogError(f"session {session_id!r} is not in the catalog")
-            return _session_dict(r)
+            return _session_dict(r, _assistance(db, session_id=session_id).get(session_id))
 
     def trials(self, session_id: str) -> list[dict]:
         with Session(self.engine) as db:
@@ -556,7 +559,26 @@ def _nan(v):
     return float("nan") if v is None else v
 
 
-def _session_dict(r: SessionRow) -> dict:
+def _assistance(
+    db: Session, *, patient_id: str | None = None, session_id: str | None = None
+) -> dict[str, float]:
+    """Per session, the mean :data:`rehabdata.analysis.scores.ASSISTANCE_GRADE` of its trials
+    (0 no help .. 2 the robot moves the hand), from the trials table: computed when asked, so
+    a catalog indexed before this measure existed has it too."""
+    from rehabdata.analysis.scores import ASSISTANCE_GRADE
+
+    grade = case(*((TrialRow.assist_level == lv, g) for lv, g in ASSISTANCE_GRADE.items()), else_=0)
+    q = select(TrialRow.session_id, func.avg(grade)).group_by(TrialRow.session_id)
+    if session_id is not None:
+        q = q.where(TrialRow.session_id == session_id)
+    elif patient_id is not None:
+        q = q.join(SessionRow, SessionRow.session_id == TrialRow.session_id).where(
+            SessionRow.patient_id == patient_id
+        )
+    return {sid: float(v) for sid, v in db.execute(q) if v is not None}
+
+
+def _session_dict(r: SessionRow, mean_assistance: float | None = None) -> dict:
     return {
         "session_id": r.session_id,
         "patient_id": r.patient_id,
@@ -572,6 +594,7 @@ def _session_dict(r: SessionRow) -> dict:
         "active_minutes": r.active_minutes,
         "repetitions": r.repetitions,
         "mean_assist_level": r.mean_assist_level,
+        "mean_assistance": mean_assistance,
         "score_unassisted": _nan(r.score_unassisted),
         "score_assisted": _nan(r.score_assisted),
         "analysed": r.analysed,

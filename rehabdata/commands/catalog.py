@@ -1,4 +1,5 @@
-"""``rehab catalog index DATA`` and ``rehab catalog list [--patient P]``."""
+"""``rehab catalog index DATA``, ``rehab catalog list [--patient P]`` and ``rehab catalog note
+DATA PATIENT TEXT`` (a therapist's note; the dashboard shows it on the patient's page)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,28 @@ def _render_list(r: dict, args: argparse.Namespace) -> None:
         )
 
 
+def _note(args: argparse.Namespace) -> dict:
+    from rehabdata.datasets.catalog import Catalog, CatalogError, existing_data_dir
+
+    if args.catalog is None:
+        existing_data_dir(args.data)
+    cat = Catalog(args.catalog or args.data)
+    if args.session is not None:
+        s = cat.session(args.session)  # CatalogError when it is not in the catalog
+        if s["patient_id"] != args.patient:
+            raise CatalogError(
+                f"session {args.session!r} belongs to patient {s['patient_id']!r}, "
+                f"not {args.patient!r}"
+            )
+    nid = cat.add_note(args.patient, args.text, author=args.author, session_id=args.session)
+    return {"id": nid, "patient_id": args.patient, "session_id": args.session}
+
+
+def _render_note(r: dict, args: argparse.Namespace) -> None:
+    on = f", session {r['session_id']}" if r["session_id"] else ""
+    print(f"note {r['id']} added for {r['patient_id']}{on}")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("catalog", help="index and list recorded sessions")
     cs = p.add_subparsers(dest="catalog_command", metavar="ACTION", parser_class=type(p))
@@ -55,3 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ls.add_argument("--catalog", metavar="URL_OR_DIR")
     add_json(ls)
     ls.set_defaults(func=_list, render=_render_list)
+    nt = cs.add_parser("note", help="add a therapist's note for a patient (the dashboard shows it)")
+    nt.add_argument("data", metavar="DATA", help="data folder")
+    nt.add_argument("patient", metavar="PATIENT")
+    nt.add_argument("text", metavar="TEXT")
+    nt.add_argument("--author", default="", metavar="NAME")
+    nt.add_argument("--session", metavar="SESSION_ID", help="the session it is about")
+    nt.add_argument("--catalog", metavar="URL_OR_DIR", help="catalog location (default: DATA)")
+    add_json(nt)
+    nt.set_defaults(func=_note, render=_render_note)

@@ -155,7 +155,7 @@ def test_patient_page(chromium, site):
         assert tr["With assistance"] == n_as, fig
         assert any(n.startswith("No real change") for n in tr), fig  # the MDC band
     ass = {t["name"]: t["n"] for t in traces(page, "fig-assistance")}
-    assert ass["Assistance level (0-4)"] == ass["Stiffness (N/m)"] == len(folders)
+    assert ass["Assistance (0 none to 2 most)"] == ass["Stiffness (N/m)"] == len(folders)
     assert traces(page, "fig-workspace")[0]["n"] == len(folders)
     assert NOTE in page.locator("#notes").inner_text()
     assert page.locator("#sessions tbody tr").count() == len(folders)

@@ -70,7 +70,7 @@ def test_alerts():
             "started_at": (day + dt.timedelta(days=7 * i)).isoformat(),
             "active_minutes": 20.0,
             "repetitions": 10,
-            "mean_assist_level": float(i),
+            "mean_assistance": i / 2.5,  # 0 none .. 2 the robot moves the hand
             "n_safety_events": 2 if i == 3 else 0,
         }
         for i in range(6)
@@ -87,3 +87,33 @@ def test_alerts():
     kinds = {a["kind"] for a in out["alerts"]}
     assert kinds == {"missed_days", "decline_beyond_mdc", "rising_assistance", "safety_events"}
     assert out["trends"]["score"]["significant"] and out["trends"]["score"]["better"] is False
+
+
+def test_rising_assistance_follows_the_help_not_the_level_number(tmp_path):
+    """Through the catalog: P001 moves on from level 1 (the robot moves the hand) to level 3
+    (free movement), so the level number rises while the help falls: no alert. P002 goes from
+    level 3 to 1: the help rises, the alert fires. Each session starts with 4 unassisted
+    trials at level 0 (no help)."""
+    from rehabdata.analysis.demo_data import write_demo_dataset
+    from rehabdata.datasets.catalog import Catalog
+
+    write_demo_dataset(tmp_path, sessions=3, seconds=24.0, lerobot=False)
+    cat = Catalog(tmp_path)
+    cat.index(tmp_path)
+    today = dt.datetime(2026, 3, 8, tzinfo=dt.UTC)
+    for pid, levels, alert in (("P001", (1, 2, 3), False), ("P002", (3, 2, 1), True)):
+        sessions = cat.sessions(pid)
+        assert len(sessions) == 3
+        help_of = {1: 2, 2: 1, 3: 0}  # moves the hand, walls guide, free
+        for s, lv in zip(sessions, levels, strict=True):
+            grade = help_of[lv]
+            trials = cat.trials(s["session_id"])
+            n = len(trials)
+            assert n > 4 and [t["assist_level"] for t in trials[:4]] == [0] * 4
+            assert {t["assist_level"] for t in trials[4:]} == {lv}
+            assert s["mean_assistance"] == pytest.approx(grade * (n - 4) / n)
+        kinds = {a["kind"] for a in pg.patient_progress(cat, pid, today=today)["alerts"]}
+        assert ("rising_assistance" in kinds) is alert, (pid, kinds)
+        # the level number moves the other way
+        lvl = [s["mean_assist_level"] for s in sessions]
+        assert (lvl[0] < lvl[-1]) is not alert

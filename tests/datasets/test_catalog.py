@@ -135,3 +135,29 @@ def test_a_mistyped_or_broken_catalog_is_one_line_and_nothing_is_created(tmp_pat
         assert needle in err, (args, err)
     assert not missing.exists()
     assert (garbage / "catalog.sqlite").read_bytes() == b"this is not a database" * 100
+
+
+def test_cli_note_adds_a_note_the_catalog_keeps_and_refuses_bad_ones_in_one_line(tmp_path, capsys):
+    _write(tmp_path, "P001", 0)
+    _write(tmp_path, "P002", 1)
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    capsys.readouterr()
+    sid = "20260101T100000-abcdef"
+    args = ["catalog", "note", str(tmp_path), "P001", "reached further today"]
+    assert main([*args, "--author", "PT", "--session", sid]) == 0
+    assert capsys.readouterr().out.startswith("note 1 added for P001, session " + sid)
+    (n,) = Catalog(tmp_path).notes("P001")
+    assert (n["text"], n["author"], n["session_id"]) == ("reached further today", "PT", sid)
+    cases = [
+        ([*args[:3], "P999", "x"], "patient 'P999' is not in the catalog"),
+        ([*args[:3], "P001", "   "], "a note needs some text"),
+        ([*args, "--session", "nope"], "session 'nope' is not in the catalog"),
+        ([*args[:3], "P002", "x", "--session", sid], "belongs to patient 'P001', not 'P002'"),
+        (["catalog", "note", str(tmp_path / "missing"), "P001", "x"], "no such data folder"),
+    ]
+    for a, needle in cases:
+        assert main(a) == 2, a
+        err = capsys.readouterr().err
+        assert err.startswith("rehab: error:") and err.count("\n") == 1, (a, err)
+        assert needle in err, (a, err)
+    assert len(Catalog(tmp_path).notes("P001")) == 1 and Catalog(tmp_path).notes("P002") == []
