@@ -21,10 +21,13 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import hashlib
 import html
 import io
 import json
 import math
+import os
+import re
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -1034,19 +1037,224 @@ def copy_assets(out: Path) -> None:
         shutil.copyfile(ASSETS / name, dst / name)
 
 
-def write_site(model: Mapping[str, Any], out: str | Path) -> dict[str, Any]:
-    """Render a :func:`collect` model into ``out``; returns the pages and CSV files written."""
+# --- the output folder: a new or empty one, or a site this module wrote ---------------------------
+
+MODEL_NAME = "model.json"
+#: ``model.json``'s ``format``: the mark of a site :func:`write_site` wrote. Beside it,
+#: ``site_files`` lists every other file of the site with its SHA-256 (``null`` while a build is
+#: under way, for the files it is writing)
+SITE_FORMAT = "rehabdata-dashboard-site"
+SITE_FORMAT_VERSION = 1
+#: the keys of the ``model.json`` of a site written before the mark (its files are taken as the
+#: site's by their names, :data:`_SITE_NAME`)
+_LEGACY_KEYS = frozenset({"generated_utc", "data_dir", "index_report", "patients", "sessions"})
+SITE_DIRS = ("assets", "csv", "patients", "sessions")
+ASSET_NAMES = ("plotly.min.js", "dashboard.css", "dashboard.js")
+#: every name the site writes a file under (for any model)
+_SITE_NAME = re.compile(
+    r"index\.html|model\.json|assets/(?:plotly\.min\.js|dashboard\.css|dashboard\.js)"
+    r"|csv/(?:patients|alerts)\.csv|csv/patient-[^/]+-(?:sessions|notes|trends)\.csv"
+    r"|csv/session-[^/]+-(?:trials|events)\.csv|(?:patients|sessions)/[^/]+\.html"
+)
+
+
+def site_files(model: Mapping[str, Any]) -> list[str]:
+    """Every file :func:`write_site` writes for ``model`` (paths relative to the site, sorted)."""
+    files = ["index.html", MODEL_NAME, "csv/patients.csv", "csv/alerts.csv"]
+    files += [f"assets/{name}" for name in ASSET_NAMES]
+    for p in model["patients"]:
+        pid = str(p["patient_id"])
+        files.append(f"patients/{pid}.html")
+        files += [f"csv/patient-{pid}-{t}.csv" for t in ("sessions", "notes", "trends")]
+    for s in model["sessions"]:
+        sid = str(s["session_id"])
+        files.append(f"sessions/{sid}.html")
+        files += [f"csv/session-{sid}-{t}.csv" for t in ("trials", "events")]
+    for rel in files:
+        if not _SITE_NAME.fullmatch(rel) or any(x in ("", ".", "..") for x in rel.split("/")):
+            raise DashboardError(f"{rel!r}: a patient or session id that cannot name a page")
+    return sorted(set(files))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _entries(root: Path, rel: str = "") -> Iterable[tuple[str, os.DirEntry]]:
+    """Everything under ``root`` (relative POSIX path, entry), sorted; links are not followed."""
+    with os.scandir(root / rel if rel else root) as it:
+        entries = sorted(it, key=lambda e: e.name)
+    for e in entries:
+        r = f"{rel}/{e.name}" if rel else e.name
+        yield r, e
+        if e.is_dir(follow_symlinks=False):
+            yield from _entries(root, r)
+
+
+def site_record(out: str | Path) -> dict[str, str | None] | None:
+    """The files an earlier :func:`write_site` wrote into ``out``, each with its SHA-256 (None
+    where it is not known); None when ``out`` holds no site of ours (no ``model.json`` with
+    :data:`SITE_FORMAT`, nor one of a site written before that mark)."""
     out = Path(out)
+    path = out / MODEL_NAME
+    if path.is_symlink() or not path.is_file():
+        return None
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(m, dict):
+        return None
+    if m.get("format") == SITE_FORMAT and m.get("format_version") == SITE_FORMAT_VERSION:
+        files = m.get("site_files")
+        if not isinstance(files, dict) or not all(
+            isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in files.items()
+        ):
+            return None
+        record = {k: v for k, v in files.items() if _SITE_NAME.fullmatch(k)}
+    elif set(m) == _LEGACY_KEYS:  # an older site: its files are the ones under the site's names
+        record = {
+            rel: None
+            for rel, e in _entries(out)
+            if e.is_file(follow_symlinks=False) and _SITE_NAME.fullmatch(rel)
+        }
+    else:
+        return None
+    record[MODEL_NAME] = None
+    return record
+
+
+def foreign_entries(out: str | Path, record: Mapping[str, str | None] | None) -> list[str]:
+    """What in ``out`` is not the site's own as it wrote it (relative paths, sorted): a file it
+    did not write or that was changed since, a folder other than its own, any link."""
+    out = Path(out)
+    record = record or {}
+    foreign = []
+    for rel, e in _entries(out):
+        if rel == f".{MODEL_NAME}.tmp" and e.is_file(follow_symlinks=False):
+            continue  # (left by a build cut off while writing its mark; replaced by the next)
+        if e.is_symlink():
+            foreign.append(rel)
+        elif e.is_dir():
+            if rel not in SITE_DIRS:
+                foreign.append(rel)
+        elif not e.is_file() or rel not in record:
+            foreign.append(rel)
+        elif record[rel] is not None and _sha256(out / rel) != record[rel]:
+            foreign.append(rel)
+    return foreign
+
+
+def _in_the_way(rel: str) -> bool:
+    """``rel`` stands where the site writes: one of its files (or inside a folder in the place
+    of one), or one of its folders (a foreign entry there is a link or a file)."""
+    parts = rel.split("/")
+    return rel in SITE_DIRS or any(
+        _SITE_NAME.fullmatch("/".join(parts[:i])) for i in range(1, len(parts) + 1)
+    )
+
+
+def _data_relation(out: Path, data_dir: str | Path) -> str | None:
+    o, d = out.resolve(), Path(data_dir).resolve()
+    if o == d:
+        return "is the data folder"
+    if d in o.parents:
+        return f"is inside the data folder {data_dir}"
+    if o in d.parents:
+        return f"holds the data folder {data_dir}"
+    return None
+
+
+def check_out(
+    out: str | Path, data_dir: str | Path | None = None, *, allow_inside_data: bool = False
+) -> dict[str, str | None]:
+    """Refuse a site folder ``out`` that the site must not be written into; return what an
+    earlier site there wrote (``{}`` for a new or empty folder).
+
+    Refused: the data folder itself, a folder inside it (unless ``allow_inside_data``: the demo
+    keeps its site in its own output folder) or around it; a file; a folder that is not empty
+    and holds no site of ours (:func:`site_record`); and, in an earlier site, anything standing
+    where the site writes (a file the site did not write, or one changed since it wrote it, a
+    link or a folder in its place). Anything else a user put into an earlier site is left as it
+    is, and is not counted as the site's.
+    """
+    out = Path(out)
+    if data_dir is not None:
+        why = _data_relation(out, data_dir)
+        if why and not (allow_inside_data and why.startswith("is inside")):
+            raise DashboardError(
+                f"--out {out} {why}; choose a new folder for the site, outside the data folder"
+            )
+    if not out.exists() and not out.is_symlink():
+        return {}
+    if not out.is_dir():
+        raise DashboardError(f"--out {out} exists and is not a folder; choose a new folder")
+    if not any(out.iterdir()):
+        return {}
+    record = site_record(out)
+    if record is None:
+        raise DashboardError(
+            f"--out {out} is not empty and holds no dashboard site built by rehab dashboard "
+            f"(no {MODEL_NAME} of one), so nothing is written there; choose a new folder"
+        )
+    for rel in foreign_entries(out, record):
+        if _in_the_way(rel):
+            what = (
+                "was changed since rehab dashboard wrote it"
+                if rel in record
+                else "was not written by rehab dashboard"
+            )
+            raise DashboardError(
+                f"{out / rel} {what}, and building the site again would replace it, so nothing "
+                f"is written; move it out of {out}, or choose a new folder"
+            )
+    return record
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Write JSON through a temporary file, so a site never holds half a ``model.json``."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, default=str), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def write_site(
+    model: Mapping[str, Any], out: str | Path, *, allow_inside_data: bool = False
+) -> dict[str, Any]:
+    """Render a :func:`collect` model into ``out``; returns the pages and CSV files written.
+
+    ``out`` is new, empty, or a site written here before (:func:`check_out`, which also refuses
+    the model's data folder): then its files are replaced, its pages of patients and sessions
+    no longer in the model removed, and what else a user put there is left as it is and not
+    counted. ``model.json`` marks the site and lists its files with their SHA-256."""
+    out = Path(out)
+    data_dir = model.get("data_dir")
+    record = check_out(out, data_dir, allow_inside_data=allow_inside_data)
+    planned = site_files(model)
+    stale = sorted(set(record) - set(planned))
     out.mkdir(parents=True, exist_ok=True)
+    # the mark first, naming every file this build writes: an interrupted build is still ours
+    marker = {"format": SITE_FORMAT, "format_version": SITE_FORMAT_VERSION}
+    files: dict[str, str | None] = {rel: None for rel in planned if rel != MODEL_NAME}
+    _write_json(
+        out / MODEL_NAME, {**marker, "site_files": {**files, **{r: record[r] for r in stale}}}
+    )
     copy_assets(out)
     render_index(model, out)
     for p in model["patients"]:
         render_patient(p, out)
     for s in model["sessions"]:
         render_session(s, out)
-    (out / "model.json").write_text(json.dumps(model, default=str), encoding="utf-8")
-    pages = sorted(str(p.relative_to(out)) for p in out.rglob("*.html"))
-    csvs = sorted(str(p.relative_to(out)) for p in out.rglob("*.csv"))
+    for rel in stale:  # pages of patients and sessions gone from the data (checked unchanged)
+        (out / rel).unlink(missing_ok=True)
+    files = {rel: _sha256(out / rel) for rel in files}
+    _write_json(out / MODEL_NAME, {**marker, "site_files": files, **model})
+    pages = [rel for rel in planned if rel.endswith(".html")]
+    csvs = [rel for rel in planned if rel.endswith(".csv")]
     return {"site": str(out), "pages": pages, "csv": csvs}
 
 
@@ -1056,10 +1264,14 @@ def build(
     *,
     catalog: str | Path | None = None,
     today: dt.datetime | None = None,
+    allow_inside_data: bool = False,
 ) -> dict[str, Any]:
-    """Collect and write the site; returns a summary (patients, sessions, alerts, files)."""
+    """Collect and write the site; returns a summary (patients, sessions, alerts, files).
+
+    The site folder is checked (:func:`check_out`) before the data are read."""
+    check_out(out, data_dir, allow_inside_data=allow_inside_data)
     model = collect(data_dir, catalog=catalog, today=today)
-    written = write_site(model, out)
+    written = write_site(model, out, allow_inside_data=allow_inside_data)
     return {
         **written,
         "patients": len(model["patients"]),

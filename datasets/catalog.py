@@ -45,6 +45,11 @@ class CatalogError(UserError):
     """A catalog query or location is invalid."""
 
 
+class DuplicateSessionError(CatalogError):
+    """A session folder carries the id of another session already in the catalog (a copy, or
+    a session id given twice): it is refused, and the other session's entry kept."""
+
+
 class Base(DeclarativeBase):
     pass
 
@@ -166,6 +171,18 @@ def existing_data_dir(path: str | Path) -> Path:
     return d
 
 
+def existing_catalog(location: str | Path) -> str | Path:
+    """A catalog given on the command line to be read, which must exist when it is a path (a
+    mistyped one would be created empty and read as holding nothing); a URL is the database's
+    business."""
+    s = str(location)
+    if "://" not in s:
+        d = Path(s)
+        if not (d / CATALOG_FILE if d.suffix not in (".sqlite", ".db") else d).exists():
+            raise CatalogError(f"{d}: no such catalog")
+    return location
+
+
 class Catalog:
     """The session catalog (see module doc and docs/metrics.md)."""
 
@@ -238,10 +255,15 @@ class Catalog:
                 analysis = analyze_session(s) if analyse else None
                 self._store(folder, fp, patient, sid, status, s, analysis, None)
                 report["indexed"].append(sid)
+            except DuplicateSessionError as e:  # the other session stays as it is
+                report["failed"].append({"path": str(folder), "error": str(e)})
             except Exception as e:  # noqa: BLE001 - a corrupt session never stops the index
                 msg = f"{type(e).__name__}: {e}".splitlines()[0][:300]
                 report["failed"].append({"path": str(folder), "error": msg})
-                self._store(folder, fp, patient, sid, "corrupt", None, None, msg)
+                try:
+                    self._store(folder, fp, patient, sid, "corrupt", None, None, msg)
+                except DuplicateSessionError as d:
+                    report["failed"][-1]["error"] = str(d)
             bar.advance()
         bar.close()
         return report
@@ -250,6 +272,11 @@ class Catalog:
         with Session(self.engine) as db, db.begin():
             if db.get(Patient, patient) is None:
                 db.add(Patient(patient_id=patient, created_at=_now()))
+            same = db.get(SessionRow, sid)
+            if same is not None and same.path != str(folder) and _is_session(same.path):
+                raise DuplicateSessionError(
+                    f"session id {sid!r} of {folder} is already in the catalog for {same.path}"
+                )
             old = db.execute(select(SessionRow).where(SessionRow.path == str(folder))).scalar()
             if old is not None and old.session_id != sid:
                 self._delete_children(db, old.session_id)
@@ -576,6 +603,12 @@ def _assistance(
             SessionRow.patient_id == patient_id
         )
     return {sid: float(v) for sid, v in db.execute(q) if v is not None}
+
+
+def _is_session(path: str) -> bool:
+    """A session folder is still there (a catalog row's path may be of a folder since moved)."""
+    p = Path(path)
+    return (p / "manifest.json").is_file() or (p / "session.mcap").is_file()
 
 
 def _session_dict(r: SessionRow, mean_assistance: float | None = None) -> dict:

@@ -152,6 +152,8 @@ def write_manifest(folder: str | Path, manifest: dict[str, Any]) -> Path:
 def read_manifest(folder: str | Path) -> dict[str, Any]:
     """Read and check ``manifest.json`` (one-line :class:`ManifestError` otherwise)."""
     path = Path(folder) / MANIFEST_NAME
+    if Path(folder).is_file():
+        raise ManifestError(f"{folder}: a file; give the session folder that holds it")
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -166,7 +168,30 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
             f"{FORMAT_VERSION}"
         )
     schema.check_schema_version(m.get("schema_version"), str(path))
+    for key, kinds, what in _FIELDS:
+        if key not in m:
+            raise ManifestError(f"{path}: not a valid session manifest (no {key!r})")
+        if not isinstance(m[key], kinds):
+            raise ManifestError(f"{path}: not a valid session manifest ({key} must be {what})")
+    if m["status"] not in STATUSES:
+        raise ManifestError(
+            f"{path}: not a valid session manifest (status {m['status']!r} is none of "
+            f"{', '.join(STATUSES)})"
+        )
     return m
+
+
+#: what the readers of a manifest rely on: key, types, the types in words
+_FIELDS: tuple[tuple[str, tuple[type, ...], str], ...] = (
+    ("session_id", (str,), "a string"),
+    ("patient_id", (str,), "a string"),
+    ("status", (str,), "a string"),
+    ("started_utc", (str, type(None)), "a string or null"),
+    ("ended_utc", (str, type(None)), "a string or null"),
+    ("plan", (dict,), "an object"),
+    ("counts", (dict,), "an object"),
+    ("files", (dict,), "an object"),
+)
 
 
 def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:

@@ -10,10 +10,16 @@ copies that count and the tick gaps it sees into the manifest.
 
 The session ends when the loop's status phase is STOPPED or FAILED (or ``stop`` is set) and the
 rings are empty; the manifest is then completed as ``complete`` (STOPPED) or ``interrupted``.
+Ctrl-C does not end the recorder (the control loop stops on it, and the recorder then closes
+the session). When the process that started it ends (killed, say), the recorder asks the loop
+to stop and closes the session once the loop has stopped, or as ``interrupted`` when the
+loop's tick has stood still for :data:`ORPHAN_STALE_S`.
 """
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +28,9 @@ import numpy as np
 
 DRAIN_MAX = 64  # 0.26 s at 250 Hz: what a crash can hold in hand, besides the unflushed chunk
 IDLE_SLEEP_S = 0.004
+#: with the process that started the recorder gone, how long the loop's tick may stand still
+#: before the recorder closes the session as interrupted (the control process died too)
+ORPHAN_STALE_S = 3.0
 
 
 def drain_once(
@@ -73,12 +82,17 @@ def recorder_main(
 
     ``tap_queue`` (a ``multiprocessing`` queue): the newest frame, at most 60 times a second,
     and every event go there too, for the session app (:mod:`rehabdata.recorders.app_tap`)."""
+    from rehabdata import rt
     from rehabdata.config import config_from_dict
     from rehabdata.ring import LoopPhase, LoopShm
 
     from .live import make_live_view
     from .session_writer import SessionWriter
 
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop stops on Ctrl-C; we close after
+    orphaned = threading.Event()
+    rt.watch_parent(orphaned.set)
     opts = options or {}
     cfg = config_from_dict(cfg_dict)
     shm = LoopShm.attach(shm_name)
@@ -101,6 +115,7 @@ def recorder_main(
     done_phases = (int(LoopPhase.STOPPED), int(LoopPhase.FAILED))
     ticks = [-1, 0]  # last tick, gaps
     phase = -1
+    stale_tick, stale_since = -1, 0.0
     try:
         while True:
             moved = drain_once(shm, writer, live, ticks, tap)
@@ -110,6 +125,14 @@ def recorder_main(
             stopping = phase in done_phases or (stop is not None and stop.is_set())
             if stopping and shm.frames.available() == 0 and not shm.events.pending():
                 break
+            if orphaned.is_set():  # no one started us any more: stop the loop, then close
+                shm.request_stop()
+                tick, now = int(shm.status["tick"]), time.monotonic()
+                if tick != stale_tick:
+                    stale_tick, stale_since = tick, now
+                elif now - stale_since > ORPHAN_STALE_S:
+                    phase = -1  # the loop is gone too: interrupted
+                    break
             time.sleep(IDLE_SLEEP_S)
         writer.ring_overflows = shm.frames.overflows
         if tap is not None:

@@ -17,7 +17,9 @@ import json
 import math
 import os
 import pkgutil
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +38,18 @@ class _Parser(argparse.ArgumentParser):
 def add_json(parser: argparse.ArgumentParser) -> None:
     """Give a subcommand the ``--json`` flag."""
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def seed_arg(text: str) -> int:
+    """Argparse ``type`` of a ``--seed``: a whole number >= 0 (what numpy's generators take),
+    refused while parsing, before anything is started or made."""
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if seed < 0:
+        raise argparse.ArgumentTypeError(f"{text} must be a whole number >= 0")
+    return seed
 
 
 def _default(o: Any) -> Any:
@@ -110,6 +124,10 @@ def _file_in_the_way(path: str) -> str | None:
     return None
 
 
+def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -117,6 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     if func is None:
         parser.parse_args([*(argv or sys.argv[1:]), "--help"])
         return 2
+    # SIGTERM (a service manager, `kill`) ends a command as Ctrl-C does: `rehab record` and
+    # `rehab run` then stop the loop and close the session instead of leaving them running
+    prev = None
+    if threading.current_thread() is threading.main_thread():
+        prev = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
         result = func(args)
     except UserError as e:
@@ -139,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("rehab: interrupted\n")
         return 130
+    finally:
+        if prev is not None:
+            signal.signal(signal.SIGTERM, prev)
     code = 0
     if isinstance(result, dict) and result.get("ok") is False:
         code = 1

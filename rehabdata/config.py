@@ -372,8 +372,13 @@ class ImpedanceConfig:
     )
 
     def validate(self, where: str = "") -> None:
+        from rehabdata.exercises.library import EXERCISES  # (lazy: it imports more)
+
         pre = f"{where}.overrides" if where else "overrides"
+        names = [e for e in EXERCISES if e != "none"]
         for ex, levels in self.overrides.items():
+            if ex not in names:  # a misspelt exercise would be an override that does nothing
+                raise ConfigError(f"{pre}.{ex}: unknown exercise; known: {', '.join(names)}")
             if not isinstance(levels, dict):
                 raise ConfigError(f"{pre}.{ex} must be a table of levels 1-4")
             for lvl, table in levels.items():
@@ -465,6 +470,11 @@ class LinkConfig:
     watchdog_ms: float = spec(
         20.0, lo=1.0, hi=1000.0, unit="ms", doc="board watchdog: no valid command -> zero torque"
     )
+
+    def validate(self, where: str = "") -> None:
+        if not self.port.strip():
+            pre = f"{where}." if where else ""
+            raise ConfigError(f"{pre}port is empty: give the board's port, e.g. /dev/ttyACM0")
 
 
 @dataclass(frozen=True)

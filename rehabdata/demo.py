@@ -27,9 +27,12 @@ session folder the run records (their ids are chosen up front) and the other nam
 
 An existing output folder is never overwritten: :func:`prepare_out` refuses it unless ``force`` is
 given, and even then only if everything in it is what the earlier demo wrote (by its marker):
-a session folder or file it did not write, or a therapist note added to its catalog, stops the
-run with one line and nothing is removed. Otherwise exactly what the earlier demo wrote is
-removed.
+a session folder or file it did not write, anything in one of its session folders but what the
+recorder writes (:data:`SESSION_FILES`, a hidden file or one in the LeRobot dataset too),
+anything in its ``site/`` but the dashboard's own files as the dashboard wrote them (by the
+site's mark, :func:`rehabdata.analysis.dashboard.site_record`), any link, or a therapist note
+added to its catalog, stops the run with one line naming the first such file, and nothing is
+removed. Otherwise exactly what the earlier demo wrote is removed.
 
 ``jobs`` is at most the number of CPUs this process may use (:func:`max_jobs`); more is lowered
 to that (the command says so).
@@ -41,6 +44,7 @@ import datetime as dt
 import json
 import math
 import os
+import re
 import shutil
 import sqlite3
 import time
@@ -67,8 +71,20 @@ DEMO_FILES = (
     "site",
     "replay.rrd",
 )
-#: what the recorder writes into a session folder (besides its hidden temporary files)
-SESSION_FILES = ("manifest.json", "session.mcap", "lerobot")
+#: what the recorder writes into a session folder, by path inside it: the manifest, the MCAP and
+#: the LeRobot dataset (recorders/lerobot_writer.py); beside any of these files also its atomic
+#: write's temporary ``.NAME.tmp`` (left by a run cut off while writing it)
+SESSION_FILES = re.compile(
+    r"manifest\.json|session\.mcap|lerobot/meta/(?:info|stats)\.json|lerobot/meta/tasks\.parquet"
+    r"|lerobot/meta/episodes/chunk-\d{3}/file-\d{3}\.parquet"
+    r"|lerobot/data/chunk-\d{3}/file-\d{3}\.parquet"
+)
+#: the folders the recorder makes in a session folder
+SESSION_DIRS = re.compile(
+    r"lerobot(?:/meta(?:/episodes(?:/chunk-\d{3})?)?|/data(?:/chunk-\d{3})?)?"
+)
+#: the site the demo builds (:data:`DEMO_FILES`); what is in it is the dashboard's by its mark
+SITE = "site"
 BASELINE = "moderate"
 #: share of a worsening patient's sessions that are missed (every n-th from the second week)
 MISS_EVERY = 4
@@ -334,30 +350,62 @@ def _demo_record(out: Path) -> dict[str, Any]:
     return {"sessions": sessions, "files": files}
 
 
+def _walk(root: Path, rel: str = "") -> list[tuple[str, os.DirEntry]]:
+    """Everything under ``root``: (path relative to it, entry), sorted; links are not followed."""
+    with os.scandir(root / rel if rel else root) as it:
+        entries = sorted(it, key=lambda e: e.name)
+    out = []
+    for e in entries:
+        r = f"{rel}/{e.name}" if rel else e.name
+        out.append((r, e))
+        if e.is_dir(follow_symlinks=False):
+            out += _walk(root, r)
+    return out
+
+
+def _recorder_wrote(rel: str, entry: os.DirEntry) -> bool:
+    """``rel`` (a path in a session folder) is a file or folder the recorder writes."""
+    if entry.is_symlink():
+        return False
+    if entry.is_dir():
+        return bool(SESSION_DIRS.fullmatch(rel))
+    if not entry.is_file():
+        return False
+    head, _, name = rel.rpartition("/")
+    if name.startswith(".") and name.endswith(".tmp") and len(name) > len("..tmp"):
+        rel = f"{head}/{name[1:-4]}" if head else name[1:-4]  # an atomic write's temporary
+    return bool(SESSION_FILES.fullmatch(rel))
+
+
 def _not_demo(out: Path, record: dict[str, Any]) -> list[str]:
-    """What in ``out`` the earlier demo did not write (relative paths, sorted)."""
+    """What in ``out`` the earlier demo did not write (relative paths, sorted): anything but its
+    session folders holding only what the recorder writes (:data:`SESSION_FILES`), its files
+    (:data:`DEMO_FILES`) and its dashboard site holding only the site's own files, unchanged
+    (by the site's mark, ``site/model.json``). Links are never the demo's."""
+    from rehabdata.analysis.dashboard import foreign_entries, site_record
+
     sessions: set[str] = record["sessions"]
     patients = {s.split("/", 1)[0] for s in sessions}
     foreign = []
     for top in sorted(out.iterdir()):
         name = top.name
-        if name in record["files"] and name in DEMO_FILES:
+        if top.is_symlink():
+            foreign.append(name)
+        elif name == SITE and name in record["files"] and top.is_dir():
+            foreign += [f"{name}/{rel}" for rel in foreign_entries(top, site_record(top))]
+        elif name in record["files"] and name in DEMO_FILES and name != SITE and top.is_file():
             continue
-        if name in patients and top.is_dir() and not top.is_symlink():
+        elif name in patients and top.is_dir():
             for sub in sorted(top.iterdir()):
                 rel = f"{name}/{sub.name}"
                 if rel not in sessions or sub.is_symlink() or not sub.is_dir():
                     foreign.append(rel)
                     continue
-                # in a session folder: what the recorder writes (its hidden temporaries too);
-                # a recovery's backup, a replay or a note put there is not the demo's
-                foreign += [
-                    f"{rel}/{f.name}"
-                    for f in sorted(sub.iterdir())
-                    if f.name not in SESSION_FILES and not f.name.startswith(".")
-                ]
-            continue
-        foreign.append(name)
+                # in a session folder: what the recorder writes; a recovery's backup, a replay,
+                # a note (hidden or not) put there, in the LeRobot dataset too, is not the demo's
+                foreign += [f"{rel}/{r}" for r, e in _walk(sub) if not _recorder_wrote(r, e)]
+        else:
+            foreign.append(name)
     return foreign
 
 
@@ -593,7 +641,7 @@ def run_demo(
         from rehabdata.analysis.dashboard import build
 
         note("building the dashboard", 0, 1)
-        dash = build(out, site)
+        dash = build(out, site, allow_inside_data=True)  # (its own site, in its own folder)
         note("building the dashboard", 1, 1)
     # 5. one replay: the last session of the first patient
     rrd = out / "replay.rrd"

@@ -1298,6 +1298,7 @@ def _child_main(spec: LoopSpec, conn: Any) -> None:
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        rt.watch_parent(rt.sigterm_self)  # the process that started us killed: stop, torque 0
         res = loop.run(realtime=spec.realtime, rt_kwargs=spec.rt_kwargs)
         code = 1 if res.error else 0
         if res.error:

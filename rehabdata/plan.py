@@ -165,13 +165,28 @@ def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
     return Plan(str(data.get("name", Path(source).stem)), out, source)
 
 
+def read_plan_file(path: str | Path) -> str:
+    """The text of a plan file; a file that is missing, a folder, unreadable or not UTF-8 text
+    is a PlanError of one line naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise PlanError(f"{path}: no such plan file") from None
+    except IsADirectoryError:
+        raise PlanError(f"{path}: a folder, not a plan file") from None
+    except UnicodeDecodeError:
+        raise PlanError(f"{path}: not a text file (UTF-8)") from None
+    except OSError as e:  # no permission, an I/O error (e.g. /proc/self/mem)
+        raise PlanError(f"{path}: cannot be read: {e.strerror or e}") from None
+
+
 def load_plan(path: str | Path) -> Plan:
     """Read and validate a plan TOML file (PlanError names the file and key)."""
     path = Path(path)
+    text = read_plan_file(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PlanError(f"{path}: no such plan file") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise PlanError(f"{path}: not valid TOML: {e}") from None
     return plan_from_dict(data, str(path))

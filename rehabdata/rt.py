@@ -26,6 +26,7 @@ import ctypes.util
 import gc
 import os
 import select
+import signal
 import subprocess
 import sys
 import threading
@@ -315,6 +316,33 @@ def acquire(
         gc.disable()
         rep.gc_frozen = True
     return rep
+
+
+def watch_parent(action: Any) -> bool:
+    """Call ``action()`` (from a daemon thread) when the process that started this one ends,
+    however it ends (SIGKILL included): multiprocessing's parent sentinel, a pipe that closes
+    with that process. A control process then stops its loop with zero torque and a recorder
+    closes its session, instead of running on unseen. Returns False where this process was
+    not started by multiprocessing (nothing to watch). The watch costs nothing per tick: the
+    thread sleeps in the kernel until the pipe closes."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return False
+
+    def watch() -> None:
+        parent.join()  # returns once the parent process has ended
+        action()
+
+    threading.Thread(target=watch, name="rehab-parent-watch", daemon=True).start()
+    return True
+
+
+def sigterm_self() -> None:
+    """Send this process SIGTERM (its handler stops the loop cleanly): :func:`watch_parent`'s
+    action for a control process."""
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def thread_fifo(priority: int) -> str | None:

@@ -7,6 +7,7 @@ process (a simulator run or synthetic data) through the real writers; :func:`run
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -267,6 +268,7 @@ def _sim_control_main(
 ) -> None:
     """The control process of a simulated session (:func:`sim_control_loop`), frames into the
     shared-memory ring for the recorder process."""
+    from rehabdata import rt
     from rehabdata.config import config_from_dict
     from rehabdata.drivers.patient import VirtualPatient
     from rehabdata.plan import PlanRunner, plan_from_dict
@@ -282,6 +284,13 @@ def _sim_control_main(
             cfg, runner, vp, shm, seed=seed, realtime=realtime,
             controller=lambda sim: SimSessionController(runner, vp, sim, shm, not realtime),
         )  # fmt: skip
+
+        def on_signal(signum: int, frame: Any) -> None:
+            loop.request_stop(f"signal {signal.Signals(signum).name}")
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        rt.watch_parent(rt.sigterm_self)  # `rehab record` killed: the loop stops, torque 0
         res = loop.run(realtime=realtime)
         if res.error:
             shm.set_error(str(res.error))
@@ -329,6 +338,7 @@ def run_session(
     folder.parent.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
     shm = LoopShm.create(int(cfg.control.ring_frames))
+    interrupted = False
     try:
         rec = ctx.Process(
             target=recorder_main,
@@ -345,11 +355,17 @@ def run_session(
         )
         feeder.start()
         while feeder.is_alive() or rec.is_alive():
-            if progress is not None:
-                progress(int(shm.status["tick"]))
-            if not rec.is_alive() and feeder.is_alive():
-                shm.request_stop()  # no recorder: stop the robot
-            time.sleep(0.05)
+            try:
+                if progress is not None:
+                    progress(int(shm.status["tick"]))
+                if not rec.is_alive() and feeder.is_alive():
+                    shm.request_stop()  # no recorder: stop the robot
+                time.sleep(0.05)
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM (rehabdata.cli): stop, then close
+                if interrupted:
+                    raise  # a second time: leave now (the processes close on their own)
+                interrupted = True
+                shm.request_stop()
         feeder.join()
         rec.join()
     finally:
@@ -364,4 +380,6 @@ def run_session(
             {},
             interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": feeder.exitcode},
         )
+    if interrupted:  # the session is closed; the command still ends as interrupted
+        raise KeyboardInterrupt
     return manifest

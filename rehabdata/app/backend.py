@@ -41,7 +41,7 @@ from rehabdata.control import level_params
 from rehabdata.errors import UserError
 from rehabdata.exercises import LEVELS, TASKS, generate, user_workspace
 from rehabdata.kinematics import robot_from_config
-from rehabdata.plan import PlanRunner, plan_from_dict
+from rehabdata.plan import PlanRunner, plan_from_dict, read_plan_file
 from rehabdata.schema import Fault
 
 EXERCISE_LABELS = {
@@ -271,10 +271,7 @@ class SessionBackend:
         self.ws = user_workspace(self.robot, self.cfg.safety.min_dexterity)
         if plan_file is not None:
             path = Path(plan_file)
-            try:
-                text = path.read_text(encoding="utf-8")
-            except FileNotFoundError:
-                raise UserError(f"{path}: no such plan file") from None
+            text = read_plan_file(path)  # (missing, a folder, unreadable, not UTF-8: one line)
             self.plan_source = str(path)
         else:
             text = pfiles.read_plan_text(data_dir, patient) or DEFAULT_PLAN

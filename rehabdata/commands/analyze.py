@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from rehabdata.cli import add_json
@@ -10,29 +11,55 @@ from rehabdata.cli import add_json
 
 def _analyze(args: argparse.Namespace) -> dict:
     from rehabdata.analysis.scores import analyze_session
-    from rehabdata.datasets.catalog import Catalog
+    from rehabdata.datasets.catalog import Catalog, CatalogError, existing_data_dir
     from rehabdata.datasets.loaders import load_session
 
     path = Path(args.session)
+    if args.data and not args.no_store:
+        existing_data_dir(args.data)  # a mistyped --data makes no new catalog
     s = load_session(path, source=args.source)
+    if not s.complete:  # analysed all the same (a session killed at once has no trials)
+        what = (
+            f"analysed the {len(s.frames)} frames that could be read"
+            if len(s.frames)
+            else "no frames could be read"
+        )
+        sys.stderr.write(
+            f"rehab: warning: {path}: the recording is truncated or damaged; {what} "
+            "(`rehab recover` repairs the session)\n"
+        )
     result = analyze_session(s)
+    result["complete"] = bool(s.complete)
     folder = (path.parent if path.is_file() else path).resolve()
     data = Path(args.data) if args.data else folder.parent.parent  # DATA/<patient>/<session>
     if not args.no_store:
         cat = Catalog(data)
-        cat.index(data, analyse=False) if not _known(cat, result["session_id"]) else None
-        if _known(cat, result["session_id"]):
-            cat.store_analysis(result["session_id"], result)
+        sid = result["session_id"]
+        if _known(cat, sid) is None:
+            cat.index(data, analyse=False)
+        where = _known(cat, sid)
+        if where is not None and Path(where).resolve() != folder:
+            raise CatalogError(
+                f"session id {sid!r} of {folder} is already in the catalog for {where}: "
+                "not stored (--no-store analyses without storing)"
+            )
+        if where is not None:
+            cat.store_analysis(sid, result)
             result["stored_in"] = cat.url
+        elif args.data:
+            raise CatalogError(
+                f"{folder} is not a session of the data folder {args.data}: not stored "
+                "(give the data folder that holds it, or --no-store)"
+            )
     return result
 
 
-def _known(cat, sid: str) -> bool:
+def _known(cat, sid: str) -> str | None:
+    """The folder of session ``sid`` in the catalog (None when it is not there)."""
     try:
-        cat.session(sid)
-        return True
+        return str(cat.session(sid)["path"])
     except Exception:  # noqa: BLE001
-        return False
+        return None
 
 
 def _render(result: dict, args: argparse.Namespace) -> None:

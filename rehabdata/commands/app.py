@@ -15,7 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
-from rehabdata.cli import add_json
+from rehabdata.cli import add_json, seed_arg
 from rehabdata.errors import UserError
 
 
@@ -93,7 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "address needs the printed token)",
     )  # fmt: skip
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
-    p.add_argument("--seed", type=int, default=0, help="simulator and patient seed")
+    p.add_argument("--seed", type=seed_arg, default=0, help="simulator and patient seed")
     p.add_argument("--no-lerobot", action="store_true", help="write only the MCAP")
     p.add_argument(
         "--open", action="store_true", help="open the app in the default browser (started "

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from rehabdata.cli import add_json
+from rehabdata.cli import add_json, seed_arg
 from rehabdata.config import Config, load_config
 from rehabdata.errors import UserError
 from rehabdata.estimation import JointKalman, JointNoise, rest_bias
@@ -197,7 +197,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bs.required = True
     e = bs.add_parser("estimator", help="score the Kalman fusion on simulated ground truth")
     e.add_argument("--seconds", type=float, default=60.0, help="simulated time (60)")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=seed_arg, default=0)
     e.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
     add_json(e)
     e.set_defaults(func=_estimator, render=_render_estimator)

@@ -25,12 +25,22 @@ def _render_index(r: dict, args: argparse.Namespace) -> None:
 
 
 def _list(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import Catalog, existing_data_dir
+    from rehabdata.datasets.catalog import (
+        Catalog,
+        CatalogError,
+        existing_catalog,
+        existing_data_dir,
+    )
 
     if args.catalog is None:
         existing_data_dir(args.data)
+    else:
+        existing_catalog(args.catalog)
     cat = Catalog(args.catalog or args.data)
-    return {"patients": cat.patients(), "sessions": cat.sessions(args.patient)}
+    patients = cat.patients()
+    if args.patient is not None and all(p["patient_id"] != args.patient for p in patients):
+        raise CatalogError(f"patient {args.patient!r} is not in the catalog")
+    return {"patients": patients, "sessions": cat.sessions(args.patient)}
 
 
 def _render_list(r: dict, args: argparse.Namespace) -> None:
@@ -42,10 +52,17 @@ def _render_list(r: dict, args: argparse.Namespace) -> None:
 
 
 def _note(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import Catalog, CatalogError, existing_data_dir
+    from rehabdata.datasets.catalog import (
+        Catalog,
+        CatalogError,
+        existing_catalog,
+        existing_data_dir,
+    )
 
     if args.catalog is None:
         existing_data_dir(args.data)
+    else:
+        existing_catalog(args.catalog)
     cat = Catalog(args.catalog or args.data)
     if args.session is not None:
         s = cat.session(args.session)  # CatalogError when it is not in the catalog

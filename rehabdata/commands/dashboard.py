@@ -50,13 +50,15 @@ def make_server(site: Path, port: int) -> http.server.ThreadingHTTPServer:
 
 
 def _dashboard(args: argparse.Namespace) -> dict | None:
-    from rehabdata.analysis.dashboard import DashboardError, build
+    from rehabdata.analysis.dashboard import DashboardError, build, check_out
 
     if not args.out and not args.serve:
         raise DashboardError("give --out SITE/ to build the site, or --serve to serve it")
     if not Path(args.data).is_dir():
         raise DashboardError(f"{args.data}: no such data folder")
     today = _today(args.today)
+    if args.out:  # a folder of the user's, or the data folder, is never written into
+        check_out(Path(args.out), args.data)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rehab-dashboard-"))
     try:
         server = make_server(out, args.port) if args.serve else None  # fail fast: a busy port
@@ -93,7 +95,12 @@ def _render(result: dict, args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("dashboard", help="build or serve the therapist dashboard (static site)")
     p.add_argument("--data", required=True, metavar="DIR", help="data folder DIR/<patient>/<id>/")
-    p.add_argument("--out", metavar="SITE", help="write the static site into this folder")
+    p.add_argument(
+        "--out",
+        metavar="SITE",
+        help="write the static site into this folder: a new or empty one, or a site built there "
+        "before (files you added to it are kept); never the data folder, nor one inside it",
+    )
     p.add_argument("--serve", action="store_true", help=f"serve the site on {HOST}")
     p.add_argument("--port", type=int, default=8765, help="port for --serve (default 8765)")
     p.add_argument("--catalog", metavar="URL|DIR", help="catalog (default DIR/catalog.sqlite)")

@@ -9,7 +9,8 @@ patient's progress, builds the dashboard into ``DIR/site`` and saves ``DIR/repla
 An existing ``DIR`` is never overwritten: a second run stops with a message, unless ``--force``
 or another ``--out``. ``--force`` removes exactly what the earlier demo wrote (its ``demo.json``
 lists it) and refuses, removing nothing, if ``DIR`` holds anything else (a session folder or
-file the demo did not write, a therapist note in its catalog).
+file the demo did not write, a file put into one of its session folders or its ``site/``, a
+therapist note in its catalog), naming the first such file.
 
 ``--jobs`` is at most the number of CPUs; a larger value is lowered to it, with a note.
 """

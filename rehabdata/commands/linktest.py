@@ -17,7 +17,7 @@ import sys
 import time
 from typing import Any
 
-from rehabdata.cli import add_json
+from rehabdata.cli import add_json, seed_arg
 from rehabdata.config import load_config
 from rehabdata.errors import UserError
 from rehabdata.schema import Fault
@@ -268,7 +268,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--transport", choices=("pty", "socket"), default="pty")
     p.add_argument("--process", action="store_true", help="run the emulator in its own process")
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument("--kp", type=float, default=2.0, help="hold-position stiffness (N m/rad)")
     p.add_argument("--kd", type=float, default=0.05, help="hold-position damping (N m s/rad)")
     p.add_argument("--bias", type=float, default=0.05, help="constant joint torque (N m)")

@@ -11,20 +11,19 @@ import argparse
 import tomllib
 from pathlib import Path
 
-from rehabdata.cli import add_json
+from rehabdata.cli import add_json, seed_arg
 from rehabdata.errors import UserError
 
 
 def _plan(args: argparse.Namespace) -> dict:
     if args.plan:
+        from rehabdata.plan import read_plan_file
+
         path = Path(args.plan)
+        text = read_plan_file(path)  # (missing, a folder, unreadable, not UTF-8: one line)
         try:
-            plan = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise UserError(f"{path}: no such plan file") from None
-        except IsADirectoryError:
-            raise UserError(f"{path}: a folder, not a plan file") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            plan = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
             raise UserError(f"{path}: not a valid TOML plan: {e}") from None
         if args.exercise is not None or args.seconds is not None or args.level is not None:
             raise UserError("give either --plan FILE or --exercise/--level/--seconds, not both")
@@ -130,7 +129,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="wall-clock pacing (default virtual)")
     p.add_argument("--live", action="store_true", help="open a live Rerun view")
     p.add_argument("--no-lerobot", action="store_true", help="write only the MCAP")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument(
         "--patient-model",
         default="healthy",

@@ -3,9 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
+from pathlib import Path
 
 from rehabdata.cli import add_json
+
+
+def _check_writable(save: Path) -> None:
+    """Refuse (ReplayError, one line) an .rrd that could not be written, before the session is
+    read or anything is made: its folder must be a folder this process can create a file in,
+    an existing ``save`` a regular file it may write. Nothing is left behind."""
+    from rehabdata.analysis.replay import ReplayError
+
+    folder = save.parent
+    if not folder.is_dir():
+        raise ReplayError(f"{save}: {folder} is not a folder")
+    if save.exists():
+        if not save.is_file():
+            raise ReplayError(f"{save}: not a regular file")
+        if not os.access(save, os.W_OK):
+            raise ReplayError(f"{save}: cannot be written (no permission)")
+        return
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ReplayError(f"{save}: cannot write in folder {folder} (no permission)")
+    try:  # the folder may still refuse a new file (e.g. /proc, a read-only mount): try one
+        fd, probe = tempfile.mkstemp(prefix=".rehab-replay-", suffix=".probe", dir=folder)
+    except OSError as e:
+        raise ReplayError(f"{save}: cannot write in folder {folder}: {e.strerror or e}") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def _replay(args: argparse.Namespace) -> dict:
@@ -17,7 +45,7 @@ def _replay(args: argparse.Namespace) -> dict:
     )
 
     if args.save is not None:
-        check_save_path(args.save)
+        _check_writable(check_save_path(args.save))
     data = load_replay_input(args.session, source=args.source)
     print(f"replaying {data.name}: {data.n_frames} frames from {args.source}", file=sys.stderr)
     if args.save is None:

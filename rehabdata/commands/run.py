@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from rehabdata import rt
-from rehabdata.cli import add_json
+from rehabdata.cli import add_json, seed_arg
 from rehabdata.config import Config, load_config
 from rehabdata.errors import UserError
 from rehabdata.loop import (
@@ -82,15 +82,14 @@ def _plan_dict(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any] | 
             raise UserError("--level goes with --exercise")
         return None, 0.0
     import tomllib
-    from pathlib import Path
 
-    from rehabdata.plan import build_plan
+    from rehabdata.plan import build_plan, read_plan_file
 
     # with a plan, --seconds bounds the run; with one exercise it is the block's length
     seconds = None if args.plan else args.seconds
     runner = build_plan(cfg, args.plan, args.exercise, args.level, seconds, seed=args.seed)
     if args.plan:
-        return tomllib.loads(Path(args.plan).read_text(encoding="utf-8")), runner.expected_duration
+        return tomllib.loads(read_plan_file(args.plan)), runner.expected_duration
     b = runner.plan.blocks[0]
     block: dict[str, Any] = {"exercise": b.exercise, "level": b.level}
     if b.seconds is not None:
@@ -409,7 +408,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--cpu", type=int, default=-1, metavar="N", help="pin the loop to CPU N (-1: last, -2: no)"
     )
     p.add_argument("--faults", metavar="SPEC", help="emulator fault injection, e.g. drop=1e-3")
-    p.add_argument("--seed", type=int, default=0, help="simulator and patient seed")
+    p.add_argument("--seed", type=seed_arg, default=0, help="simulator and patient seed")
     p.add_argument(
         "--sections",
         action="store_true",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import re
 import socket
@@ -139,3 +140,187 @@ def test_a_session_cut_off_before_its_first_frame_is_listed_not_fatal(tmp_path, 
     res = json.loads(capsys.readouterr().out)
     assert res["sessions"] == 2
     assert (out / "sessions" / "a.html").exists() and (out / "sessions" / "b.html").exists()
+
+
+# --- the site folder: never a folder of the user's, never the data folder ----------------------
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` (links followed) with its bytes, and every folder (as None)."""
+    return {
+        str(p.relative_to(root)): p.read_bytes() if p.is_file() else None
+        for p in sorted(root.rglob("*"))
+    }
+
+
+def _refused(capsys, argv: list[str]) -> str:
+    """Run ``rehab`` with ``argv``: exit code 2 and one line on stderr, which is returned."""
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rehab: error: "), err
+    return lines[0]
+
+
+def _built(data: Path, out: Path, capsys) -> dict:
+    assert cli.main(["dashboard", "--data", str(data), "--out", str(out), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_files_of_a_site_are_the_ones_it_lists(built):
+    model = json.loads((built / "model.json").read_text())
+    assert model["format"] == D.SITE_FORMAT
+    on_disk = sorted(str(p.relative_to(built)) for p in built.rglob("*") if p.is_file())
+    assert on_disk == D.site_files(model) == sorted([*model["site_files"], "model.json"])
+    for rel, sha in model["site_files"].items():
+        assert sha == hashlib.sha256((built / rel).read_bytes()).hexdigest(), rel
+
+
+def test_a_folder_of_the_users_is_refused_and_left_as_it_is(data, tmp_path, capsys):
+    mine = tmp_path / "OTHER"
+    (mine / "csv").mkdir(parents=True)
+    (mine / "index.html").write_text("<p>my own page</p>")
+    (mine / "csv" / "mine.csv").write_text("a,b\n1,2\n")
+    (mine / "notes.txt").write_text("keep me")
+    theirs = tmp_path / "THEIRS"  # a model.json, but not one of a dashboard site
+    theirs.mkdir()
+    (theirs / "model.json").write_text('{"weights": [1, 2, 3]}')
+    for out in (mine, theirs):
+        before = _tree(out)
+        line = _refused(capsys, ["dashboard", "--data", str(data), "--out", str(out)])
+        assert f"--out {out} is not empty" in line and "choose a new folder" in line
+        assert _tree(out) == before
+
+
+def test_the_data_folder_and_folders_in_or_around_it_are_refused(data, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "DATA"
+    shutil.copytree(data, copy, ignore=shutil.ignore_patterns("catalog.sqlite*"))
+    (tmp_path / "link").symlink_to(copy, target_is_directory=True)
+    before, around = _tree(copy), sorted(p.name for p in tmp_path.iterdir())
+    for out in (
+        copy,
+        tmp_path / "DATA" / ".." / "DATA",
+        tmp_path / "link",
+        copy / "site",  # (new)
+        copy / "P001" / "site",  # (new, in a patient's folder)
+        tmp_path,
+    ):
+        line = _refused(capsys, ["dashboard", "--data", str(copy), "--out", str(out)])
+        assert f"--out {out} " in line and "data folder" in line
+    assert _tree(copy) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == around
+
+
+def test_building_again_keeps_what_the_user_added_and_does_not_count_it(tmp_path, capsys):
+    """The docs' round: build, add a note, build again into the same folder."""
+    from rehabdata.datasets.catalog import Catalog
+
+    copy = tmp_path / "DATA"  # (its own catalog, for the note)
+    write_demo_dataset(copy, patients=("P001",), sessions=1, seconds=12.0, lerobot=False)
+    site = tmp_path / "site"
+    first = _built(copy, site, capsys)
+    added = {
+        "csv/mine.csv": b"a,b\n1,2\n",
+        "my-report.html": b"<p>my report</p>",
+        ".DS_Store": b"\0\1",
+        "patients/letters/P001.txt": b"Dear Dr",
+    }
+    for rel, content in added.items():
+        (site / rel).parent.mkdir(parents=True, exist_ok=True)
+        (site / rel).write_bytes(content)
+    cat = Catalog(copy)
+    cat.add_note("P001", "reached further today", author="PT")
+    cat.close()
+    assert cli.main(["dashboard", "--data", str(copy), "--out", str(site)]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(first['pages'])} pages, {len(first['csv'])} CSV files in {site}" in out
+    assert "reached further today" in (site / "patients" / "P001.html").read_text()
+    for rel, content in added.items():
+        assert (site / rel).read_bytes() == content, rel
+    again = _built(copy, site, capsys)  # and again, the added files still not counted
+    assert again["csv"] == first["csv"] and again["pages"] == first["pages"]
+    assert all(rel not in again["csv"] + again["pages"] for rel in added)
+
+
+def test_building_again_refuses_what_stands_where_the_site_writes(data, tmp_path, capsys):
+    import shutil
+
+    site = tmp_path / "site"
+    _built(data, site, capsys)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "mine.csv").write_text("a,b\n")
+    (elsewhere / "page.html").write_text("<p>mine</p>")
+    sid = sorted(p.stem for p in (site / "sessions").iterdir())[0]
+
+    def edited(s: Path) -> str:
+        with open(s / "index.html", "a") as fh:
+            fh.write("<!-- my change -->")
+        return "index.html"
+
+    def moved_in(s: Path) -> str:  # a page the site writes, and had not written (the user's)
+        m = json.loads((s / "model.json").read_text())
+        del m["site_files"][f"sessions/{sid}.html"]
+        (s / "model.json").write_text(json.dumps(m))
+        (s / "sessions" / f"{sid}.html").write_text("<p>my page</p>")
+        return f"sessions/{sid}.html"
+
+    def linked_folder(s: Path) -> str:
+        shutil.rmtree(s / "csv")
+        (s / "csv").symlink_to(elsewhere, target_is_directory=True)
+        return "csv"
+
+    def linked_page(s: Path) -> str:
+        (s / "index.html").unlink()
+        (s / "index.html").symlink_to(elsewhere / "page.html")
+        return "index.html"
+
+    def folder_for_a_page(s: Path) -> str:
+        (s / "patients" / "P002.html").unlink()
+        (s / "patients" / "P002.html").mkdir()
+        (s / "patients" / "P002.html" / "draft.txt").write_text("mine")
+        return "patients/P002.html"
+
+    outside = _tree(elsewhere)
+    for change in (edited, moved_in, linked_folder, linked_page, folder_for_a_page):
+        out = tmp_path / change.__name__
+        shutil.copytree(site, out)
+        rel = change(out)
+        before = _tree(out)
+        line = _refused(capsys, ["dashboard", "--data", str(data), "--out", str(out)])
+        assert f"{out / rel} " in line and "choose a new folder" in line, (change, line)
+        assert _tree(out) == before, change
+        assert _tree(elsewhere) == outside, change
+
+
+def test_a_rebuild_removes_only_its_own_pages_of_sessions_gone(data, tmp_path):
+    model = D.collect(data)
+    site = tmp_path / "site"
+    D.write_site(model, site)
+    (site / "sessions" / "notes.txt").write_text("mine")
+    fewer = {
+        **model,
+        "patients": [p for p in model["patients"] if p["patient_id"] == "P001"],
+        "sessions": [s for s in model["sessions"] if s["patient_id"] == "P001"],
+    }
+    res = D.write_site(fewer, site)
+    gone = [s["session_id"] for s in model["sessions"] if s["patient_id"] != "P001"]
+    assert gone and not any((site / "sessions" / f"{sid}.html").exists() for sid in gone)
+    assert not (site / "patients" / "P002.html").exists()
+    assert (site / "sessions" / "notes.txt").read_text() == "mine"
+    assert res["pages"] == [rel for rel in D.site_files(fewer) if rel.endswith(".html")]
+
+
+def test_a_site_written_before_the_mark_is_built_again(data, tmp_path, capsys):
+    """A site from before model.json carried its mark: its own files by their names."""
+    site = tmp_path / "site"
+    _built(data, site, capsys)
+    m = json.loads((site / "model.json").read_text())
+    old = {k: m[k] for k in ("generated_utc", "data_dir", "index_report", "patients", "sessions")}
+    (site / "model.json").write_text(json.dumps(old))
+    (site / "csv" / "mine.csv").write_text("a,b\n")
+    res = _built(data, site, capsys)
+    assert "csv/mine.csv" not in res["csv"] and (site / "csv" / "mine.csv").read_text() == "a,b\n"
+    assert json.loads((site / "model.json").read_text())["format"] == D.SITE_FORMAT

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
@@ -175,6 +177,44 @@ def test_a_replay_never_writes_over_a_sessions_files(session, tmp_path, capsys):
     f.write_text("x")
     assert cli.main(["replay", str(f), "--save", str(tmp_path / "x.rrd")]) == 2
     assert f"{f}: a file, not a session folder" in capsys.readouterr().err
+
+
+def test_a_save_path_that_cannot_be_written_is_refused_before_replaying(session, tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    targets = [
+        Path("/proc/x.rrd"),  # a folder that takes no new file (even for root)
+        afile / "x.rrd",  # a file where the folder goes
+        tmp_path / "nodir" / "x.rrd",  # a folder that does not exist
+    ]
+    if os.geteuid() != 0:  # (root may write anywhere permissions are concerned)
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        targets.append(ro / "x.rrd")
+    before = sorted(tmp_path.rglob("*"))
+    for target in targets:
+        assert cli.main(["replay", str(session), "--save", str(target)]) == 2, target
+        err = capsys.readouterr().err  # (one line: refused before "replaying ..." is printed)
+        assert err.startswith("rehab: error:") and err.count("\n") == 1 and str(target) in err, err
+        assert not target.exists()
+    assert sorted(tmp_path.rglob("*")) == before  # nothing made, not even a probe file
+
+
+def test_an_existing_rrd_survives_every_failed_replay(session, tmp_path, capsys):
+    rrd = tmp_path / "keep.rrd"
+    rrd.write_bytes(b"an earlier replay")
+    bad = tmp_path / "P001" / "bad"
+    bad.mkdir(parents=True)
+    (bad / "session.mcap").write_bytes(b"\x89MCAP0\r\n garbage")
+    for sess in (tmp_path / "nope", bad):
+        assert cli.main(["replay", str(sess), "--save", str(rrd)]) == 2, sess
+        assert capsys.readouterr().err.startswith("rehab: error:")
+    assert rrd.read_bytes() == b"an earlier replay"
+    # a replay that works replaces it, and leaves nothing else beside it
+    assert cli.main(["replay", str(session), "--save", str(rrd)]) == 0
+    assert rrd.read_bytes() != b"an earlier replay" and row_counts(rrd)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["P001", "keep.rrd"]
 
 
 def test_blueprint_builds():

@@ -141,6 +141,75 @@ def test_record_refuses_a_plan_it_would_misread(tmp_path, capsys, text, extra, n
     assert not data.exists()  # nothing recorded, no folder made
 
 
+@pytest.mark.parametrize(
+    "prog,args",
+    [
+        ("rehab run", ["run", "--sim", "--seconds", "1"]),
+        ("rehab record", ["record", "--sim", "--patient", "P001", "--exercise", "centre_out",
+                          "--seconds", "1"]),
+        ("rehab link-test", ["link-test"]),
+        ("rehab bench estimator", ["bench", "estimator", "--seconds", "1"]),
+        # (the missing config stops the app before it serves, were --seed not refused first)
+        ("rehab app", ["app", "--sim", "--config", "/nonexistent/x.toml"]),
+    ],
+)  # fmt: skip
+@pytest.mark.parametrize("seed", ["-1", "1.5", "x"])
+def test_a_seed_is_a_whole_number_ge_0_refused_while_parsing(tmp_path, capsys, prog, args, seed):
+    data = tmp_path / "data"
+    if args[0] in ("record", "app"):
+        args = [*args, "--data", str(data)]
+    assert build_parser().parse_args([*args, "--seed", "7"]).seed == 7
+    with pytest.raises(SystemExit) as e:  # while parsing: nothing started, nothing made
+        main([*args, "--seed", seed])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err == f"{prog}: error: argument --seed: {seed} must be a whole number >= 0\n", err
+    assert list(tmp_path.iterdir()) == []
+
+
+def _unreadable_plan(kind: str, tmp_path: Path) -> Path:
+    if kind == "binary":
+        plan = tmp_path / "binary.toml"
+        plan.write_bytes(b"\x9b\xff\x00\xfe" + bytes(range(128, 256)))
+        return plan
+    if kind == "folder":
+        plan = tmp_path / "plan.toml"
+        plan.mkdir()
+        return plan
+    plan = Path("/proc/self/mem")  # opens, but reading from offset 0 is an I/O error (EIO)
+    if not plan.exists():
+        pytest.skip("no /proc/self/mem here")
+    return plan
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "--sim", "--seconds", "1"],
+        ["app", "--sim", "--patient", "P001"],
+        ["record", "--sim", "--patient", "P001"],
+    ],
+    ids=["run", "app", "record"],
+)
+@pytest.mark.parametrize(
+    "kind,needle",
+    [
+        ("binary", "binary.toml: not a text file (UTF-8)"),
+        ("unreadable", "/proc/self/mem: cannot be read: "),
+        ("folder", "plan.toml: a folder, not a plan file"),
+    ],
+)
+def test_a_plan_file_that_cannot_be_read_as_text_is_one_line(tmp_path, capsys, args, kind, needle):
+    plan = _unreadable_plan(kind, tmp_path)
+    data = tmp_path / "data"
+    before = sorted(tmp_path.iterdir())
+    extra = ["--data", str(data)] if args[0] in ("app", "record") else []
+    assert main([*args, *extra, "--plan", str(plan)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rehab: error:") and err.count("\n") == 1 and needle in err, err
+    assert sorted(tmp_path.iterdir()) == before and not data.exists()  # nothing made
+
+
 def test_a_one_block_plan_keeps_the_block_keys_a_plan_takes():
     from rehabdata.plan import plan_from_dict
     from rehabdata.session import plan_dict

@@ -59,6 +59,11 @@ def test_serial2r_defaults():
         ({"app": {"pin": ""}}, "app.pin"),  # an empty PIN would let anyone in
         ({"app": {"pin": "12 34"}}, "app.pin"),
         ({"app": {"pin": "0000"}}, None),
+        # a misspelt exercise would be a specialist's override that silently does nothing
+        ({"impedance": {"overrides": {"sqaure": {"1": {"stiffness": 400.0}}}}}, "sqaure"),
+        ({"impedance": {"overrides": {"none": {"1": {"stiffness": 400.0}}}}}, "unknown exercise"),
+        ({"impedance": {"overrides": {"square": {"1": {"stiffness": 400.0}}}}}, None),
+        ({"link": {"port": " "}}, "link.port is empty"),
     ],
 )
 def test_bad_values_name_the_key(data, needle):

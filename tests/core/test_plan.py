@@ -45,6 +45,18 @@ def test_missing_plan_file(tmp_path):
         load_plan(tmp_path / "nope.toml")
 
 
+def test_a_plan_file_that_is_not_text_or_cannot_be_read_is_a_plan_error(tmp_path):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\x9b\xff\x00\xfe")
+    with pytest.raises(PlanError, match=r"binary\.toml: not a text file \(UTF-8\)$"):
+        load_plan(binary)
+    with pytest.raises(PlanError, match=r"a folder, not a plan file$"):
+        load_plan(tmp_path)
+    if Path("/proc/self/mem").exists():  # opens, but reading it from offset 0 is EIO
+        with pytest.raises(PlanError, match=r"^/proc/self/mem: cannot be read: "):
+            load_plan("/proc/self/mem")
+
+
 @pytest.mark.parametrize("exercise", ["free", "centre_out"])
 def test_an_exercise_without_a_level_gets_one_level_on_every_path(exercise):
     """`rehab run --exercise`, `rehab record --exercise` and a one-block plan file without a

@@ -85,6 +85,8 @@ def test_cli_index_and_list(tmp_path, capsys):
     assert main(["catalog", "list", "--data", str(tmp_path), "--patient", "P001", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["sessions"][0]["patient_id"] == "P001"
+    assert main(["catalog", "list", "--data", str(tmp_path), "--patient", "P002"]) == 2
+    assert "patient 'P002' is not in the catalog" in capsys.readouterr().err
     folder = tmp_path / "P001" / "20260101T100000-abcdef"
     assert main(["analyze", str(folder), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -125,6 +127,12 @@ def test_a_mistyped_or_broken_catalog_is_one_line_and_nothing_is_created(tmp_pat
         (["progress", "--patient", "P001", "--data", str(missing)], "no such data folder"),
         (["catalog", "list", "--data", str(garbage)], "not a catalog"),
         (["catalog", "list", "--data", str(folder_db)], "not a catalog"),
+        (["catalog", "list", "--catalog", str(missing)], "no such catalog"),
+        (["catalog", "list", "--catalog", str(missing / "c.sqlite")], "no such catalog"),
+        (
+            ["catalog", "note", str(tmp_path), "P1", "x", "--catalog", str(missing)],
+            "no such catalog",
+        ),
         (["catalog", "list", "--catalog", "nosuchdb://x/y"], "cannot open this catalog"),
         (["catalog", "list", "--catalog", "postgresql://u@h/db"], "driver is not installed"),
     ]
@@ -161,3 +169,57 @@ def test_cli_note_adds_a_note_the_catalog_keeps_and_refuses_bad_ones_in_one_line
         assert err.startswith("rehab: error:") and err.count("\n") == 1, (a, err)
         assert needle in err, (a, err)
     assert len(Catalog(tmp_path).notes("P001")) == 1 and Catalog(tmp_path).notes("P002") == []
+
+
+def test_a_copied_session_is_refused_and_the_original_entry_kept(tmp_path, capsys):
+    import shutil
+
+    _write(tmp_path, "P001", 0)
+    sid = "20260101T100000-abcdef"
+    orig = tmp_path / "P001" / sid
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    capsys.readouterr()
+    before = Catalog(tmp_path).session(sid)
+    trials_before = Catalog(tmp_path).trials(sid)
+    # a copy of the folder, under another name, in the same data folder: the same session id
+    shutil.copytree(orig, tmp_path / "P001" / f"{sid}-copy")
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["indexed"] == [] and len(r["failed"]) == 1, r
+    assert f"session id '{sid}'" in r["failed"][0]["error"]
+    assert str(orig) in r["failed"][0]["error"]
+    # analyze of a copy elsewhere, stored into this data folder: refused in one line
+    other = tmp_path.parent / f"{tmp_path.name}-other" / "P001" / sid
+    shutil.copytree(orig, other)
+    assert main(["analyze", str(other), "--data", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "already in the catalog for" in err, err
+    assert main(["analyze", str(orig), "--data", str(tmp_path / "nope")]) == 2
+    assert "no such data folder" in capsys.readouterr().err
+    assert not (tmp_path / "nope").exists()
+    cat = Catalog(tmp_path)
+    same = json.dumps  # (NaN == NaN in its text)
+    assert same(cat.session(sid)) == same(before) and same(cat.trials(sid)) == same(trials_before)
+
+
+def test_analyze_says_when_the_recording_is_truncated_or_empty(tmp_path, capsys):
+    _write(tmp_path, "P001", 0)
+    folder = tmp_path / "P001" / "20260101T100000-abcdef"
+    mcap = folder / "session.mcap"
+    data = mcap.read_bytes()
+    assert main(["analyze", str(folder), "--json", "--no-store"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert full["complete"] is True
+    mcap.write_bytes(data[: len(data) * 2 // 3])  # a recording cut short: no summary section
+    assert main(["analyze", str(folder), "--json", "--no-store"]) == 0
+    out, err = capsys.readouterr()
+    cut = json.loads(out)
+    assert cut["complete"] is False and 0 < len(cut["trials"]) < len(full["trials"])
+    assert err.startswith("rehab: warning:") and err.count("\n") == 1 and "truncated" in err
+    mcap.write_bytes(b"")
+    assert not (folder / "lerobot").exists()  # (_write makes none: nothing else to read)
+    assert main(["analyze", str(folder), "--json", "--no-store"]) == 0  # (no trials: analysed)
+    out, err = capsys.readouterr()
+    assert json.loads(out)["trials"] == [] and json.loads(out)["complete"] is False
+    assert err.startswith("rehab: warning:") and err.count("\n") == 1, err
+    assert "no frames could be read" in err

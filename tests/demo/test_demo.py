@@ -125,13 +125,11 @@ def test_prepare_out_rules(tmp_path):
 
 @pytest.fixture(scope="module")
 def small_demo(tmp_path_factory):
-    """One tiny session's demo run (no replay, no dashboard), to copy per test."""
+    """One tiny session's demo run (with its dashboard, no replay), to copy per test."""
     from rehabdata.demo import run_demo
 
     out = tmp_path_factory.mktemp("small") / "demo-data"
-    r = run_demo(
-        out, patients=1, weeks=1, per_week=1, jobs=1, tiny=True, replay=False, dashboard=False
-    )
+    r = run_demo(out, patients=1, weeks=1, per_week=1, jobs=1, tiny=True, replay=False)
     assert r["ok"], r
     return out
 
@@ -188,6 +186,96 @@ def test_force_refuses_a_folder_holding_what_the_demo_did_not_write(small_demo, 
     shutil.copytree(small_demo, clean)
     prepare_out(clean, force=True)
     assert clean.is_dir() and not any(clean.iterdir())
+
+
+def test_force_refuses_a_user_file_among_the_demos_own_and_removes_nothing(small_demo, tmp_path):
+    """In the demo's site, in a session's LeRobot dataset, hidden in a session folder: the
+    command stops with one line naming the file, and every file is as it was."""
+    import shutil
+
+    (sid,) = [p.name for p in (small_demo / "P001").iterdir()]
+    session = f"P001/{sid}"
+    for rel in (
+        "site/my-report.html",
+        f"{session}/lerobot/mine.txt",
+        f"{session}/.therapist-notes.txt",
+    ):
+        out = tmp_path / rel.replace("/", "-")
+        shutil.copytree(small_demo, out)
+        (out / rel).write_text("the user's, not the demo's")
+        before = _tree(out)
+        res = _rehab(
+            "demo", "--patients", "1", "--weeks", "1", "--sessions-per-week", "1", "--tiny",
+            "--no-replay", "--force", "--out", str(out), timeout=120,
+        )  # fmt: skip
+        assert res.returncode == 2, res.stderr
+        msg = res.stderr.strip().splitlines()
+        assert len(msg) == 1 and msg[0].startswith("rehab: error: "), res.stderr
+        assert f"holds {rel}, not written by the earlier demo" in msg[0]
+        assert _tree(out) == before, rel
+
+
+def test_force_takes_only_what_the_recorder_and_the_dashboard_wrote(small_demo, tmp_path):
+    import json as _json
+    import shutil
+
+    (sid,) = [p.name for p in (small_demo / "P001").iterdir()]
+    session = small_demo / "P001" / sid
+    elsewhere = tmp_path / "elsewhere.txt"
+    elsewhere.write_text("mine")
+
+    def add(rel: str, named: str | None = None):
+        def change(out: Path) -> str:
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            (out / rel).write_text("mine")
+            return named or rel
+
+        change.__name__ = rel
+        return change
+
+    def edited_page(out: Path) -> str:
+        with open(out / "site" / "index.html", "a") as fh:
+            fh.write("<!-- my change -->")
+        return "site/index.html"
+
+    def empty_folder(out: Path) -> str:
+        (out / "site" / "drafts").mkdir()
+        return "site/drafts"
+
+    def linked(out: Path) -> str:
+        (out / "P001" / sid / "lerobot" / "meta" / "notes.txt").symlink_to(elsewhere)
+        return f"P001/{sid}/lerobot/meta/notes.txt"
+
+    for change in (
+        add("site/csv/mine.csv"),
+        add(f"P001/{sid}/lerobot/meta/notes.md"),
+        add(f"P001/{sid}/lerobot/data/chunk-000/file-000.parquet.bak"),
+        add(f"P001/{sid}/lerobot/videos/clip.mp4", named=f"P001/{sid}/lerobot/videos"),
+        edited_page,
+        empty_folder,
+        linked,
+    ):
+        out = tmp_path / "case"
+        shutil.copytree(small_demo, out, symlinks=True)
+        rel = change(out)
+        before = _tree(out)
+        with pytest.raises(DemoError, match=f"holds {rel}(,| and)"):
+            prepare_out(out, force=True)
+        assert _tree(out) == before and elsewhere.read_text() == "mine", change.__name__
+        assert (out / rel).exists() or (out / rel).is_symlink()
+        shutil.rmtree(out)
+    # what the recorder leaves when cut off (an atomic write's temporary) is the demo's, and so
+    # is a site written before the dashboard marked its sites
+    out = tmp_path / "theirs"
+    shutil.copytree(small_demo, out)
+    (out / "P001" / sid / "lerobot" / "meta" / ".info.json.tmp").write_text("{}")
+    (out / "P001" / sid / ".manifest.json.tmp").write_text("{}")
+    m = _json.loads((out / "site" / "model.json").read_text())
+    old = {k: m[k] for k in ("generated_utc", "data_dir", "index_report", "patients", "sessions")}
+    (out / "site" / "model.json").write_text(_json.dumps(old))
+    prepare_out(out, force=True)
+    assert out.is_dir() and not any(out.iterdir())
+    assert session.is_dir()  # (the fixture's own, untouched)
 
 
 def test_jobs_are_bounded_by_the_cpus(tmp_path, monkeypatch, capsys):

@@ -75,3 +75,46 @@ def test_bad_manifests(tmp_path):
     )
     with pytest.raises(ManifestError, match="format version"):
         read_manifest(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        ({"status": None}, "status must be a string"),
+        ({"status": "done"}, "status 'done' is none of recording, complete"),
+        ({"counts": "12 frames"}, "counts must be an object"),
+        ({"files": []}, "files must be an object"),
+        ({"session_id": 5}, "session_id must be a string"),
+        ({"started_utc": 3}, "started_utc must be a string or null"),
+        ({"plan": None}, "plan must be an object"),
+        ({"counts": ...}, "no 'counts'"),
+    ],
+)
+def test_a_manifest_with_a_missing_or_mistyped_field_is_one_line_and_stays_as_it_is(
+    tmp_path, capsys, change, needle
+):
+    from rehabdata.cli import main
+
+    m = new_manifest("s1", "P001", Config())
+    for k, v in change.items():
+        if v is ...:
+            del m[k]
+        else:
+            m[k] = v
+    text = json.dumps(m)
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(ManifestError, match="not a valid session manifest") as e:
+        read_manifest(tmp_path)
+    assert needle in str(e.value)
+    for cmd in (["info", str(tmp_path)], ["recover", str(tmp_path)]):
+        assert main(cmd) == 2, cmd
+        err = capsys.readouterr().err
+        assert err.startswith("rehab: error:") and err.count("\n") == 1 and needle in err, err
+    assert (tmp_path / "manifest.json").read_text() == text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
+
+
+def test_a_file_given_for_the_session_folder_is_named_as_such(tmp_path):
+    (tmp_path / "session.mcap").write_bytes(b"x")
+    with pytest.raises(ManifestError, match="a file; give the session folder"):
+        read_manifest(tmp_path / "session.mcap")
