@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -44,6 +45,15 @@ TREND_METRICS = (*SCORED, "score")
 WORSE = {**{k: s for k, (_, s) in SCORED.items()}, "score": +1}
 
 
+def _spearman(x, y) -> tuple[float, float]:
+    """Spearman's rho and its p-value; NaN for a constant series (no trend to rank), without
+    scipy's ConstantInputWarning on stderr (the figures say it: NaN, no trend)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", stats.ConstantInputWarning)
+        r = stats.spearmanr(x, y)
+    return float(r[0]), float(r[1])
+
+
 def theil_sen(y) -> tuple[float, float]:
     """Theil-Sen slope per step and Spearman rho of ``y`` against 0..n-1 (nan below 3 points)."""
     y = np.asarray(y, float)
@@ -52,7 +62,7 @@ def theil_sen(y) -> tuple[float, float]:
     if ok.sum() < 3:
         return float("nan"), float("nan")
     slope = stats.theilslopes(y[ok], x[ok])[0]
-    return float(slope), float(stats.spearmanr(x[ok], y[ok])[0])
+    return float(slope), _spearman(x[ok], y[ok])[0]
 
 
 def sem_split_half(a, b) -> float:
@@ -187,7 +197,7 @@ def progress_from_tables(
         pv = float("nan")
         if np.isfinite(y).sum() >= 3:
             ok = np.isfinite(y)
-            pv = float(stats.spearmanr(np.arange(y.size)[ok], y[ok])[1])
+            pv = _spearman(np.arange(y.size)[ok], y[ok])[1]
         sem, mdc = session_mdc(y, (within_se or {}).get(k), halves.get(k))
         fin = y[np.isfinite(y)]
         first = float(fin[0]) if fin.size else float("nan")
@@ -257,7 +267,7 @@ def progress_from_tables(
     if np.isfinite(lv).sum() >= 3 and np.nanstd(lv) > 0:
         slope, rho = theil_sen(lv)
         ok = np.isfinite(lv)
-        pv = float(stats.spearmanr(np.arange(lv.size)[ok], lv[ok])[1])
+        pv = _spearman(np.arange(lv.size)[ok], lv[ok])[1]
         if slope > 0 and rho > 0.5 and pv < 0.05:
             alerts.append(
                 {

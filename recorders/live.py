@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rehabdata.errors import first_line
+
 
 class _SafeLive:
     """Forward batches to the view; the first error disables it (the recording goes on)."""
@@ -24,7 +26,7 @@ class _SafeLive:
         try:
             self.view.log_frames(frames)
         except Exception as e:  # noqa: BLE001 - a viewer problem must not stop recording
-            sys.stderr.write(f"rehab: live view stopped: {e}\n")
+            sys.stderr.write(f"rehab: live view stopped: {first_line(e)}\n")
             self.view = None
 
     def log_events(self, events: list[dict[str, Any]]) -> None:
@@ -33,7 +35,7 @@ class _SafeLive:
         try:
             self.view.log_events(events)
         except Exception as e:  # noqa: BLE001
-            sys.stderr.write(f"rehab: live view stopped: {e}\n")
+            sys.stderr.write(f"rehab: live view stopped: {first_line(e)}\n")
             self.view = None
 
 
@@ -44,5 +46,5 @@ def make_live_view(cfg: Any, *, save: str | Path | None = None, spawn: bool = Tr
 
         return _SafeLive(LiveView(cfg, spawn=spawn and save is None, save=save))
     except Exception as e:  # noqa: BLE001
-        sys.stderr.write(f"rehab: no live view: {e}\n")
+        sys.stderr.write(f"rehab: no live view: {first_line(e)}\n")
         return None

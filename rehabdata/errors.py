@@ -24,3 +24,12 @@ class KinematicsError(RehabError):
 
 class UnreachableError(KinematicsError, UserError):
     """A handle position lies outside the robot's reachable workspace or limits."""
+
+
+def first_line(e: BaseException) -> str:
+    """An exception's message cut to its first non-empty line (a library's error may run to a
+    dozen lines of advice; the user gets one), or its type's name when it has none."""
+    for line in str(e).splitlines():
+        if line.strip():
+            return line.strip()
+    return type(e).__name__

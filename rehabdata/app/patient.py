@@ -153,8 +153,12 @@ def save_preset(
 
 
 def read_plan_text(data_dir: str | Path, patient: str) -> str | None:
+    """The patient's ``plan.toml`` as text (None when there is none); a file that cannot be
+    read as text is a one-line PlanError (:func:`rehabdata.plan.read_plan_file`)."""
+    from rehabdata.plan import read_plan_file
+
     path = patient_dir(data_dir, patient) / PLAN_NAME
-    return path.read_text(encoding="utf-8") if path.exists() else None
+    return read_plan_file(path) if path.exists() else None
 
 
 def save_plan_text(data_dir: str | Path, patient: str, text: str, who: str = "specialist") -> Path:

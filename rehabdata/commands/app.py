@@ -43,6 +43,15 @@ def _app(args: argparse.Namespace) -> dict:
         backend, host=args.host, port=args.port, pin=backend.cfg.app.pin,
         rate_hz=backend.cfg.app.state_rate_hz,
     )  # fmt: skip
+    # Ctrl-C and SIGTERM end the app cleanly from the moment its address is out (a signal
+    # before the handlers were in place would end it as interrupted, its session unclosed)
+    done = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        done.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     url = server.start()
     print(f"rehab app for {args.patient}: open {url}", file=sys.stderr, flush=True)
     if server.priority_refused:
@@ -57,13 +66,6 @@ def _app(args: argparse.Namespace) -> dict:
         # control loop's CPU (a browser already running opens a tab where it runs)
         if not webbrowser.open(url):
             print("  could not start a browser: open the URL above", file=sys.stderr)
-    done = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        done.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     try:
         while not done.wait(0.5):
             if args.exit_after_session and backend.sessions and backend.session is None:

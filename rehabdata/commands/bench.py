@@ -169,8 +169,8 @@ def step_costs(noise: JointNoise, dt: float, angle: np.ndarray, tan: np.ndarray)
 
 
 def _estimator(args: argparse.Namespace) -> dict[str, Any]:
-    if not 1.0 <= args.seconds <= 3600.0:  # (NaN fails too)
-        raise UserError(f"--seconds {args.seconds:g}: must be in [1, 3600]")
+    if not 2.0 <= args.seconds <= 3600.0:  # (NaN fails too; the score starts after 1 s)
+        raise UserError(f"--seconds {args.seconds:g}: must be in [2, 3600]")
     return score_estimator(load_config(args.config), seconds=args.seconds, seed=args.seed)
 
 

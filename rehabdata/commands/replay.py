@@ -9,6 +9,7 @@ import tempfile
 from pathlib import Path
 
 from rehabdata.cli import add_json
+from rehabdata.errors import first_line
 
 
 def _check_writable(save: Path) -> None:
@@ -52,7 +53,9 @@ def _replay(args: argparse.Namespace) -> dict:
         try:
             return replay(data, spawn=True)
         except Exception as e:  # the viewer binary missing or failing to start
-            raise ReplayError(f"cannot start the Rerun viewer ({e}); use --save FILE.rrd") from None
+            raise ReplayError(
+                f"cannot start the Rerun viewer ({first_line(e)}); use --save FILE.rrd"
+            ) from None
     return replay(data, save=args.save)
 
 

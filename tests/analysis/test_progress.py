@@ -117,3 +117,15 @@ def test_rising_assistance_follows_the_help_not_the_level_number(tmp_path):
         # the level number moves the other way
         lvl = [s["mean_assist_level"] for s in sessions]
         assert (lvl[0] < lvl[-1]) is not alert
+
+
+def test_a_constant_measure_is_no_trend_and_no_warning_on_stderr():
+    import warnings
+
+    from scipy import stats
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        slope, rho = pg.theil_sen([2.0, 2.0, 2.0, 2.0])
+    assert slope == 0.0 and math.isnan(rho)
+    assert not [w for w in caught if issubclass(w.category, stats.ConstantInputWarning)]

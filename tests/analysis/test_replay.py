@@ -300,3 +300,23 @@ def test_a_lerobot_dataset_keeps_each_trials_channel_width(tmp_path):
             if e.kind == "TRIAL_START"
         }
         assert starts == {k: {trials[1]: 0.03, trials[2]: 0.0}.get(k) for k in kept}, root
+
+
+def test_a_viewer_that_will_not_start_is_one_line_of_error(session, monkeypatch, capsys):
+    """rerun's own message runs to a dozen lines (install advice, the whole PATH)."""
+
+    def no_viewer(data, **kw):
+        assert kw.get("spawn") is True
+        raise RuntimeError(
+            "Failed to find Rerun Viewer executable in PATH.\n\nIn order to spawn a viewer, "
+            "install it with pip install rerun-sdk\n...\nPATH=/usr/bin:/bin\n"
+        )
+
+    monkeypatch.setattr(R, "replay", no_viewer)
+    assert cli.main(["replay", str(session)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1] == (
+        "rehab: error: cannot start the Rerun viewer (Failed to find Rerun Viewer executable in "
+        "PATH.); use --save FILE.rrd"
+    )
+    assert len(err) == 2 and err[0].startswith("replaying ")  # (the progress line before it)

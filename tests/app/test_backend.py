@@ -454,3 +454,14 @@ def test_stop_while_a_session_starts_means_it_never_pushes(tmp_path):
     b.close()
     assert b.session is None and not b.starting and time.monotonic() - t0 < 25
     assert [x for x in b.last["torque_log"] if x[3] and (x[1] or x[2])] == []
+
+
+def test_a_patients_plan_file_that_is_not_text_is_one_line(tmp_path):
+    from rehabdata.plan import PlanError
+
+    (tmp_path / "P001").mkdir()
+    (tmp_path / "P001" / pfiles.PLAN_NAME).write_bytes(bytes(range(128, 256)))
+    with pytest.raises(PlanError) as e:
+        pfiles.read_plan_text(tmp_path, "P001")
+    assert str(e.value).endswith("plan.toml: not a text file (UTF-8)")
+    assert pfiles.read_plan_text(tmp_path, "P002") is None

@@ -86,6 +86,7 @@ def test_workspace_json_is_one_object():
         (["config", "check", "/nonexistent/x.toml"], "no such config file"),
         (["bench", "estimator", "--seconds", "nan"], "--seconds nan"),
         (["bench", "estimator", "--seconds", "0"], "--seconds 0"),
+        (["bench", "estimator", "--seconds", "1"], "--seconds 1: must be in [2, 3600]"),
         (["dashboard", "--data", ".", "--serve", "--port", "99999"], "--port 99999"),
     ],
 )
