@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
-import hashlib
 import html
 import io
 import json
@@ -1077,22 +1076,21 @@ def site_files(model: Mapping[str, Any]) -> list[str]:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
+    from rehabdata.recorders.manifest import sha256_file
+
+    return sha256_file(path)
 
 
-def _entries(root: Path, rel: str = "") -> Iterable[tuple[str, os.DirEntry]]:
-    """Everything under ``root`` (relative POSIX path, entry), sorted; links are not followed."""
+def walk_tree(root: Path, rel: str = "") -> Iterable[tuple[str, os.DirEntry]]:
+    """Everything under ``root`` (relative POSIX path, entry), sorted; links are not followed
+    (what may be removed or written over is judged by its own entry, never a link's target)."""
     with os.scandir(root / rel if rel else root) as it:
         entries = sorted(it, key=lambda e: e.name)
     for e in entries:
         r = f"{rel}/{e.name}" if rel else e.name
         yield r, e
         if e.is_dir(follow_symlinks=False):
-            yield from _entries(root, r)
+            yield from walk_tree(root, r)
 
 
 def site_record(out: str | Path) -> dict[str, str | None] | None:
@@ -1116,12 +1114,12 @@ def site_record(out: str | Path) -> dict[str, str | None] | None:
         ):
             return None
         record = {k: v for k, v in files.items() if _SITE_NAME.fullmatch(k)}
-    elif set(m) == _LEGACY_KEYS:  # an older site: its files are the ones under the site's names
-        record = {
-            rel: None
-            for rel, e in _entries(out)
-            if e.is_file(follow_symlinks=False) and _SITE_NAME.fullmatch(rel)
-        }
+    elif set(m) == _LEGACY_KEYS:  # an older site: the files its own model names
+        try:
+            named = site_files(m)
+        except (DashboardError, KeyError, TypeError):
+            return None
+        record = {rel: None for rel in named if (out / rel).is_file()}
     else:
         return None
     record[MODEL_NAME] = None
@@ -1134,7 +1132,7 @@ def foreign_entries(out: str | Path, record: Mapping[str, str | None] | None) ->
     out = Path(out)
     record = record or {}
     foreign = []
-    for rel, e in _entries(out):
+    for rel, e in walk_tree(out):
         if rel == f".{MODEL_NAME}.tmp" and e.is_file(follow_symlinks=False):
             continue  # (left by a build cut off while writing its mark; replaced by the next)
         if e.is_symlink():
@@ -1217,9 +1215,9 @@ def check_out(
 
 def _write_json(path: Path, obj: Any) -> None:
     """Write JSON through a temporary file, so a site never holds half a ``model.json``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, default=str), encoding="utf-8")
-    os.replace(tmp, path)
+    from rehabdata.recorders.lerobot_writer import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(obj, default=str).encode("utf-8"))
 
 
 def write_site(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -273,7 +274,7 @@ class Catalog:
             if db.get(Patient, patient) is None:
                 db.add(Patient(patient_id=patient, created_at=_now()))
             same = db.get(SessionRow, sid)
-            if same is not None and same.path != str(folder) and _is_session(same.path):
+            if same is not None and not same_folder(same.path, folder) and _is_session(same.path):
                 raise DuplicateSessionError(
                     f"session id {sid!r} of {folder} is already in the catalog for {same.path}"
                 )
@@ -603,6 +604,14 @@ def _assistance(
             SessionRow.patient_id == patient_id
         )
     return {sid: float(v) for sid, v in db.execute(q) if v is not None}
+
+
+def same_folder(a: str | Path, b: str | Path) -> bool:
+    """``a`` and ``b`` name one folder (spelt relative or absolute, through a link or not)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # (one is gone)
+        return Path(a).resolve() == Path(b).resolve()
 
 
 def _is_session(path: str) -> bool:

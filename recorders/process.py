@@ -89,8 +89,6 @@ def recorder_main(
     from .live import make_live_view
     from .session_writer import SessionWriter
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop stops on Ctrl-C; we close after
     orphaned = threading.Event()
     rt.watch_parent(orphaned.set)
     opts = options or {}
@@ -107,6 +105,8 @@ def recorder_main(
         fsync=opts.get("fsync", True),
     )
     live = make_live_view(cfg) if opts.get("live") else None
+    if threading.current_thread() is threading.main_thread():  # (the viewer keeps Ctrl-C)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop stops on Ctrl-C; we close after
     tap = None
     if tap_queue is not None:
         from .app_tap import AppTap
@@ -137,7 +137,9 @@ def recorder_main(
         writer.ring_overflows = shm.frames.overflows
         if tap is not None:
             tap.flush()
-        status = "complete" if phase == int(LoopPhase.STOPPED) else "interrupted"
+        # a loop stopped because no one started us any more did not end as planned
+        stopped = phase == int(LoopPhase.STOPPED) and not orphaned.is_set()
+        status = "complete" if stopped else "interrupted"
         writer.close(
             status,
             ring={"overflows": shm.frames.overflows, "tick_gaps": ticks[1]},

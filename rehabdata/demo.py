@@ -350,19 +350,6 @@ def _demo_record(out: Path) -> dict[str, Any]:
     return {"sessions": sessions, "files": files}
 
 
-def _walk(root: Path, rel: str = "") -> list[tuple[str, os.DirEntry]]:
-    """Everything under ``root``: (path relative to it, entry), sorted; links are not followed."""
-    with os.scandir(root / rel if rel else root) as it:
-        entries = sorted(it, key=lambda e: e.name)
-    out = []
-    for e in entries:
-        r = f"{rel}/{e.name}" if rel else e.name
-        out.append((r, e))
-        if e.is_dir(follow_symlinks=False):
-            out += _walk(root, r)
-    return out
-
-
 def _recorder_wrote(rel: str, entry: os.DirEntry) -> bool:
     """``rel`` (a path in a session folder) is a file or folder the recorder writes."""
     if entry.is_symlink():
@@ -382,7 +369,7 @@ def _not_demo(out: Path, record: dict[str, Any]) -> list[str]:
     session folders holding only what the recorder writes (:data:`SESSION_FILES`), its files
     (:data:`DEMO_FILES`) and its dashboard site holding only the site's own files, unchanged
     (by the site's mark, ``site/model.json``). Links are never the demo's."""
-    from rehabdata.analysis.dashboard import foreign_entries, site_record
+    from rehabdata.analysis.dashboard import foreign_entries, site_record, walk_tree
 
     sessions: set[str] = record["sessions"]
     patients = {s.split("/", 1)[0] for s in sessions}
@@ -403,7 +390,7 @@ def _not_demo(out: Path, record: dict[str, Any]) -> list[str]:
                     continue
                 # in a session folder: what the recorder writes; a recovery's backup, a replay,
                 # a note (hidden or not) put there, in the LeRobot dataset too, is not the demo's
-                foreign += [f"{rel}/{r}" for r, e in _walk(sub) if not _recorder_wrote(r, e)]
+                foreign += [f"{rel}/{r}" for r, e in walk_tree(sub) if not _recorder_wrote(r, e)]
         else:
             foreign.append(name)
     return foreign

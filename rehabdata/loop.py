@@ -1285,6 +1285,19 @@ def build_loop(spec: LoopSpec, shm: LoopShm, board: Any = None) -> ControlLoop:
     )
 
 
+def stop_on_signals(loop: ControlLoop) -> None:
+    """SIGTERM, SIGINT and the end of the process that started this one (killed, say:
+    :func:`rehabdata.rt.watch_parent`) stop ``loop`` after its current tick, with zero torque:
+    a control process's handlers (call from its main thread)."""
+
+    def on_signal(signum: int, frame: Any) -> None:
+        loop.request_stop(f"signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    rt.watch_parent(rt.sigterm_self)
+
+
 def _child_main(spec: LoopSpec, conn: Any) -> None:
     """Entry point of the control process."""
     shm = LoopShm.attach(spec.shm_name)
@@ -1292,13 +1305,7 @@ def _child_main(spec: LoopSpec, conn: Any) -> None:
     code = 0
     try:
         loop = build_loop(spec, shm)
-
-        def on_signal(signum: int, frame: Any) -> None:
-            loop.request_stop(f"signal {signal.Signals(signum).name}")
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
-        rt.watch_parent(rt.sigterm_self)  # the process that started us killed: stop, torque 0
+        stop_on_signals(loop)
         res = loop.run(realtime=spec.realtime, rt_kwargs=spec.rt_kwargs)
         code = 1 if res.error else 0
         if res.error:

@@ -335,8 +335,17 @@ def watch_parent(action: Any) -> bool:
         parent.join()  # returns once the parent process has ended
         action()
 
-    threading.Thread(target=watch, name="rehab-parent-watch", daemon=True).start()
+    # a small stack: the control process locks its memory (mlockall), this thread's with it
+    old = threading.stack_size(WATCH_STACK_BYTES)
+    try:
+        threading.Thread(target=watch, name="rehab-parent-watch", daemon=True).start()
+    finally:
+        threading.stack_size(old)
     return True
+
+
+#: the stack of :func:`watch_parent`'s thread (it only waits: the default is 8 MiB)
+WATCH_STACK_BYTES = 256 << 10
 
 
 def sigterm_self() -> None:

@@ -8,6 +8,7 @@ process (a simulator run or synthetic data) through the real writers; :func:`run
 from __future__ import annotations
 
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -263,14 +264,19 @@ def sim_control_loop(
     return loop, emu
 
 
+#: how long the recorder may go on after the control process has ended before it is told to
+#: close (it drains what the loop sent well within this; a loop that died sends no more)
+LOOP_GONE_S = 2.0
+
+
 def _sim_control_main(
     shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, patient: Any = None
 ) -> None:
     """The control process of a simulated session (:func:`sim_control_loop`), frames into the
     shared-memory ring for the recorder process."""
-    from rehabdata import rt
     from rehabdata.config import config_from_dict
     from rehabdata.drivers.patient import VirtualPatient
+    from rehabdata.loop import stop_on_signals
     from rehabdata.plan import PlanRunner, plan_from_dict
     from rehabdata.ring import LoopPhase, LoopShm
 
@@ -284,13 +290,7 @@ def _sim_control_main(
             cfg, runner, vp, shm, seed=seed, realtime=realtime,
             controller=lambda sim: SimSessionController(runner, vp, sim, shm, not realtime),
         )  # fmt: skip
-
-        def on_signal(signum: int, frame: Any) -> None:
-            loop.request_stop(f"signal {signal.Signals(signum).name}")
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
-        rt.watch_parent(rt.sigterm_self)  # `rehab record` killed: the loop stops, torque 0
+        stop_on_signals(loop)  # (`rehab record` killed too: the loop stops, torque 0)
         res = loop.run(realtime=realtime)
         if res.error:
             shm.set_error(str(res.error))
@@ -327,9 +327,14 @@ def run_session(
     import multiprocessing as mp
 
     from rehabdata.config import Config
-    from rehabdata.recorders.manifest import finish_manifest, new_session_id, read_manifest
+    from rehabdata.recorders.manifest import (
+        finish_manifest,
+        new_session_id,
+        read_manifest,
+        write_manifest,
+    )
     from rehabdata.recorders.process import recorder_main
-    from rehabdata.ring import LoopShm
+    from rehabdata.ring import STOP, LoopShm
 
     cfg = cfg or Config()
     plan = dict(plan or {})
@@ -338,48 +343,73 @@ def run_session(
     folder.parent.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
     shm = LoopShm.create(int(cfg.control.ring_frames))
-    interrupted = False
+    stop = ctx.Event()  # the recorder closes once the rings are empty
+    # Ctrl-C and SIGTERM (rehabdata.cli) stop the loop and let the recorder close the session;
+    # a second one leaves at once (the processes then close on their own: rt.watch_parent)
+    signals = [0]
+
+    def on_signal(signum: int, frame: Any) -> None:
+        signals[0] += 1
+        if signals[0] > 1:
+            raise KeyboardInterrupt
+
+    prev = {}
+    if threading.current_thread() is threading.main_thread():
+        prev = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    feeder = None
     try:
         rec = ctx.Process(
             target=recorder_main,
-            args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options or {}),
+            args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options or {}, stop),
             name="rehab-recorder",
         )
         rec.start()
         while not (folder / "manifest.json").exists() and rec.is_alive():
             time.sleep(0.01)
-        feeder = ctx.Process(
-            target=_sim_control_main,
-            args=(shm.name, cfg.to_dict(), plan, seed, realtime, patient),
-            name="rehab-control",
-        )
-        feeder.start()
-        while feeder.is_alive() or rec.is_alive():
-            try:
-                if progress is not None:
-                    progress(int(shm.status["tick"]))
-                if not rec.is_alive() and feeder.is_alive():
-                    shm.request_stop()  # no recorder: stop the robot
-                time.sleep(0.05)
-            except KeyboardInterrupt:  # Ctrl-C or SIGTERM (rehabdata.cli): stop, then close
-                if interrupted:
-                    raise  # a second time: leave now (the processes close on their own)
-                interrupted = True
+        if not signals[0]:
+            feeder = ctx.Process(
+                target=_sim_control_main,
+                args=(shm.name, cfg.to_dict(), plan, seed, realtime, patient),
+                name="rehab-control",
+            )
+            feeder.start()
+        else:
+            stop.set()  # stopped before the loop started: the recorder closes the session
+        gone_at = None
+        while (feeder is not None and feeder.is_alive()) or rec.is_alive():
+            if signals[0] and not shm.control[STOP]:
                 shm.request_stop()
-        feeder.join()
+            if progress is not None:
+                progress(int(shm.status["tick"]))
+            if feeder is not None and feeder.is_alive() and not rec.is_alive():
+                shm.request_stop()  # no recorder: stop the robot
+            if (feeder is None or not feeder.is_alive()) and rec.is_alive():
+                gone_at = gone_at or time.monotonic()  # the loop has ended, or died:
+                if time.monotonic() - gone_at > LOOP_GONE_S:  # what it sent is drained by now
+                    stop.set()
+            time.sleep(0.05)
+        if feeder is not None:
+            feeder.join()
         rec.join()
     finally:
+        for sig, handler in prev.items():
+            signal.signal(sig, handler)
         shm.close()
         shm.unlink()
     manifest = read_manifest(folder)
+    control_code = feeder.exitcode if feeder is not None else None
     if rec.exitcode != 0 and manifest["status"] == "recording":
         manifest = finish_manifest(
             folder,
             manifest,
             "interrupted",
             {},
-            interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": feeder.exitcode},
+            interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": control_code},
         )
-    if interrupted:  # the session is closed; the command still ends as interrupted
+    if signals[0]:  # cut short by the user: the session says so, and so does the command
+        if manifest["status"] == "complete":
+            manifest = {**manifest, "status": "interrupted"}
+            manifest["interruption"] = {"reason": "stopped by Ctrl-C or SIGTERM"}
+            write_manifest(folder, manifest)
         raise KeyboardInterrupt
     return manifest

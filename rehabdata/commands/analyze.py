@@ -11,7 +11,12 @@ from rehabdata.cli import add_json
 
 def _analyze(args: argparse.Namespace) -> dict:
     from rehabdata.analysis.scores import analyze_session
-    from rehabdata.datasets.catalog import Catalog, CatalogError, existing_data_dir
+    from rehabdata.datasets.catalog import (
+        Catalog,
+        CatalogError,
+        existing_data_dir,
+        same_folder,
+    )
     from rehabdata.datasets.loaders import load_session
 
     path = Path(args.session)
@@ -35,10 +40,11 @@ def _analyze(args: argparse.Namespace) -> dict:
     if not args.no_store:
         cat = Catalog(data)
         sid = result["session_id"]
-        if _known(cat, sid) is None:
-            cat.index(data, analyse=False)
         where = _known(cat, sid)
-        if where is not None and Path(where).resolve() != folder:
+        if where is None or not same_folder(where, folder):  # new, or its row is elsewhere
+            cat.index(data, analyse=False)  # (a row of a folder since moved or gone follows)
+            where = _known(cat, sid)
+        if where is not None and not same_folder(where, folder):
             raise CatalogError(
                 f"session id {sid!r} of {folder} is already in the catalog for {where}: "
                 "not stored (--no-store analyses without storing)"

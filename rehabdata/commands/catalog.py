@@ -24,19 +24,22 @@ def _render_index(r: dict, args: argparse.Namespace) -> None:
         print(f"  interrupted: {s}")
 
 
-def _list(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import (
-        Catalog,
-        CatalogError,
-        existing_catalog,
-        existing_data_dir,
-    )
+def _existing(args: argparse.Namespace):
+    """The catalog of ``--catalog`` or of the data folder, which must exist (a mistyped one is
+    one line, and no empty catalog is made)."""
+    from rehabdata.datasets.catalog import Catalog, existing_catalog, existing_data_dir
 
     if args.catalog is None:
         existing_data_dir(args.data)
     else:
         existing_catalog(args.catalog)
-    cat = Catalog(args.catalog or args.data)
+    return Catalog(args.catalog or args.data)
+
+
+def _list(args: argparse.Namespace) -> dict:
+    from rehabdata.datasets.catalog import CatalogError
+
+    cat = _existing(args)
     patients = cat.patients()
     if args.patient is not None and all(p["patient_id"] != args.patient for p in patients):
         raise CatalogError(f"patient {args.patient!r} is not in the catalog")
@@ -52,18 +55,9 @@ def _render_list(r: dict, args: argparse.Namespace) -> None:
 
 
 def _note(args: argparse.Namespace) -> dict:
-    from rehabdata.datasets.catalog import (
-        Catalog,
-        CatalogError,
-        existing_catalog,
-        existing_data_dir,
-    )
+    from rehabdata.datasets.catalog import CatalogError
 
-    if args.catalog is None:
-        existing_data_dir(args.data)
-    else:
-        existing_catalog(args.catalog)
-    cat = Catalog(args.catalog or args.data)
+    cat = _existing(args)
     if args.session is not None:
         s = cat.session(args.session)  # CatalogError when it is not in the catalog
         if s["patient_id"] != args.patient:

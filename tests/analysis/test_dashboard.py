@@ -310,7 +310,8 @@ def test_a_rebuild_removes_only_its_own_pages_of_sessions_gone(data, tmp_path):
     assert gone and not any((site / "sessions" / f"{sid}.html").exists() for sid in gone)
     assert not (site / "patients" / "P002.html").exists()
     assert (site / "sessions" / "notes.txt").read_text() == "mine"
-    assert res["pages"] == [rel for rel in D.site_files(fewer) if rel.endswith(".html")]
+    on_disk = sorted(p.relative_to(site).as_posix() for p in site.rglob("*.html"))
+    assert res["pages"] == on_disk and "patients/P001.html" in on_disk
 
 
 def test_a_site_written_before_the_mark_is_built_again(data, tmp_path, capsys):
@@ -321,6 +322,13 @@ def test_a_site_written_before_the_mark_is_built_again(data, tmp_path, capsys):
     old = {k: m[k] for k in ("generated_utc", "data_dir", "index_report", "patients", "sessions")}
     (site / "model.json").write_text(json.dumps(old))
     (site / "csv" / "mine.csv").write_text("a,b\n")
+    # a page of the user's under a name the site could write: not the old site's (its model
+    # names no patient "mine"), so it is neither taken as the site's nor deleted
+    (site / "patients" / "mine.html").write_text("mine")
+    assert cli.main(["dashboard", "--data", str(data), "--out", str(site)]) == 2
+    assert "mine.html was not written by rehab dashboard" in capsys.readouterr().err
+    assert (site / "patients" / "mine.html").read_text() == "mine"
+    (site / "patients" / "mine.html").unlink()
     res = _built(data, site, capsys)
     assert "csv/mine.csv" not in res["csv"] and (site / "csv" / "mine.csv").read_text() == "a,b\n"
     assert json.loads((site / "model.json").read_text())["format"] == D.SITE_FORMAT

@@ -223,3 +223,17 @@ def test_analyze_says_when_the_recording_is_truncated_or_empty(tmp_path, capsys)
     assert json.loads(out)["trials"] == [] and json.loads(out)["complete"] is False
     assert err.startswith("rehab: warning:") and err.count("\n") == 1, err
     assert "no frames could be read" in err
+
+
+def test_one_folder_spelt_two_ways_is_one_session_not_a_copy(tmp_path, monkeypatch, capsys):
+    _write(tmp_path / "data", "P001", 0)
+    monkeypatch.chdir(tmp_path)
+    cat = Catalog(tmp_path / "data")
+    assert len(cat.index("data")["indexed"]) == 1  # relative: the row's path is data/P001/...
+    man = tmp_path / "data" / "P001" / "20260101T100000-abcdef" / "manifest.json"
+    man.write_text(man.read_text().replace('"complete"', '"interrupted"'))  # a change to index
+    r = cat.index(tmp_path / "data")  # the same folder, spelt absolute
+    assert r["failed"] == [] and r["indexed"] == ["20260101T100000-abcdef"], r
+    assert main(["analyze", str(man.parent), "--json"]) == 0  # (analyze resolves its folder)
+    assert "stored_in" in json.loads(capsys.readouterr().out)
+    assert len(cat.sessions()) == 1
