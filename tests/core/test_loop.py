@@ -49,7 +49,7 @@ def _virtual(cfg: Config, controller, seconds: float, **kw):
 
 def _run_virtual(cfg: Config, controller, seconds: float, commands=()):
     """:func:`_virtual` run to its end (``commands`` wait on the ring from the start): the
-    result, the frames and the events."""
+    result, the frames, the events and the simulator's ground truth."""
     emu, shm, loop = _virtual(cfg, controller, seconds)
     for c in commands:
         shm.send_command(c)
@@ -57,11 +57,12 @@ def _run_virtual(cfg: Config, controller, seconds: float, commands=()):
         res = loop.run()
         frames = shm.frames.read()
         events = shm.events.pop_json()
+        truth = emu.sim.truth()
     finally:
         shm.close()
         shm.unlink()
         emu.stop()
-    return res, frames, events
+    return res, frames, events, truth
 
 
 def _warmer(cfg: Config, controller=None, limiter=None, board=None):
@@ -78,16 +79,7 @@ def _warmer(cfg: Config, controller=None, limiter=None, board=None):
 @pytest.mark.parametrize("rate", [250.0, 500.0, 1000.0])
 def test_virtual_time_run_records_nominal_timing_and_tracks_the_sim(rate):
     cfg = _rated(rate)
-    emu, shm, loop = _virtual(cfg, HoldController(cfg, mode="hold"), 2.0)
-    try:
-        res = loop.run()
-        frames = shm.frames.read()
-        events = shm.events.pop_json()
-        truth = emu.sim.truth()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    res, frames, events, truth = _run_virtual(cfg, HoldController(cfg, mode="hold"), 2.0)
     assert res.error == "" and res.reason == "duration reached"
     # every event on the frames' clock, those of the handshake too (a recording's log times)
     t0, t1 = int(frames["t_ns"][0]), int(frames["t_ns"][-1])
@@ -138,7 +130,7 @@ def test_the_states_arrays_show_the_ticks_estimate_when_read():
     read, and the Jacobian of the loop's kinematics."""
     cfg = Config()
     reader = _ArrayReader(cfg)
-    res, frames, _ = _run_virtual(cfg, reader, 2.0)
+    res, frames, _, _ = _run_virtual(cfg, reader, 2.0)
     assert res.error == ""
     by_tick = {int(t): i for i, t in enumerate(frames["tick"])}
     checked = 0
@@ -576,7 +568,7 @@ def test_a_parameter_change_is_logged_only_when_the_controller_takes_it():
     ctl = _Mailbox(cfg)
     cmds = [{"cmd": "params", "params": {"ok": ok, "stiffness": 1.0}, "who": "x"}
             for ok in (False, True)]  # fmt: skip
-    res, _, events = _run_virtual(cfg, ctl, 0.5, cmds)
+    res, _, events, _ = _run_virtual(cfg, ctl, 0.5, cmds)
     assert res.error == "" and len(ctl.seen) == 2
     changes = [e for e in events if e["kind"] == "PARAMETER_CHANGE"]
     assert [e["data"]["params"]["ok"] for e in changes] == [True]

@@ -21,17 +21,23 @@ import pytest
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux processes")
 
 
-def _group_alive(pgid: int) -> bool:
-    """A process of group ``pgid`` still runs (a zombie, exited but not yet reaped, does not
-    count: where no init reaps orphans, it stays in the group)."""
+def _running() -> list[tuple[int, int, int, int]]:
+    """(pid, parent pid, process group, start time) of every process that runs; a zombie
+    (exited, not yet reaped: where no init reaps orphans it stays in its group) does not."""
+    out = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
         except (OSError, IndexError):
             continue  # (ended meanwhile)
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            return True
-    return False
+        if fields[0] != "Z":
+            out.append((int(stat.parent.name), int(fields[1]), int(fields[2]), int(fields[19])))
+    return out
+
+
+def _group_alive(pgid: int) -> bool:
+    """A process of group ``pgid`` still runs."""
+    return any(group == pgid for _, _, group, _ in _running())
 
 
 def _wait(cond, timeout: float, what: str) -> None:
@@ -42,23 +48,33 @@ def _wait(cond, timeout: float, what: str) -> None:
         time.sleep(0.1)
 
 
+def _start_record(data: Path) -> subprocess.Popen:
+    """`rehab record` of a 60 s wall-clock session P001/s1 into ``data``, in a process group of
+    its own (its group id is its pid)."""
+    rehab = Path(sys.executable).with_name("rehab")
+    cmd = [
+        str(rehab), "record", "--sim", "--patient", "P001", "--exercise", "centre_out",
+        "--level", "3", "--seconds", "60", "--realtime", "--data", str(data),
+        "--session-id", "s1", "--no-lerobot",
+    ]  # fmt: skip
+    return subprocess.Popen(
+        cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _wait_for_frames(folder: Path) -> None:
+    """Frames are flowing: the session's MCAP holds more than its header and first chunk."""
+    mcap = folder / "session.mcap"
+    _wait(lambda: mcap.exists() and mcap.stat().st_size > 200_000, 60, "frames on disk")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_a_killed_record_stops_its_loop_and_closes_the_session(tmp_path, sig):
-    rehab = Path(sys.executable).with_name("rehab")
     folder = tmp_path / "P001" / "s1"
-    cmd = [
-        str(rehab), "record", "--sim", "--patient", "P001", "--exercise", "centre_out",
-        "--level", "3", "--seconds", "60", "--realtime", "--data", str(tmp_path),
-        "--session-id", "s1", "--no-lerobot",
-    ]  # fmt: skip
-    p = subprocess.Popen(
-        cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    p = _start_record(tmp_path)
     try:
-        mcap = folder / "session.mcap"
-        # frames are flowing: the MCAP holds more than its header and first chunk
-        _wait(lambda: mcap.exists() and mcap.stat().st_size > 200_000, 60, "frames on disk")
+        _wait_for_frames(folder)
         os.kill(p.pid, sig)
         out, err = p.communicate(timeout=30)
         # every process of the command ends, long before the 60 s session would have
@@ -79,34 +95,17 @@ def test_a_killed_record_stops_its_loop_and_closes_the_session(tmp_path, sig):
 
 def _children(pid: int) -> list[int]:
     """The processes ``pid`` started, oldest first."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append((int(fields[19]), int(stat.parent.name)))  # (start time, pid)
-    return [p for _, p in sorted(out)]
+    return [c for c, parent, _, _ in sorted(_running(), key=lambda r: r[3]) if parent == pid]
 
 
 @pytest.mark.slow
 def test_a_control_process_that_dies_leaves_a_closed_interrupted_session(tmp_path):
     """The loop's process killed (out of memory, say) while `rehab record` lives: the recorder
     drains what came and closes the session as interrupted, and the command ends."""
-    rehab = Path(sys.executable).with_name("rehab")
     folder = tmp_path / "P001" / "s1"
-    cmd = [
-        str(rehab), "record", "--sim", "--patient", "P001", "--exercise", "centre_out",
-        "--level", "3", "--seconds", "60", "--realtime", "--data", str(tmp_path),
-        "--session-id", "s1", "--no-lerobot",
-    ]  # fmt: skip
-    p = subprocess.Popen(
-        cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    p = _start_record(tmp_path)
     try:
-        mcap = folder / "session.mcap"
-        _wait(lambda: mcap.exists() and mcap.stat().st_size > 200_000, 60, "frames on disk")
+        _wait_for_frames(folder)
         # the spawned processes, oldest first: the resource tracker, the recorder, the loop's
         spawned = [
             c for c in _children(p.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
