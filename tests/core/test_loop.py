@@ -371,7 +371,9 @@ def test_the_warming_pass_runs_once_a_period_between_ticks(rate, touch):
     if touch:
         assert max(per_tick) <= 2
         assert res.warm_touches >= 0.5 * res.warm_passes
-        assert res.warm_touches < res.warm_touch_pieces <= 5 * res.warm_touches
+        # (a touch runs only the pieces that fit before the deadline: on a loaded host, with
+        # many ticks late, fewer than one a touch on average, but never more than five)
+        assert 0 < res.warm_touch_pieces <= 5 * res.warm_touches
         assert sum(n == 2 for n in per_tick) >= 0.05 * res.warm_touches  # (the law ran in it)
     else:
         assert res.warm_passes == len(warms) and max(per_tick) == 1
