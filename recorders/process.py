@@ -84,7 +84,7 @@ def recorder_main(
     and every event go there too, for the session app (:mod:`rehabdata.recorders.app_tap`)."""
     from rehabdata import rt
     from rehabdata.config import config_from_dict
-    from rehabdata.ring import LoopPhase, LoopShm
+    from rehabdata.ring import LoopPhase, LoopShm, stopped_by_signal
 
     from .live import make_live_view
     from .session_writer import SessionWriter
@@ -137,13 +137,18 @@ def recorder_main(
         writer.ring_overflows = shm.frames.overflows
         if tap is not None:
             tap.flush()
-        # a loop stopped because no one started us any more did not end as planned
-        stopped = phase == int(LoopPhase.STOPPED) and not orphaned.is_set()
-        status = "complete" if stopped else "interrupted"
+        # a loop stopped by a signal, or because no one started us any more (its own watch
+        # may see that first and stop the loop before ours wakes), did not end as planned
+        st = shm.status_dict()
+        cut = stopped_by_signal(st["reason"]) or orphaned.is_set()
+        status = "complete" if phase == int(LoopPhase.STOPPED) and not cut else "interrupted"
+        why = st["reason"] or "gone with the command that started the session"
+        extra = {"interruption": {"reason": f"control loop: {why}"}} if cut else {}
         writer.close(
             status,
             ring={"overflows": shm.frames.overflows, "tick_gaps": ticks[1]},
-            loop_error=shm.status_dict().get("error", ""),
+            loop_error=st.get("error", ""),
+            **extra,
         )
     finally:
         shm.close()

@@ -67,7 +67,16 @@ from rehabdata.config import Config
 from rehabdata.errors import RehabError
 from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias
 from rehabdata.phaselock import PhaseLock
-from rehabdata.ring import ESTOP, PAUSE, STOP, LoopPhase, LoopShm, RtGranted, frame_struct
+from rehabdata.ring import (
+    ESTOP,
+    PAUSE,
+    SIGNAL_REASON,
+    STOP,
+    LoopPhase,
+    LoopShm,
+    RtGranted,
+    frame_struct,
+)
 from rehabdata.schema import EventKind, Fault, Safety
 
 #: a tick that begins later than this fraction of the period after its deadline missed it
@@ -685,6 +694,7 @@ class ControlLoop:
             self._ticks()
             if self.result.reason == "":
                 self.result.reason = self._stop_reason or "stopped"
+            self.shm.set_reason(self.result.reason)  # (before the phase the recorder waits for)
             self._phase(LoopPhase.STOPPED)
         except BaseException as e:  # noqa: BLE001 - zero torque first, then report
             self._zero_torque()
@@ -693,6 +703,7 @@ class ControlLoop:
                 "interrupted" if isinstance(e, KeyboardInterrupt) else "error"
             )
             self.shm.set_error(self.result.error)
+            self.shm.set_reason(self.result.reason)
             self._phase(LoopPhase.FAILED)
             if not isinstance(e, Exception):
                 raise
@@ -1291,7 +1302,7 @@ def stop_on_signals(loop: ControlLoop) -> None:
     a control process's handlers (call from its main thread)."""
 
     def on_signal(signum: int, frame: Any) -> None:
-        loop.request_stop(f"signal {signal.Signals(signum).name}")
+        loop.request_stop(SIGNAL_REASON.format(signal.Signals(signum).name))
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)

@@ -104,8 +104,19 @@ STATUS_DTYPE = np.dtype(
         ("screen_on", np.uint8),
         ("screen", np.float64, (2,)),
         ("error", "S240"),
+        ("reason", "S48"),
     ]
 )
+
+#: how :func:`rehabdata.loop.stop_on_signals` words the ``reason`` of a loop a signal stopped
+#: (SIGTERM, SIGINT, or its parent's end: the session was cut short, not ended as planned)
+SIGNAL_REASON = "signal {}"
+
+
+def stopped_by_signal(reason: str) -> bool:
+    """Whether a loop's status ``reason`` says a signal stopped it."""
+    return reason.startswith(SIGNAL_REASON.format(""))
+
 
 #: control flag bytes
 STOP, ESTOP, PAUSE = 0, 1, 2
@@ -478,6 +489,10 @@ class LoopShm:
 
     def set_error(self, message: str) -> None:
         self._status[0]["error"] = message.encode("utf-8", "replace")[:240]
+
+    def set_reason(self, reason: str) -> None:
+        """Why the loop ended (``LoopResult.reason``), written before its last phase."""
+        self._status[0]["reason"] = reason.encode("utf-8", "replace")[:48]
 
     # --- life -----------------------------------------------------------------------------------
     def close(self) -> None:

@@ -119,3 +119,42 @@ def test_a_control_process_that_dies_leaves_a_closed_interrupted_session(tmp_pat
             os.killpg(p.pid, signal.SIGKILL)
     m = json.loads((folder / "manifest.json").read_text())
     assert m["status"] == "interrupted" and m["counts"]["frames"] > 250, m
+
+
+@pytest.mark.parametrize(
+    ("reason", "status"),
+    [("end of plan", "complete"), ("signal SIGTERM", "interrupted"), ("estop", "complete")],
+)
+def test_the_recorder_closes_a_session_as_the_loop_says_it_ended(tmp_path, reason, status):
+    """A loop a signal stopped (its own watch of the killed command may wake before the
+    recorder's) cut the session short, whatever the recorder has seen of its parent: the loop's
+    reason, not the race between the two watches, decides. (The recorder runs in a thread here,
+    with no parent to watch.)"""
+    import threading
+
+    from rehabdata.config import Config
+    from rehabdata.recorders.process import recorder_main
+    from rehabdata.ring import LoopPhase, LoopShm
+
+    shm = LoopShm.create(256)
+    folder = tmp_path / "P001" / "s1"
+    folder.parent.mkdir(parents=True)
+    plan = {"exercise": "centre_out", "level": 3, "seconds": 5}
+    args = (shm.name, str(folder), "s1", "P001", Config().to_dict(), plan)
+    rec = threading.Thread(target=recorder_main, args=(*args, {"lerobot": False, "fsync": False}))
+    try:
+        rec.start()
+        _wait(lambda: (folder / "manifest.json").exists(), 30, "the session to open")
+        shm.set_reason(reason)
+        shm.status["phase"] = int(LoopPhase.STOPPED)
+        rec.join(30)
+        assert not rec.is_alive()
+    finally:
+        shm.request_stop()
+        shm.close()
+        shm.unlink()
+    m = json.loads((folder / "manifest.json").read_text())
+    assert m["status"] == status, m
+    assert ("interruption" in m) == (status == "interrupted"), m
+    if status == "interrupted":
+        assert reason in m["interruption"]["reason"]
