@@ -1174,7 +1174,8 @@ def check_out(
     earlier site there wrote (``{}`` for a new or empty folder).
 
     Refused: the data folder itself, a folder inside it (unless ``allow_inside_data``: the demo
-    keeps its site in its own output folder) or around it; a file; a folder that is not empty
+    keeps its site in its own output folder; or a site built there before, rebuilt in place)
+    or around it; a file; a folder that is not empty
     and holds no site of ours (:func:`site_record`); and, in an earlier site, anything standing
     where the site writes (a file the site did not write, or one changed since it wrote it, a
     link or a folder in its place). Anything else a user put into an earlier site is left as it
@@ -1183,7 +1184,10 @@ def check_out(
     out = Path(out)
     if data_dir is not None:
         why = _data_relation(out, data_dir)
-        if why and not (allow_inside_data and why.startswith("is inside")):
+        # inside the data folder: the demo's own site, or one built there before (rebuilt in
+        # place: the demo's, say); never a new folder there
+        inside_ok = allow_inside_data or (out.is_dir() and site_record(out) is not None)
+        if why and not (inside_ok and why.startswith("is inside")):
             raise DashboardError(
                 f"--out {out} {why}; choose a new folder for the site, outside the data folder"
             )

@@ -104,6 +104,14 @@ class FaultSpec:
             "events": [f"{e.kind}@{e.at_s:g}:{e.duration_s:g}" for e in self.events],
         }
 
+    def check_within(self, seconds: float, flag: str) -> None:
+        """Refuse (FaultSpecError, one line) an event a run of ``seconds`` would end before:
+        asked for and never injected, the run would look like a link that stood the fault."""
+        late = [e for e in self.events if e.at_s >= seconds]
+        if late:
+            names = ", ".join(f"{e.kind}@{e.at_s:g}" for e in late)
+            raise FaultSpecError(f"{flag}: {names} comes after the run's end ({seconds:g} s)")
+
 
 def parse_faults(spec: str | None) -> FaultSpec:
     """Parse ``"bitflip=1e-3,drop=1e-3,delay=1e-2,delay_ms=8,disconnect@3,reset@5:0,..."``.
@@ -1105,6 +1113,7 @@ def main(argv: list[str] | None = None) -> int:
     import json
     import sys
 
+    from rehabdata.cli import seed_arg
     from rehabdata.config import load_config
 
     p = argparse.ArgumentParser(prog="python -m rehabdata.drivers.emulator")
@@ -1112,18 +1121,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--transport", default="pty", choices=("pty", "socket"))
     p.add_argument("--time", default="wall", choices=("wall", "lockstep"))
     p.add_argument("--inject", default="")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument("--link-path")
     a = p.parse_args(argv)
-    cfg = load_config(a.config)
-    emu = emulator_for(
-        cfg,
-        seed=a.seed,
-        transport=a.transport,
-        time_mode=a.time,
-        faults=a.inject,
-        link_path=a.link_path,
-    )
+    try:
+        emu = emulator_for(
+            load_config(a.config),
+            seed=a.seed,
+            transport=a.transport,
+            time_mode=a.time,
+            faults=a.inject,
+            link_path=a.link_path,
+        )
+    except UserError as e:  # a bad config or fault spec: one line, as the rehab commands say it
+        sys.stderr.write(f"{p.prog}: error: {e}\n")
+        return 2
 
     def say(obj: dict[str, Any]) -> None:
         sys.stdout.write(json.dumps(obj) + "\n")

@@ -50,7 +50,7 @@ from rehabdata.control import (
     clamp_gain,
     level_params,
 )
-from rehabdata.errors import UserError
+from rehabdata.errors import UserError, read_text_file
 from rehabdata.exercises import (
     EXERCISES,
     LEVELS,
@@ -166,19 +166,10 @@ def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
 
 
 def read_plan_file(path: str | Path) -> str:
-    """The text of a plan file; a file that is missing, a folder, unreadable or not UTF-8 text
-    is a PlanError of one line naming the file and what is wrong."""
-    path = Path(path)
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PlanError(f"{path}: no such plan file") from None
-    except IsADirectoryError:
-        raise PlanError(f"{path}: a folder, not a plan file") from None
-    except UnicodeDecodeError:
-        raise PlanError(f"{path}: not a text file (UTF-8)") from None
-    except OSError as e:  # no permission, an I/O error (e.g. /proc/self/mem)
-        raise PlanError(f"{path}: cannot be read: {e.strerror or e}") from None
+    """The text of a plan file; a file that is missing, a folder, a device or pipe, too big,
+    unreadable or not UTF-8 text is a PlanError of one line naming the file and what is wrong
+    (:func:`rehabdata.errors.read_text_file`)."""
+    return read_text_file(path, "plan file", PlanError)
 
 
 def load_plan(path: str | Path) -> Plan:

@@ -126,6 +126,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     if not abs(args.bias) <= limit:
         raise UserError(f"--bias {args.bias:g}: must be within +-{limit:g} N m (safety limit)")
     faults = parse_faults(args.inject)
+    faults.check_within(args.seconds, f"--inject {args.inject}")
     old_policy = _realtime() if cfg.control.realtime and not args.no_realtime else None
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)  # the emulator thread must not hold the GIL for 5 ms

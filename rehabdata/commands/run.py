@@ -258,6 +258,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     controller = controller_spec(args, cfg, plan)
     if args.seconds is None:
         args.seconds = expected_s * 1.2 + 5.0 if args.plan is not None else 10.0
+    if args.faults:
+        from rehabdata.drivers.emulator import parse_faults
+
+        parse_faults(args.faults).check_within(args.seconds, f"--faults {args.faults}")
     frames, events, info = run_sim(
         cfg,
         args.seconds,

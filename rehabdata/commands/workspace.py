@@ -98,6 +98,12 @@ def run_serial2r(
         upper_arm=ws.UPPER_ARM_M if upper_arm is None else upper_arm,
         forearm=ws.FOREARM_HAND_M if forearm is None else forearm,
     )
+    if rom["poses"] == 0:  # (every row would read 0 %: a wrong shoulder or arm, not a finding)
+        raise WorkspaceArgumentError(
+            f"the patient's hand reaches no point of the robot's workspace from the shoulder "
+            f"at {_fmt(rom['shoulder_m'])} m (upper arm {rom['upper_arm_m']:g} m, forearm and "
+            f"hand {rom['forearm_hand_m']:g} m): check --shoulder, --upper-arm and --forearm"
+        )
     result = {"robot": "serial2r", **_public(summary), **_public(rom)}
     if out is not None:
         from rehabdata.workspace_plots import plot_serial2r

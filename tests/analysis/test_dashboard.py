@@ -213,6 +213,23 @@ def test_the_data_folder_and_folders_in_or_around_it_are_refused(data, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == around
 
 
+def test_a_site_already_inside_the_data_folder_is_rebuilt_in_place(data, tmp_path, capsys):
+    """The demo keeps its site in its data folder (demo-data/site): `rehab dashboard` rebuilds
+    a site of ours found there, and still makes no new folder in the data folder."""
+    import shutil
+
+    copy = tmp_path / "DATA"
+    shutil.copytree(data, copy, ignore=shutil.ignore_patterns("catalog.sqlite*"))
+    first = _built(copy, tmp_path / "site", capsys)
+    shutil.move(tmp_path / "site", copy / "site")  # (where the demo writes its own)
+    sessions = sorted(str(p.relative_to(copy)) for p in copy.rglob("manifest.json"))
+    again = _built(copy, copy / "site", capsys)
+    assert again["pages"] == first["pages"] and again["csv"] == first["csv"]
+    assert sorted(str(p.relative_to(copy)) for p in copy.rglob("manifest.json")) == sessions
+    line = _refused(capsys, ["dashboard", "--data", str(copy), "--out", str(copy / "site2")])
+    assert "data folder" in line and not (copy / "site2").exists()
+
+
 def test_building_again_keeps_what_the_user_added_and_does_not_count_it(tmp_path, capsys):
     """The docs' round: build, add a note, build again into the same folder."""
     from rehabdata.datasets.catalog import Catalog

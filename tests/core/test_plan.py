@@ -57,6 +57,31 @@ def test_a_plan_file_that_is_not_text_or_cannot_be_read_is_a_plan_error(tmp_path
             load_plan("/proc/self/mem")
 
 
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("what", ["plan", "config"])
+def test_a_device_a_pipe_or_a_huge_file_is_refused_not_read_for_ever(tmp_path, what):
+    """/dev/zero never ends and a named pipe with no writer never answers: both are refused
+    at once, as is a file bigger than any plan or config (MAX_TEXT_FILE_BYTES)."""
+    import os
+
+    from rehabdata.config import load_config
+    from rehabdata.errors import MAX_TEXT_FILE_BYTES, ConfigError
+
+    load, err = (load_plan, PlanError) if what == "plan" else (load_config, ConfigError)
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    huge = tmp_path / "huge.toml"
+    huge.write_text("# " + "x" * MAX_TEXT_FILE_BYTES + "\n")
+    for path, needle in (
+        ("/dev/zero", "not a regular file"),
+        (fifo, "not a regular file"),
+        (huge, "too big"),
+    ):
+        with pytest.raises(err, match=rf"^{path}: .*{needle}.*{what} file"):
+            load(path)
+        assert "\n" not in str(pytest.raises(err, load, path).value)
+
+
 @pytest.mark.parametrize("exercise", ["free", "centre_out"])
 def test_an_exercise_without_a_level_gets_one_level_on_every_path(exercise):
     """`rehab run --exercise`, `rehab record --exercise` and a one-block plan file without a

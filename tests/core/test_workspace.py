@@ -174,3 +174,18 @@ def test_cli_fivebar_json_keys(tmp_path):
 def test_cli_serial2r_table(tmp_path):
     res = _cli("workspace", "serial2r", "--mount", "vertical", "--shoulder", "0", "-0.2")
     assert "shoulder" in res.stdout and "abduction" in res.stdout
+
+
+def test_a_shoulder_from_which_the_hand_reaches_no_point_of_the_workspace_is_refused():
+    """A shoulder 100 m away (or an arm too short to reach the robot) is a typing mistake,
+    not a finding that every range of motion is 0 % covered: one line naming what to check."""
+    from rehabdata.cli import main
+
+    for extra in (["--shoulder", "100", "100"], ["--upper-arm", "0.01", "--forearm", "0.01"]):
+        res = subprocess.run(
+            [*REHAB, "workspace", "serial2r", *extra],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert res.returncode == 2 and res.stdout == "", res
+        assert res.stderr.count("\n") == 1 and "reaches no point" in res.stderr, res.stderr
+    assert main(["workspace", "serial2r", "--shoulder", "0", "-0.3", "--json"]) == 0

@@ -192,3 +192,28 @@ def test_bad_arguments() -> None:
         FirmwareEmulator(RobotSim(CFG), CFG, transport="usb")
     with pytest.raises(UserError):
         FirmwareEmulator(RobotSim(CFG), CFG, transport="direct", time_mode="wall")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--seed", "-3"], "-3 must be a whole number >= 0"),
+        (["--config", "/nonexistent/x.toml"], "no such config file"),
+        (["--inject", "bogus"], "bad item 'bogus'"),
+    ],
+)
+def test_the_emulator_process_refuses_bad_arguments_in_one_line(capsys, args, needle):
+    """`python -m rehabdata.drivers.emulator` (what EmulatorProcess starts, and a developer
+    runs by hand): a bad seed, config or fault spec is one line on stderr and exit code 2,
+    before any board is served."""
+    from rehabdata.drivers.emulator import main
+
+    try:
+        code = main(args)
+    except SystemExit as e:  # (argparse refuses while parsing)
+        code = e.code
+    out, err = capsys.readouterr()
+    assert code == 2 and out == ""
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("python -m rehabdata.drivers.emulator: error:") and needle in line, err
+    assert "Traceback" not in err

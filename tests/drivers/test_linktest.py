@@ -71,6 +71,12 @@ def test_bad_arguments_are_one_line_errors(capsys) -> None:
         assert err.count("\n") == 1 and bad[0] in err, err
     assert main(["link-test", "--port", "/nonexistent/ttyACM7", "--seconds", "1"]) == 2
     assert "/nonexistent/ttyACM7" in capsys.readouterr().err
+    # a fault the run would end before: asked for, never injected, the link would look sound
+    for cmd in (["link-test", "--sim", "--inject"], ["run", "--sim", "--json", "--faults"]):
+        assert main([*cmd, "drop=1e-3,reset@1,disconnect@3", "--seconds", "2"]) == 2, cmd
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and out == "", err
+        assert err.endswith("3: disconnect@3 comes after the run's end (2 s)\n"), err
 
 
 def test_the_hold_loop_never_sends_more_than_the_torque_limit() -> None:
