@@ -34,7 +34,9 @@ def test_app_session_is_a_normal_recording(tmp_path, capsys):
         time.sleep(0.05)
     assert b.session is not None, b._start_error
     assert b.pause()[0]
-    time.sleep(0.5)
+    t_end = time.monotonic() + 5  # (the snapshot follows the loop's status: a tick or two)
+    while b.snapshot()["paused"] is not True and time.monotonic() < t_end:
+        time.sleep(0.05)
     assert b.snapshot()["paused"] is True
     assert b.resume()[0]
     last = b.wait_ended(90)  # the plan runs to its end

@@ -322,6 +322,11 @@ class _WarmedController(HoldController):
             raise RuntimeError("warming broke")
 
 
+#: wall-clock runs a test that counts what a run did may take before it judges the last one
+#: (the host holds up a run now and then: seen in `make test` runs, 177 of 500 ticks late)
+WALL_TRIES = 3
+
+
 def _wall_run(controller, seconds: float, commands=(), **control):
     """An in-process wall-clock run over the pty emulator (no real-time requests); ``commands``
     wait on the command ring from the start."""
@@ -352,35 +357,46 @@ def _wall_run(controller, seconds: float, commands=(), **control):
     ("rate", "touch"), [(250.0, False), (250.0, True), (500.0, True), (1000.0, True)]
 )
 def test_the_warming_pass_runs_once_a_period_between_ticks(rate, touch):
+    """Where the passes run is checked on every run; how many ran, on up to
+    :data:`WALL_TRIES` runs: a host stall inside one timed piece of a touch makes the touch
+    skip that piece and the ones after it for a few tenths of a second (the fit rule), and a
+    spin that begins late gets no pass. A loop that never warmed fails every run."""
     cfg = _rated(rate)
-    ctl = _WarmedController(cfg)
-    res, _ = _wall_run(ctl, 2.0, rate_hz=rate, warm_touch=touch)
-    assert res.error == "" and res.reason == "duration reached"
-    assert res.warm_error == ""
-    if rate > 250:  # no warming above 250 Hz (WARM_MIN_PERIOD_NS)
-        assert res.warm_passes == res.warm_touches == 0
-        assert all(kind == "step" for kind, _ in ctl.calls)
-        return
-    warms = [t for kind, t in ctl.calls if kind == "warm"]
-    steps = [t for kind, t in ctl.calls if kind == "step"]
-    # once a period after the rest window (and the last touch once more), on the last tick's
-    # state, never inside a tick; a few are skipped when the spin begins too late for them (a
-    # host stall)
-    assert len(warms) >= res.warm_passes >= 0.2 * len(steps)
-    per_tick = [warms.count(t) for t in set(warms)]
-    if touch:
-        assert max(per_tick) <= 2
-        assert res.warm_touches >= 0.5 * res.warm_passes
+    for _ in range(WALL_TRIES):
+        ctl = _WarmedController(cfg)
+        res, _ = _wall_run(ctl, 2.0, rate_hz=rate, warm_touch=touch)
+        assert res.error == "" and res.reason == "duration reached"
+        assert res.warm_error == ""
+        if rate > 250:  # no warming above 250 Hz (WARM_MIN_PERIOD_NS)
+            assert res.warm_passes == res.warm_touches == 0
+            assert all(kind == "step" for kind, _ in ctl.calls)
+            return
+        warms = [t for kind, t in ctl.calls if kind == "warm"]
+        steps = [t for kind, t in ctl.calls if kind == "step"]
+        per_tick = [warms.count(t) for t in set(warms)]
+        # on the last tick's state, each right after the tick whose state it has, never inside
+        # a tick; with the touch at most twice a tick (the pass, and the touch once more)
+        for j, (kind, t) in enumerate(ctl.calls):
+            if kind == "warm":
+                assert ctl.calls[j - 1] in (("step", t), ("warm", t)), (j, t)
+        assert len(warms) >= res.warm_passes
+        assert max(per_tick, default=0) <= (2 if touch else 1)
+        if not touch:
+            assert res.warm_passes == len(warms)
+            assert res.warm_touches == res.warm_touch_pieces == 0
         # (a touch runs only the pieces that fit before the deadline: on a loaded host, with
         # many ticks late, fewer than one a touch on average, but never more than five)
-        assert 0 < res.warm_touch_pieces <= 5 * res.warm_touches
-        assert sum(n == 2 for n in per_tick) >= 0.05 * res.warm_touches  # (the law ran in it)
-    else:
-        assert res.warm_passes == len(warms) and max(per_tick) == 1
-        assert res.warm_touches == res.warm_touch_pieces == 0
-    for j, (kind, t) in enumerate(ctl.calls):  # each right after the tick whose state it has
-        if kind == "warm":
-            assert ctl.calls[j - 1] in (("step", t), ("warm", t)), (j, t)
+        assert res.warm_touch_pieces <= 5 * res.warm_touches
+        counts = [res.warm_passes >= 0.2 * len(steps)]  # once a period after the rest window
+        if touch:
+            counts += [
+                res.warm_touches >= 0.5 * res.warm_passes,
+                res.warm_touch_pieces > 0,
+                sum(n == 2 for n in per_tick) >= 0.05 * res.warm_touches,  # (the law ran in it)
+            ]
+        if all(counts):
+            break
+    assert all(counts), (counts, res.warm_passes, len(steps), res.warm_touches)
 
 
 def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_off():

@@ -355,15 +355,21 @@ def _held_up(frames: np.ndarray) -> np.ndarray:
 STREAM_TRIES = 3
 
 
-def _run_stream(lock: bool, seconds: float = 3.0):
-    """:func:`_stream_once` until it has more than 200 ticks to judge: a host that held up most
-    of a run's ticks (steal, seen in a `make test` run: 92 of 356 left) says nothing of the
-    lock, and after :data:`STREAM_TRIES` such runs the test is skipped, saying so."""
+def _judgeable(run):
+    """``run()`` until it returns what it measured, not None (too few ticks left to judge): a
+    host that held up most of a run's ticks (steal, seen in a `make test` run: 92 of 356 left)
+    says nothing of the loop, and after :data:`STREAM_TRIES` such runs the test is skipped,
+    saying so."""
     for _ in range(STREAM_TRIES):
-        out = _stream_once(lock, seconds)
+        out = run()
         if out is not None:
             return out
     pytest.skip(f"the host held up most ticks in {STREAM_TRIES} runs: nothing to judge")
+
+
+def _run_stream(lock: bool, seconds: float = 3.0):
+    """:func:`_stream_once` until it has more than 200 ticks to judge (:func:`_judgeable`)."""
+    return _judgeable(lambda: _stream_once(lock, seconds))
 
 
 def _stream_once(lock: bool, seconds: float):
@@ -421,22 +427,26 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
     and every fifth one 150 us late, during the sleep after the tick. The first poll of the
     next spin reads that late state; the tick must still read the port, or it would miss the
     state of its own period, and from then on every tick would use one a period old."""
-    board = StreamBoard(P, -50 * US, 0, late_every=5, late_ns=150 * US)
-    _, frames, _ = _run_loop(board, 3.0, phase_lock=False, spin_us=1000.0)
-    f = frames[frames["board_time_us"] > 0][50:]
-    k = f["board_time_us"].astype(np.int64) * 1000 // P
-    age = f["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
-    # each on-time state is used first at its own tick, 50 us after it came (plus the wake-up);
-    # (the tick whose state comes late uses the one before once more). Not judged: the ticks
-    # the host held up
-    first = np.r_[True, np.diff(k) != 0]
-    on_time = first & (k % 5 != 0) & ~_held_up(f)
-    assert on_time.sum() > 200, (on_time.sum(), len(f))
+
+    def once():
+        board = StreamBoard(P, -50 * US, 0, late_every=5, late_ns=150 * US)
+        _, frames, _ = _run_loop(board, 3.0, phase_lock=False, spin_us=1000.0)
+        f = frames[frames["board_time_us"] > 0][50:]
+        k = f["board_time_us"].astype(np.int64) * 1000 // P
+        age = f["t_ns"].astype(np.int64) - np.array([board.arrival(int(i)) for i in k])
+        # each on-time state is used first at its own tick, 50 us after it came (plus the
+        # wake-up); (the tick whose state comes late uses the one before once more). Not
+        # judged: the ticks the host held up
+        first = np.r_[True, np.diff(k) != 0]
+        on_time = first & (k % 5 != 0) & ~_held_up(f)
+        return (age, on_time) if on_time.sum() > 200 else None
+
+    age, on_time = _judgeable(once)
     assert np.median(age[on_time]) < P // 4
     assert np.mean(age[on_time] < P // 2) > 0.95
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)  # (up to STREAM_TRIES runs)
 def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(monkeypatch):
     """States arriving 3.3 ms before each deadline (0.7 ms after the tick before: the
     emulator's phase here), the spin reads each; once the lock has checked two windows that
@@ -447,7 +457,8 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(mo
     ticks that started on time after a spin that polled feed it (its window of 1 s took 1.2 to
     over 5 s of ticks on a slow host, and two windows of 0.4 s once took over 3.5 s)."""
     monkeypatch.setattr(phaselock, "WINDOW_S", 0.4)
-    for lock, seconds in ((True, 7.0), (False, 3.0)):
+
+    def once(lock: bool, seconds: float):
         board = StreamBoard(P, -3300 * US, 100 * US)
         res, frames, _ = _run_loop(board, seconds, phase_lock=lock)
         f = frames[frames["board_time_us"] > 0]
@@ -462,7 +473,10 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(mo
         read[read_at[read_at >= 0]] = True
         judged = (t >= t[-1] - 1_500_000_000) & ~_held_up(f)
         m, r = int(judged.sum()), int(np.count_nonzero(read & judged))
-        assert m > 150, m
+        return (res, m, r) if m > 150 else None
+
+    for lock, seconds in ((True, 7.0), (False, 3.0)):
+        res, m, r = _judgeable(lambda: once(lock, seconds))  # noqa: B023 - called at once
         if lock:  # (a tick that woke up too late to poll still reads: 2-12 % on a slow host)
             assert res.phase_lock["shifts"] == 0
             assert r < 0.3 * m, (r, m, res.phase_lock)
@@ -535,7 +549,7 @@ def _serve_late_runs() -> dict:
     return got
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)  # (up to STREAM_TRIES runs)
 def test_a_tick_that_ends_a_little_past_the_next_deadline_does_not_cost_that_deadline():
     """Held up 4.5 ms every tenth tick at 250 Hz, a tick ends about 0.6 ms past the next
     deadline. That deadline is served late (the tick is flagged), not skipped: skipping it

@@ -142,8 +142,11 @@ def test_pty_reconnects_after_device_comes_back(tmp_path) -> None:
     tr.write(P.encode(P.State(seq=2)))
     assert [m.seq for m in _poll_until(link, 1)] == [2]
     assert link.send(P.Hello())
-    time.sleep(0.02)
-    assert P.FrameDecoder().feed(tr.read()) == [P.Hello()]
+    dec, got, end = P.FrameDecoder(), [], time.monotonic() + 1
+    while not got and time.monotonic() < end:  # (the pty's worker may be woken late)
+        got += dec.feed(tr.read())
+        time.sleep(0.005)
+    assert got == [P.Hello()]
     link.close()
     tr.down()
 
