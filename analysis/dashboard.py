@@ -182,7 +182,8 @@ def session_detail(session: Mapping[str, Any], cat, robot_boundary: list) -> dic
                 "duration_s": _num(tr.get("duration_s")),
                 "assisted": bool(tr.get("assisted")),
                 "assist_level": tr.get("assist_level"),
-                "success": bool(_num(tr.get("success"))),
+                # (None where the session's events gave no result: shown as unknown, not no)
+                "success": None if _num(tr.get("success")) is None else bool(tr["success"]),
                 "movement_time_s": _num(m.get("movement_time")),
                 "peak_speed_m_per_s": _num(m.get("peak_speed")),
                 "path_length_ratio": _num(m.get("path_length_ratio")),

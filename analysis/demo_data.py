@@ -150,8 +150,11 @@ def _trial_events(frames: np.ndarray, cfg: Config, radius_m: float, seed: int) -
             goal = centre + radius_m * np.array([math.cos(ang), math.sin(ang)])
             a, b = (centre, goal) if k % 2 == 0 else (goal, centre)
             e["data"] = {"target": [float(b[0]), float(b[1])], "start": [float(a[0]), float(a[1])]}
+        reached = e["kind"] == "TRIAL_END" and rng.random() < 0.8
+        if e["kind"] == "TRIAL_END":  # (the result, as the plan runner's TRIAL_END gives it)
+            e["data"] = {"success": reached}
         out.append(e)
-        if e["kind"] == "TRIAL_END" and rng.random() < 0.8:
+        if reached:
             out.append({**e, "kind": "SUCCESS", "message": "target reached", "data": {}})
     return out
 

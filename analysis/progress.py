@@ -145,14 +145,21 @@ def mdc95(sem: float, df: float = math.inf) -> float:
 def session_mdc(values, within_se=None, halves=None) -> tuple[float, float]:
     """(SEM, MDC95) of a patient's session values in time order (module doc).
 
-    The last session is left out of the estimate when at least 3 sessions precede it, so a
-    real sudden change does not widen its own threshold; the MDC uses the t quantile for the
-    sessions used (:func:`successive_df`)."""
+    The last session with a value is left out of the estimate when at least 3 sessions with
+    one precede it, so a real sudden change does not widen its own threshold; the MDC uses
+    the t quantile for the sessions used (:func:`successive_df`)."""
     y = np.asarray(values, float)
     se = None if within_se is None else np.asarray(within_se, float)
-    if np.isfinite(y[:-1]).sum() >= 3:
-        y = y[:-1]
-        se = None if se is None else se[:-1]
+    # the session judged is the last with a value (a last session with none, say of assisted
+    # trials only, judges nothing: left out, it would leave the one judged in its own MDC)
+    fin = np.flatnonzero(np.isfinite(y))
+    if fin.size > 3:
+        keep = np.ones(y.size, bool)
+        keep[fin[-1]] = False
+        y = y[keep]
+        se = None if se is None or se.size != keep.size else se[keep]
+        if halves is not None and all(len(h) == keep.size for h in halves):
+            halves = tuple(np.asarray(h, float)[keep] for h in halves)
     sem = sem_test_retest(y, se, halves)
     return sem, mdc95(sem, successive_df(int(np.isfinite(y).sum())))
 
@@ -171,9 +178,16 @@ def _parse(ts: str | None) -> _dt.datetime | None:
     if not ts:
         return None
     try:
-        return _dt.datetime.fromisoformat(ts.replace("Z", "+00:00"))
+        t = _dt.datetime.fromisoformat(ts.replace("Z", "+00:00"))
     except ValueError:
         return None
+    return _utc(t)
+
+
+def _utc(t: _dt.datetime) -> _dt.datetime:
+    """``t`` with a time zone: one without is taken as UTC (what the recorder writes), so a
+    hand-made manifest's ``2026-01-01T10:00:00`` compares with the rest."""
+    return t.replace(tzinfo=_dt.UTC) if t.tzinfo is None else t
 
 
 def progress_from_tables(
@@ -228,13 +242,18 @@ def progress_from_tables(
                         "metric": k,
                         "message": f"{k} worse by {abs(fin[-1] - prev):.3g} (MDC95 {mdc:.3g}) "
                         "than the mean of the previous sessions",
-                        "session_id": sessions[-1]["session_id"] if sessions else None,
+                        # the session judged: the last with a value of this metric
+                        "session_id": (
+                            sessions[int(np.flatnonzero(np.isfinite(y))[-1])]["session_id"]
+                            if len(sessions) == y.size
+                            else None
+                        ),
                     }
                 )
     # dose
     starts = [_parse(s.get("started_at")) for s in sessions]
     starts = [s for s in starts if s is not None]
-    today = today or _dt.datetime.now(_dt.UTC)
+    today = _utc(today) if today is not None else _dt.datetime.now(_dt.UTC)
     dose: dict[str, Any] = {
         "sessions": len(sessions),
         "prescribed_sessions_per_week": p.sessions_per_week,

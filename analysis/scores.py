@@ -130,8 +130,15 @@ def trial_metrics(
     patient_force: np.ndarray | None = None,
     target_on: int = 0,
     fc: float = m.FILTER_FC,
+    end: int | None = None,
 ) -> dict[str, float]:
     """Every reach metric of one trial, from its time [s] and hand positions (N, 2) [m].
+
+    ``end``: where the analysis window ends (exclusive; default all of ``pos``). The positions
+    after it (the way back) are filtered with the window, so a window that ends while the hand
+    still moves (a slow patient, cut at the end of the hold) has no filter edge there: the
+    zero-phase filter's ends bend the speed of the last tenth of a second (an LDLJ of -9.7
+    for a minimum-jerk reach cut while moving, against -3.4 filtered whole and then cut).
 
     Positions are low-passed (:func:`metrics.lowpass`) and differentiated; the trial is
     segmented (:func:`segmentation.segment_reach`; onset by the start-zone rule on positions
@@ -139,7 +146,8 @@ def trial_metrics(
     accuracy metrics are taken from onset to final offset. A trial without movement gets nan
     movement metrics.
     """
-    pos = np.asarray(pos, float)
+    whole = np.asarray(pos, float)
+    pos = whole if end is None else whole[: int(end)]
     if fs is None:
         dt = np.diff(np.asarray(t_s, float))
         fs = 1.0 / float(np.median(dt)) if dt.size else float("nan")
@@ -147,7 +155,8 @@ def trial_metrics(
     out: dict[str, float] = dict.fromkeys(SCORED, nan)
     if not analysable(pos):
         return out
-    vel = m.velocity(pos, fs, fc if fc < fs / 2 else None)
+    src = whole if analysable(whole) else pos  # (positions missing after the window: not used)
+    vel = m.velocity(src, fs, fc if fc < fs / 2 else None)[: pos.shape[0]]
     v = m.speed(vel)
     target = np.asarray(target, float)
     start = pos[target_on] if start is None else np.asarray(start, float)
@@ -449,12 +458,13 @@ def analyze_trials(
             start = pos[0] if start is None else np.asarray(start, float)
             met = trial_metrics(
                 None,
-                pos,
+                tc["hand_pos"],  # (filtered whole: no filter edge where the window ends)
                 tgt,
                 start=start,
                 fs=fs,
                 robot_force=tc["handle_force_cmd"][:e],
                 patient_force=tc["interaction_force"][:e],
+                end=e,
             )
             met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
             # no movement: the hand never went the start zone's size (segmentation: held
@@ -583,7 +593,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
     frames = session.frames
     events = session.events
     fs = float(meta.get("fs") or meta.get("rate_hz") or 0) or _fs_from(frames)
-    targets, starts, succ = {}, {}, set()
+    targets, starts, succ, judged = {}, {}, set(), False
     rows = events.to_dict("records") if hasattr(events, "to_dict") else list(events or [])
     for e in rows:
         data = e.get("data") or {}
@@ -600,9 +610,17 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
                 starts[int(e["trial_index"])] = data["start"]
         elif e.get("kind") == "SUCCESS":
             succ.add(int(e["trial_index"]))
+            judged = True
+        elif e.get("kind") == "TRIAL_END" and "success" in data:
+            judged = True
+    # success is known where the session's events judged its trials (the plan runner's
+    # TRIAL_END carries the result, SUCCESS follows a reached one); a session loaded from
+    # its LeRobot dataset alone has trial boundaries but no results: success unknown (NaN),
+    # not every trial failed
     trials = analyze_trials(
-        frames, fs, targets=targets, starts=starts, successes=succ, cohort=cohort
-    )
+        frames, fs, targets=targets, starts=starts, successes=succ if judged else None,
+        cohort=cohort,
+    )  # fmt: skip
     reach = [t for t in trials if t.get("kind", "reach") == "reach"]
     un = [t for t in reach if not t["assisted"]]
     asd = [t for t in reach if t["assisted"]]

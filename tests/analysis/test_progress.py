@@ -89,6 +89,53 @@ def test_alerts():
     assert out["trends"]["score"]["significant"] and out["trends"]["score"]["better"] is False
 
 
+def test_a_last_session_without_a_value_neither_hides_a_decline_nor_takes_its_blame():
+    """A last session with no unassisted value (assisted trials only, or no movement): the
+    session judged is the last with one. It stays out of its own MDC, as it would have with no
+    empty session after it, so its decline is still seen, and the alert names it."""
+    day = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    score = [2.0, 2.2, 1.8, 2.1, 1.9, 3.2]
+    se = [0.05] * 6
+    for extra in (0, 1, 2):  # no empty session after the decline, one, two
+        y = score + [math.nan] * extra
+        sessions = [
+            {"session_id": f"S{i}", "started_at": (day + dt.timedelta(days=i)).isoformat()}
+            for i in range(len(y))
+        ]
+        # by hand: the MSSD of the five sessions before the decline, z from nu = 2*16/11
+        d = np.diff(score[:5])
+        sem = math.sqrt(max(np.mean(d**2) / 2, 0.05**2))
+        t = pg.stats.t.ppf(0.975, 2 * 4**2 / (3 * 5 - 4))
+        assert pg.session_mdc(y, se + [0.05] * extra) == pytest.approx(
+            (sem, t * math.sqrt(2) * sem)
+        )
+        out = pg.progress_from_tables(
+            sessions, {"score": y}, {}, within_se={"score": se + [0.05] * extra},
+            today=day + dt.timedelta(days=7),
+        )  # fmt: skip
+        alerts = [a for a in out["alerts"] if a["kind"] == "decline_beyond_mdc"]
+        assert len(alerts) == 1 and alerts[0]["session_id"] == "S5", (extra, out["alerts"])
+
+
+def test_a_time_without_a_zone_is_taken_as_utc():
+    """A manifest edited by hand (or written by another tool) may give 2026-01-01T10:00:00:
+    the dose figures come out as for ...Z, where they raised a TypeError before."""
+    day = dt.datetime(2026, 1, 1, 10, tzinfo=dt.UTC)
+    got = []
+    for fmt in ("%Y-%m-%dT%H:%M:%SZ", "%Y-%m-%dT%H:%M:%S"):
+        sessions = [
+            {"session_id": f"S{i}", "started_at": (day + dt.timedelta(days=2 * i)).strftime(fmt)}
+            for i in range(3)
+        ]
+        for today in (
+            day + dt.timedelta(days=7),
+            (day + dt.timedelta(days=7)).replace(tzinfo=None),
+        ):
+            out = pg.progress_from_tables(sessions, {"score": [1.0, 1.1, 1.2]}, {}, today=today)
+            got.append((out["dose"]["days_since_last"], out["dose"]["expected_sessions"]))
+    assert got[0][0] == pytest.approx(3.0) and all(g == pytest.approx(got[0]) for g in got)
+
+
 def test_rising_assistance_follows_the_help_not_the_level_number(tmp_path):
     """Through the catalog: P001 moves on from level 1 (the robot moves the hand) to level 3
     (free movement), so the level number rises while the help falls: no alert. P002 goes from

@@ -172,3 +172,59 @@ def test_a_reach_aborted_and_pulled_back_has_no_path_length_ratio():
     assert z["endpoint_error"] > 10 and math.isfinite(score) and score < 100
     # path 4 + 2 cm over the 2 cm chord (filtered: within a few %)
     assert half["path_length_ratio"] == pytest.approx(3.0, rel=0.03)
+
+
+def test_success_is_unknown_where_the_events_give_no_result(tmp_path):
+    """A session loaded from its LeRobot dataset alone has the trials' boundaries but not their
+    results (no SUCCESS events, no TRIAL_END result): its trials' success is unknown (NaN), not
+    0 for every trial. From the MCAP, each trial has the result its events give."""
+    from rehabdata.analysis.demo_data import write_demo_dataset
+    from rehabdata.analysis.scores import analyze_session
+    from rehabdata.datasets.loaders import load_session, load_session_lerobot
+
+    (folder,) = write_demo_dataset(tmp_path, patients=("P001",), sessions=1, seconds=30.0)
+    full = load_session(folder)
+    ends = full.events[full.events["kind"] == "TRIAL_END"]
+    reached = {int(e["trial_index"]) for _, e in ends.iterrows() if e["data"]["success"]}
+    assert 0 < len(reached) < len(ends)  # (the demo's 80 %: some of each)
+    trials = analyze_session(full)["trials"]
+    assert trials and all(
+        t["metrics"]["success"] == float(t["trial_index"] in reached) for t in trials
+    )
+    lerobot_only = analyze_session(load_session_lerobot(folder))["trials"]
+    assert len(lerobot_only) == len(trials)
+    assert all(math.isnan(t["metrics"].get("success", math.nan)) for t in lerobot_only)
+
+
+def test_a_window_that_ends_while_the_hand_moves_has_no_filter_edge():
+    """A slow patient's trial cut at the end of its hold while the hand still moves: the
+    positions are filtered with the way back that follows, so the speed in the window is the
+    hand's to its last sample. For a minimum-jerk reach (0.14 m in 2.4 s, after 0.6 s) cut at
+    2.5 s, SPARC and LDLJ are those of the analytic speed over the same samples (LDLJ -3.44;
+    the window filtered alone gave -9.68)."""
+    import numpy as np
+
+    from rehabdata.analysis import metrics as m
+    from rehabdata.exercises.library import EXERCISES
+    from rehabdata.schema import FRAME_DTYPE, Phase
+
+    fs, dur, t0, d = 250.0, 2.4, 0.6, 0.14
+    t = np.arange(0.0, 5.0, 1 / fs)
+    tau = np.clip((t - t0) / dur, 0.0, 1.0)
+    fr = np.zeros(t.size, FRAME_DTYPE)
+    fr["t_ns"] = np.round(t * 1e9).astype(np.int64)
+    fr["trial_index"] = 0
+    fr["exercise_id"] = EXERCISES["centre_out"]
+    fr["assist_level"] = 3
+    fr["phase"] = np.where(t < 2.5, int(Phase.MOVEMENT), int(Phase.RETURN))
+    fr["hand_pos"][:, 0] = d * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
+    fr["target_pos"][:, 0] = d
+    (trial,) = analyze_trials(fr, fs, targets={0: [d, 0.0]}, starts={0: [0.0, 0.0]})
+    met = trial["metrics"]
+    on = round(met["reaction_time"] * fs)
+    off = on + round(met["movement_time"] * fs)
+    assert off / fs <= 2.5 and met["movement_time"] < dur  # (cut while moving)
+    v = d / dur * (30 * tau**2 - 60 * tau**3 + 30 * tau**4)  # the analytic speed
+    assert met["ldlj"] == pytest.approx(m.ldlj(v[on:off], fs), abs=0.05)
+    assert met["sparc"] == pytest.approx(m.sparc(v[on:off], fs), abs=0.02)
+    assert met["peak_speed"] == pytest.approx(v[on:off].max(), rel=0.01)
