@@ -77,6 +77,7 @@ def recorder_main(
     options: dict[str, Any] | None = None,
     stop: Any = None,
     tap_queue: Any = None,
+    cut: Any = None,
 ) -> None:
     """Entry point of the recorder process (all arguments picklable).
 
@@ -140,10 +141,15 @@ def recorder_main(
         # a loop stopped by a signal, or because no one started us any more (its own watch
         # may see that first and stop the loop before ours wakes), did not end as planned
         st = shm.status_dict()
-        cut = stopped_by_signal(st["reason"]) or orphaned.is_set()
-        status = "complete" if phase == int(LoopPhase.STOPPED) and not cut else "interrupted"
-        why = st["reason"] or "gone with the command that started the session"
-        extra = {"interruption": {"reason": f"control loop: {why}"}} if cut else {}
+        by_user = cut is not None and cut.is_set()  # (Ctrl-C or SIGTERM of the command)
+        short = by_user or stopped_by_signal(st["reason"]) or orphaned.is_set()
+        status = "complete" if phase == int(LoopPhase.STOPPED) and not short else "interrupted"
+        why = (
+            "stopped by Ctrl-C or SIGTERM"
+            if by_user
+            else f"control loop: {st['reason'] or 'gone with the command that started it'}"
+        )
+        extra = {"interruption": {"reason": why}} if short else {}
         writer.close(
             status,
             ring={"overflows": shm.frames.overflows, "tick_gaps": ticks[1]},

@@ -1114,6 +1114,7 @@ class ControlLoop:
                 self._event(
                     EventKind.FAULT,
                     getattr(board, "fault_reason", "") or f"fault {Fault(faults)!r}",
+                    -1 if out is None else int(out.trial_index),  # (the trial it hit)
                     faults=faults,
                 )
             elif prev_faults and not faults:

@@ -344,6 +344,7 @@ def run_session(
     ctx = mp.get_context("spawn")
     shm = LoopShm.create(int(cfg.control.ring_frames))
     stop = ctx.Event()  # the recorder closes once the rings are empty
+    cut = ctx.Event()  # set on Ctrl-C or SIGTERM: the recorder closes the session interrupted
     # Ctrl-C and SIGTERM (rehabdata.cli) stop the loop and let the recorder close the session;
     # a second one leaves at once (the processes then close on their own: rt.watch_parent)
     signals = [0]
@@ -361,6 +362,7 @@ def run_session(
         rec = ctx.Process(
             target=recorder_main,
             args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options or {}, stop),
+            kwargs={"cut": cut},
             name="rehab-recorder",
         )
         rec.start()
@@ -374,10 +376,12 @@ def run_session(
             )
             feeder.start()
         else:
+            cut.set()
             stop.set()  # stopped before the loop started: the recorder closes the session
         gone_at = None
         while (feeder is not None and feeder.is_alive()) or rec.is_alive():
             if signals[0] and not shm.control[STOP]:
+                cut.set()  # (first: the recorder reads it once the loop has stopped)
                 shm.request_stop()
             if progress is not None:
                 progress(int(shm.status["tick"]))

@@ -590,3 +590,20 @@ def test_a_parameter_change_is_logged_only_when_the_controller_takes_it():
     assert res.error == "" and len(ctl.seen) == 2
     changes = [e for e in events if e["kind"] == "PARAMETER_CHANGE"]
     assert [e["data"]["params"]["ok"] for e in changes] == [True]
+
+
+def test_a_fault_in_a_trial_is_an_event_of_that_trial():
+    """The IMU saturates 4 s into a centre-out session (virtual time): the FAULT event names
+    the trial the frames of that tick are in, as every other event of a trial does."""
+    from rehabdata.commands.run import run_sim
+
+    plan = {"block": [{"exercise": "centre_out", "level": 3, "seconds": 8.0}]}
+    ctl = ("rehabdata.commands.run:plan_controller", {"plan": plan, "seed": 0})
+    frames, events, _ = run_sim(Config(), 8.0, controller=ctl, virtual=True,
+                                faults="imu_saturation@4:0.1")  # fmt: skip
+    faults = [e for e in events if e["kind"] == "FAULT"]
+    assert faults, [e["kind"] for e in events]
+    for e in faults:
+        (at,) = np.flatnonzero(frames["tick"] == e["tick"])
+        assert frames["trial_index"][at] >= 0  # (4 s in: inside a trial)
+        assert e["trial_index"] == frames["trial_index"][at], e

@@ -85,6 +85,10 @@ def test_a_killed_record_stops_its_loop_and_closes_the_session(tmp_path, sig):
     m = json.loads((folder / "manifest.json").read_text())
     assert m["status"] == "interrupted", m  # (cut short: not the whole session it planned)
     assert m["counts"]["frames"] > 250 and m["counts"]["duration_s"] < 40, m["counts"]
+    from rehabdata.recorders.mcap_reader import read_mcap
+
+    end = read_mcap(folder / "session.mcap").end  # the MCAP says so too
+    assert end is not None and end["status"] == "interrupted", end
     assert m["loop_error"] == ""
     if sig == signal.SIGTERM:
         assert p.returncode == 130, (p.returncode, err)
