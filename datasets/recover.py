@@ -21,6 +21,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from rehabdata.errors import UserError
@@ -41,6 +42,7 @@ from rehabdata.recorders.manifest import (
 )
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.mcap_writer import PROFILE, SESSION_METADATA, session_metadata_record
+from rehabdata.recorders.session_writer import utc_after
 
 
 class RecoverError(UserError):
@@ -267,11 +269,16 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     else:
         out["lerobot"] = {"episodes": 0, "frames": 0, "removed": 0}
     fr = after.frames
+    before_counts = manifest.get("counts") if isinstance(manifest.get("counts"), dict) else {}
     counts = {
         "frames": len(fr),
         "events": len(after.events),
+        "trials": int(np.unique(fr["trial_index"][fr["trial_index"] >= 0]).size),
         "episodes": out["lerobot"]["episodes"],
         "lerobot_frames": out["lerobot"]["frames"],
+        # (what the recorder counted before it died; a crash leaves none: 0)
+        "ring_overflows": int(before_counts.get("ring_overflows") or 0),
+        "mcap_flushes": int(after.chunks),
         "duration_s": float(fr["t_ns"][-1] - fr["t_ns"][0]) / 1e9 if len(fr) > 1 else 0.0,
     }
     if problems:
@@ -291,8 +298,12 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     if not isinstance(earlier, list):
         earlier = [manifest["recovery"]] if isinstance(manifest.get("recovery"), dict) else []
     extra: dict[str, Any] = {"recovery": out, "recoveries": [*earlier, out]}
+    # when it ended, not when it was recovered: as recorded, or (a crash records none) the
+    # start plus the frames recovered
     if manifest.get("ended_utc"):
-        extra["ended_utc"] = manifest["ended_utc"]  # when it ended, not when it was recovered
+        extra["ended_utc"] = manifest["ended_utc"]
+    elif manifest.get("started_utc"):
+        extra["ended_utc"] = utc_after(manifest["started_utc"], counts["duration_s"])
     m = finish_manifest(folder, manifest, "recovered", counts, **extra)
     if problems:
         # keep the recorded checksums of the damaged files, so the damage stays visible

@@ -56,7 +56,7 @@ def trial_task(trial: np.ndarray, plan: dict[str, Any] | None = None) -> str:
     return default_task(int(trial["exercise_id"][0]), plan, level)
 
 
-def _after(started_utc: str, seconds: float) -> str:
+def utc_after(started_utc: str, seconds: float) -> str:
     """``started_utc`` plus ``seconds``, in the manifest's format."""
     import datetime as dt
 
@@ -223,7 +223,7 @@ class SessionWriter:
             self._episode(last)
         counts = self.counts()
         if self.started_utc and "ended_utc" not in extra:
-            extra["ended_utc"] = _after(self.started_utc, counts["duration_s"])
+            extra["ended_utc"] = utc_after(self.started_utc, counts["duration_s"])
         self.mcap.close({"status": status, "counts": counts})
         self.closed = True
         self.manifest = finish_manifest(self.folder, self.manifest, status, counts, **extra)

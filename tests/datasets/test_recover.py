@@ -88,6 +88,37 @@ def test_recover_truncated_file(tmp_path):
     assert s.info["patient_id"] == "P001" and "config.json" in s.attachments
 
 
+def test_a_crashed_session_recovered_ends_when_its_frames_end_and_has_every_count(tmp_path):
+    """A recorder killed mid-session leaves the manifest `recording`, with no end and no
+    counts: recovered later, the session ends when its last recovered frame was taken (not
+    when it was recovered), and its counts have every key a closed session's have."""
+    import datetime as dt
+
+    from rehabdata.recorders.manifest import write_manifest
+
+    fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    closed = read_manifest(folder)
+    mcap = folder / "session.mcap"
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
+    write_manifest(folder, {**closed, "status": "recording", "ended_utc": None, "counts": {}})
+    recover_session(folder)
+    m = read_manifest(folder)
+    s = read_mcap(mcap)
+    assert 0 < len(s.frames) < len(fr)
+
+    def utc(ts):
+        return dt.datetime.fromisoformat(ts.replace("Z", "+00:00"))
+
+    lasted = (s.frames["t_ns"][-1] - s.frames["t_ns"][0]) / 1e9
+    took = (utc(m["ended_utc"]) - utc(m["started_utc"])).total_seconds()
+    assert took == pytest.approx(lasted, abs=1e-3), (m["started_utc"], m["ended_utc"])
+    assert set(m["counts"]) == set(closed["counts"]), m["counts"]
+    trials = s.frames["trial_index"]
+    assert m["counts"]["trials"] == len(set(trials[trials >= 0].tolist()))
+    assert m["counts"]["mcap_flushes"] >= 1 and m["counts"]["ring_overflows"] == 0
+
+
 def test_a_second_recovery_keeps_the_first_backup(tmp_path):
     """Recovering a session twice keeps both damaged originals and both recovery records."""
     fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
