@@ -121,6 +121,11 @@ def check_export(sessions: list[str | Path], out: str | Path) -> list[dict[str, 
                 "leave this session out"
             )
         rtype = str(sess.info.get("robot", manifest.get("robot", {}).get("model", "unknown")))
+        if checked and rtype != checked[0]["robot"]:  # (joint angles of two robots: not one set)
+            raise ExportError(
+                f"{mcap}: recorded on the {rtype}, the others on the {checked[0]['robot']}; "
+                "export each robot's sessions to a dataset of its own"
+            )
         checked.append(
             {
                 "mcap": mcap,
@@ -173,7 +178,11 @@ def export_lerobot(
             widths = channel_widths(sess.events)
             for t in trials:
                 width = widths.get(int(t["trial_index"][0]), math.nan)
-                writer.add_episode(t, trial_task(t, plan), width)
+                writer.add_episode(
+                    t, trial_task(t, plan), width,
+                    session_id=str(manifest.get("session_id") or sess.info.get("session_id", "")),
+                    patient_id=str(manifest.get("patient_id") or sess.info.get("patient_id", "")),
+                )  # fmt: skip
             per_session.append(
                 {
                     "session": str(mcap.parent),

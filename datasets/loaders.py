@@ -191,6 +191,12 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     if n:
         order = np.argsort(fr["tick"], kind="stable")
         fr = fr[order]
+        if np.any(np.diff(fr["tick"]) == 0):  # one tick twice: the trials of many sessions
+            raise SessionLoadError(
+                f"{root}: holds the episodes of more than one session (an export, say), not "
+                "one session's; load it with lerobot's LeRobotDataset, or load each session "
+                "from its own folder"
+            )
     _, manifest = _folder_and_manifest(root.parent)
     meta = {**manifest, "fs": float(info.get("fps")), "source": "lerobot"}
     return fr, meta

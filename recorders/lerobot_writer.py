@@ -6,8 +6,9 @@ The layout is the one lerobot 0.4.4 reads (``lerobot/datasets/utils.py``,
     meta/info.json                          codebase_version "v3.0", fps, features, totals
     meta/stats.json                         aggregated stats per feature
     meta/tasks.parquet                      index = task string, column task_index
-    meta/episodes/chunk-000/file-000.parquet  one row per episode (+ per-episode stats, and
-                                              rehab/channel_width: the trial's channel)
+    meta/episodes/chunk-000/file-000.parquet  one row per episode (+ per-episode stats,
+                                              rehab/channel_width: the trial's channel,
+                                              rehab/session_id, rehab/patient_id: its session)
     data/chunk-CCC/file-FFF.parquet         one file per episode
 
 Features come from :func:`rehabdata.schema.lerobot_features`, plus lerobot's defaults
@@ -244,10 +245,19 @@ class LeRobotFastWriter:
     def total_frames(self) -> int:
         return int(self.info["total_frames"])
 
-    def add_episode(self, frames: np.ndarray, task: str, channel_width: float = math.nan) -> int:
+    def add_episode(
+        self,
+        frames: np.ndarray,
+        task: str,
+        channel_width: float = math.nan,
+        *,
+        session_id: str = "",
+        patient_id: str = "",
+    ) -> int:
         """Write one episode (all frames of one trial) and commit it; returns its index.
         ``channel_width``: the full width [m] of the channel the trial was held in (its
-        TRIAL_START event's; 0 for none, NaN when not known)."""
+        TRIAL_START event's; 0 for none, NaN when not known). ``session_id``, ``patient_id``:
+        the session the trial was recorded in (an export holds the episodes of many)."""
         n = len(frames)
         if n == 0:
             raise ValueError("an episode needs at least one frame")
@@ -281,12 +291,17 @@ class LeRobotFastWriter:
             "dataset_from_index": start,
             "dataset_to_index": start + n,
             "rehab/channel_width": float(channel_width),
+            "rehab/session_id": str(session_id),
+            "rehab/patient_id": str(patient_id),
         }
         for k, st in stats.items():
             for s, v in st.items():
                 row[f"stats/{k}/{s}"] = np.asarray(v).tolist()
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
+        for r in self._episode_rows:  # (rows of a dataset written before these columns)
+            r.setdefault("rehab/session_id", "")
+            r.setdefault("rehab/patient_id", "")
         rows = [*self._episode_rows, row]
         all_stats = [*self._episode_stats, stats]
         # pooled statistics are count-weighted, so the running aggregate merges with one more

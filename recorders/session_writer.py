@@ -146,6 +146,7 @@ class SessionWriter:
         self.plan = plan or {}
         # a given start time (a simulated programme) also dates the end: start + duration
         self.started_utc = started_utc
+        self.session_id, self.patient_id = session_id, patient_id
         self.manifest = new_manifest(session_id, patient_id, cfg, self.plan, started_utc)
         self.folder.mkdir(parents=True, exist_ok=False)
         write_manifest(self.folder, self.manifest)
@@ -193,7 +194,10 @@ class SessionWriter:
         self.trials += 1
         width = self._widths.pop(int(trial["trial_index"][0]), math.nan)
         if self.lerobot is not None:
-            self.lerobot.add_episode(trial, self.task_for(trial), width)
+            self.lerobot.add_episode(
+                trial, self.task_for(trial), width,
+                session_id=self.session_id, patient_id=self.patient_id,
+            )  # fmt: skip
 
     def write_event(self, event: dict[str, Any]) -> None:
         self.mcap.write_event(event)

@@ -50,9 +50,34 @@ def test_export_two_sessions(tmp_path, capsys):
         [f"{names[int(t['exercise_id'][0])]}, level {np.bincount(t['assist_level']).argmax()}"]
         for t in expected
     ]
+    # each episode says the session it came from
+    assert list(eps["rehab/session_id"]) == ["a"] * 2 + ["b"] * 3
+    assert list(eps["rehab/patient_id"]) == ["P001"] * 2 + ["P002"] * 3
     with pytest.raises(ExportError, match="exists"):
         export_lerobot([fa], out)
     assert main(["export", "lerobot", str(fa), "--out", str(out)]) == 2
+    # the project's one-session loader refuses the export in one line (it read the trials of
+    # both sessions as one, interleaved, and raised an IndexError)
+    from rehabdata.datasets.loaders import SessionLoadError, load_session_lerobot
+
+    with pytest.raises(SessionLoadError, match="more than one session") as e:
+        load_session_lerobot(out)
+    assert "\n" not in str(e.value)
+
+
+def test_sessions_of_two_robots_are_not_exported_together(tmp_path):
+    """The five-bar's and the serial arm's joint angles are not one set of features."""
+    from rehabdata.config import serial2r_config
+
+    a, ev_a = synthetic_frames(n_trials=2, trial_s=0.2, rest_s=0.1, seed=1)
+    fa = write_session_from_frames(tmp_path, "P001", a, ev_a, session_id="a", lerobot=False)
+    fb = write_session_from_frames(
+        tmp_path, "P002", a, ev_a, serial2r_config(), session_id="b", lerobot=False
+    )
+    out = tmp_path / "out"
+    with pytest.raises(ExportError, match="serial2r, the others on the fivebar") as e:
+        export_lerobot([fa, fb], out)
+    assert "\n" not in str(e.value) and not out.exists()
 
 
 def _two_sessions(tmp_path):
@@ -85,11 +110,11 @@ def test_a_failure_midway_leaves_no_half_written_dataset(tmp_path, monkeypatch):
     real = LeRobotFastWriter.add_episode
     calls = []
 
-    def failing(self, frames, task, *more):
+    def failing(self, frames, task, *more, **kw):
         calls.append(1)
         if len(calls) == 3:  # the first episode of the second session
             raise OSError(28, "No space left on device", str(self.root / "data"))
-        return real(self, frames, task, *more)
+        return real(self, frames, task, *more, **kw)
 
     monkeypatch.setattr(LeRobotFastWriter, "add_episode", failing)
     out = tmp_path / "deep" / "er" / "out"
