@@ -379,6 +379,40 @@ def reconcile(root: str | Path) -> dict[str, int]:
     if ep_path.exists():
         t = pq.read_table(ep_path)
         if t.num_rows > total:
-            atomic_write_parquet(ep_path, t.slice(0, total))
             removed += t.num_rows - total
+            t = t.slice(0, total)
+            atomic_write_parquet(ep_path, t)
+        # the stats and tasks a commit writes before info.json: those of the committed episodes
+        # (a crash between them and info.json left the uncommitted episode's in them)
+        _restore_stats(root, info, t.to_pylist())
+        _restore_tasks(root, int(info.get("total_tasks", 0)))
     return {"episodes": total, "frames": int(info["total_frames"]), "removed": removed}
+
+
+def _restore_stats(root: Path, info: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    """``meta/stats.json`` from the committed episodes' rows, where it counts other frames."""
+    path = root / "meta" / "stats.json"
+    try:
+        counted = json.loads(path.read_text())["index"]["count"]
+        counted = int(np.asarray(counted).ravel()[0])
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        counted = -1
+    if counted == int(info["total_frames"]) or not rows:
+        return
+    keys = list(info.get("features") or {})
+    stats = aggregate_stats([_stats_from_row(r, keys) for r in rows])
+    atomic_write_bytes(path, json.dumps(_stats_to_json(stats), indent=1).encode())
+
+
+def _restore_tasks(root: Path, total_tasks: int) -> None:
+    """``meta/tasks.parquet`` cut to the ``total_tasks`` committed (a task is numbered when
+    first used, so an uncommitted episode's new task is the last)."""
+    path = root / "meta" / "tasks.parquet"
+    if not path.exists():
+        return
+    tasks = pq.read_table(path).to_pandas()
+    if len(tasks) > total_tasks:
+        kept = tasks[tasks["task_index"] < total_tasks]
+        write_tasks(
+            root, {str(t): int(i) for t, i in zip(kept.index, kept["task_index"], strict=True)}
+        )

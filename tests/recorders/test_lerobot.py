@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -130,3 +131,50 @@ def test_a_trials_task_names_its_exercise_and_its_level():
     assert trial_task(fr) == "centre_out, level 3"
     fr["assist_level"] = -1
     assert trial_task(fr) == "centre_out"
+
+
+def test_a_crash_before_the_commit_point_leaves_the_committed_stats_and_tasks(
+    tmp_path, monkeypatch
+):
+    """info.json is the commit point: a crash while writing it, after the episodes table,
+    tasks and stats of a third episode (with a task of its own) were written, is reconciled
+    to the dataset the first two episodes make, its stats and tasks those of a dataset
+    written with only those two."""
+    import rehabdata.recorders.lerobot_writer as lw
+    from rehabdata.recorders.lerobot_writer import reconcile
+
+    fr, _ = synthetic_frames(n_trials=3, trial_s=0.6, rest_s=0.2, seed=8)
+    trials, tasks = _trials(fr), ["reach, level 1", "reach, level 2", "circle, level 3"]
+    two = tmp_path / "two"
+    w = LeRobotFastWriter(two, fps=FPS, robot_type="fivebar", fsync=False)
+    for t, task in zip(trials[:2], tasks[:2], strict=True):
+        w.add_episode(t, task)
+    crashed = tmp_path / "crashed"
+    w = LeRobotFastWriter(crashed, fps=FPS, robot_type="fivebar", fsync=False)
+    for t, task in zip(trials[:2], tasks[:2], strict=True):
+        w.add_episode(t, task)
+    real = lw.atomic_write_bytes
+
+    def power_cut(path, data, *a, **k):
+        if Path(path).name == "info.json":
+            raise OSError(5, "Input/output error", str(path))
+        return real(path, data, *a, **k)
+
+    monkeypatch.setattr(lw, "atomic_write_bytes", power_cut)
+    with pytest.raises(OSError):
+        w.add_episode(trials[2], tasks[2])
+    monkeypatch.setattr(lw, "atomic_write_bytes", real)
+    stale = json.loads((crashed / "meta/stats.json").read_text())
+    assert (
+        stale["index"]["count"]
+        != json.loads((two / "meta/stats.json").read_text())["index"]["count"]
+    )
+    reconcile(crashed)
+    for rel in ("meta/stats.json", "meta/info.json"):
+        assert json.loads((crashed / rel).read_text()) == json.loads((two / rel).read_text()), rel
+    got, want = (pq.read_table(r / "meta/tasks.parquet").to_pandas() for r in (crashed, two))
+    assert list(got.index) == list(want.index) == tasks[:2]
+    assert list(got["task_index"]) == list(want["task_index"])
+    # and a writer that resumes it numbers the next new task as the two-episode one would
+    w = LeRobotFastWriter(crashed, fps=FPS, robot_type="fivebar", fsync=False)
+    assert w.add_episode(trials[2], tasks[2]) == 2 and w.tasks[tasks[2]] == 2
