@@ -144,9 +144,12 @@ def session_detail(session: Mapping[str, Any], cat, robot_boundary: list) -> dic
         )
     fi = np.hypot(fr["interaction_force_x_N"].to_numpy(), fr["interaction_force_y_N"].to_numpy())
     fc = np.hypot(fr["handle_force_cmd_x_N"].to_numpy(), fr["handle_force_cmd_y_N"].to_numpy())
+    from rehabdata.analysis.scores import patient_force_measured
+
     force = {
         "t": t[dec].round(4).tolist(),
-        "patient": fi[dec].tolist(),
+        # (None on a robot without a force sensor: its frames hold 0, not the patient's force)
+        "patient": fi[dec].tolist() if patient_force_measured(s.meta) else None,
         "robot": fc[dec].tolist(),
         "assist": fr["assist_level"].to_numpy()[dec].astype(float).tolist(),
         "stiffness": fr["stiffness_N_per_m"].to_numpy()[dec].astype(float).tolist(),
@@ -933,19 +936,25 @@ def render_session(s: Mapping[str, Any], out: Path) -> None:
         {"xaxis": _axis("Time from trial start (s)"), "yaxis": _axis("Hand speed (m/s)")},
     )
     f = s["force"]
+    patient = [] if f.get("patient") is None else [
+        {
+            "type": "scatter",
+            "mode": "lines",
+            "name": "Patient force (N)",
+            "x": f["t"],
+            "y": f["patient"],
+            "line": {"color": PALETTE["blue"], "width": 2},
+        }
+    ]  # fmt: skip
     fig_force = _figure(
         "fig-force",
         "Force and assistance",
-        "Force of the patient on the handle and of the robot, with the assistance level.",
+        "Force of the patient on the handle and of the robot, with the assistance level."
+        if patient
+        else "Force of the robot, with the assistance level. This robot has no force sensor: "
+        "the patient's own force on the handle is not measured.",
         [
-            {
-                "type": "scatter",
-                "mode": "lines",
-                "name": "Patient force (N)",
-                "x": f["t"],
-                "y": f["patient"],
-                "line": {"color": PALETTE["blue"], "width": 2},
-            },
+            *patient,
             {
                 "type": "scatter",
                 "mode": "lines",

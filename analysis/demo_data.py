@@ -172,13 +172,15 @@ def write_demo_dataset(
     """Write a small data set of session folders ``root/<patient>/<session>/`` for tests, docs and
     the demo: each patient improves across sessions while assistance goes down (P001) or up
     (P002, with safety interventions and a missed week, so the dashboard has alerts to show)."""
+    import dataclasses
     import datetime as dt
 
     from rehabdata.recorders.manifest import read_manifest, write_manifest
     from rehabdata.recorders.session_writer import SessionWriter
 
     root = Path(root)
-    cfg = Config()
+    base = Config()  # (with a force sensor: the frames give the patient's force, made up here)
+    cfg = dataclasses.replace(base, robot=dataclasses.replace(base.robot, has_force_sensor=True))
     t_start = dt.datetime.fromisoformat(start_utc)
     n = int(seconds * FS_HZ)
     folders = []

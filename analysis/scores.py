@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -415,8 +416,13 @@ def analyze_trials(
     starts: dict[int, Any] | None = None,
     successes: set[int] | None = None,
     cohort: ReferenceCohort | None = None,
+    force_measured: bool = True,
 ) -> list[dict[str, Any]]:
     """Metrics and scores of every trial of a session's frames.
+
+    ``force_measured`` False (a robot without a handle force sensor: its frames hold 0 for
+    the patient's force): the metrics of the patient's force (``interaction_force_*``,
+    ``assistance_fraction``) are NaN, not the zero recorded.
 
     ``frames`` is a :data:`rehabdata.schema.FRAME_DTYPE` array or a DataFrame with
     :func:`rehabdata.schema.column_names` columns. Trials are the contiguous runs of one
@@ -463,7 +469,7 @@ def analyze_trials(
                 start=start,
                 fs=fs,
                 robot_force=tc["handle_force_cmd"][:e],
-                patient_force=tc["interaction_force"][:e],
+                patient_force=tc["interaction_force"][:e] if force_measured else None,
                 end=e,
             )
             met["reach_distance"] = float(np.linalg.norm(np.asarray(tgt, float) - start))
@@ -476,6 +482,8 @@ def analyze_trials(
             s0, e = (int(mv[0]), int(mv[-1]) + 1) if mv.size >= 8 else (0, nb)
             met = shape_metrics(tc["hand_pos"][s0:e], tc["target_pos"][s0:e], exercise=name, fs=fs)
             f = m.interaction_force(tc["interaction_force"][s0:e])
+            if not force_measured:
+                f = {"mean": float("nan"), "peak": float("nan")}
             met["interaction_force_mean"], met["interaction_force_peak"] = f["mean"], f["peak"]
             if e - s0 >= 3:
                 vel = m.velocity(tc["hand_pos"][s0:e], fs, None)
@@ -585,6 +593,14 @@ _FIELDS = (
 )
 
 
+def patient_force_measured(meta: Mapping[str, Any]) -> bool:
+    """Whether a session's frames measured the patient's force on the handle: not where its
+    robot has no force sensor (``robot.has_force_sensor`` false in the manifest; the five-bar
+    prototype's default). Unknown (no robot recorded): taken as measured."""
+    robot = meta.get("robot") if isinstance(meta, Mapping) else None
+    return not (isinstance(robot, Mapping) and robot.get("has_force_sensor") is False)
+
+
 def analyze_session(session, *, cohort=None, prescription: PatientConfig | None = None) -> dict:
     """Per-trial metrics and the session summary of a loaded session
     (:func:`rehabdata.datasets.loaders.load_session`): dose, then quality scored apart for
@@ -619,7 +635,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
     # not every trial failed
     trials = analyze_trials(
         frames, fs, targets=targets, starts=starts, successes=succ if judged else None,
-        cohort=cohort,
+        cohort=cohort, force_measured=patient_force_measured(meta),
     )  # fmt: skip
     reach = [t for t in trials if t.get("kind", "reach") == "reach"]
     un = [t for t in reach if not t["assisted"]]

@@ -228,3 +228,39 @@ def test_a_window_that_ends_while_the_hand_moves_has_no_filter_edge():
     assert met["ldlj"] == pytest.approx(m.ldlj(v[on:off], fs), abs=0.05)
     assert met["sparc"] == pytest.approx(m.sparc(v[on:off], fs), abs=0.02)
     assert met["peak_speed"] == pytest.approx(v[on:off].max(), rel=0.01)
+
+
+def test_without_a_force_sensor_the_patients_force_is_unknown_not_zero(tmp_path):
+    """The five-bar prototype has no handle force sensor (robot.has_force_sensor false): its
+    frames hold 0 N for the patient's force. The force metrics of such a session are NaN,
+    and its dashboard page draws no patient force and says why; with the sensor, both are
+    there."""
+    import json
+
+    from rehabdata.analysis import dashboard as D
+    from rehabdata.analysis.demo_data import write_demo_dataset
+    from rehabdata.analysis.scores import analyze_session
+    from rehabdata.datasets.loaders import load_session
+
+    (folder,) = write_demo_dataset(
+        tmp_path / "data", patients=("P001",), sessions=1, seconds=20.0, lerobot=False
+    )
+    keys = ("interaction_force_mean", "interaction_force_peak", "assistance_fraction")
+
+    def force_metrics():
+        trials = analyze_session(load_session(folder))["trials"]
+        return [t["metrics"].get(k, math.nan) for t in trials for k in keys]
+
+    with_sensor = force_metrics()
+    assert with_sensor and all(math.isfinite(v) for v in with_sensor[:2])
+    site = tmp_path / "site"
+    D.build(tmp_path / "data", site)
+    page = next((site / "sessions").glob("*.html")).read_text()
+    assert "Patient force (N)" in page and "no force sensor" not in page
+    m = json.loads((folder / "manifest.json").read_text())
+    m["robot"]["has_force_sensor"] = False
+    (folder / "manifest.json").write_text(json.dumps(m))
+    assert all(math.isnan(v) for v in force_metrics())
+    D.build(tmp_path / "data", tmp_path / "site2")
+    page = next((tmp_path / "site2" / "sessions").glob("*.html")).read_text()
+    assert "Patient force (N)" not in page and "no force sensor" in page
