@@ -291,12 +291,15 @@ def perpendicular_deviations(pos, start, target) -> dict[str, float]:
 
 
 def first_speed_minimum(speed) -> int:
-    """Index of the first local speed minimum after the first speed peak (or the last sample)."""
+    """Index of the first local speed minimum after the first speed peak (or the last sample).
+    Minima, like peaks, count from a prominence of 5 % of the peak speed: a wiggle of sensor
+    noise on the way down is not the end of the first submovement."""
     v = _vec(speed, "speed", 1)
-    peaks, _ = signal.find_peaks(np.concatenate(([0.0], v, [0.0])), prominence=0.05 * v.max())
+    prominence = 0.05 * v.max()
+    peaks, _ = signal.find_peaks(np.concatenate(([0.0], v, [0.0])), prominence=prominence)
     first_peak = int(peaks[0]) - 1 if peaks.size else int(np.argmax(v))
     after = v[first_peak:]
-    mins, _ = signal.find_peaks(-after)
+    mins, _ = signal.find_peaks(-after, prominence=prominence)
     return first_peak + int(mins[0]) if mins.size else v.size - 1
 
 

@@ -166,6 +166,19 @@ def test_initial_direction_error_of_a_rotated_first_submovement():
     assert m.initial_direction_error(pos, spd, target) == pytest.approx(ang, abs=2e-3)
 
 
+def test_the_first_speed_minimum_is_not_a_wiggle_of_noise():
+    """Two submovements, the first with a wiggle of 2 % of its peak speed on its way down (what
+    sensor noise leaves after the 10 Hz filter): the first speed minimum is the one between
+    the two, where the first submovement ends, not the wiggle (which it was at sample 120)."""
+    n = 200
+    v1 = mj_speed(n)
+    k = int(0.6 * n)  # on the way down
+    v1[k : k + 8] += 0.02 * v1.max() * np.sin(np.linspace(0.0, 2 * np.pi, 8))
+    spd = np.concatenate([v1, 0.6 * mj_speed(n)])
+    i = m.first_speed_minimum(spd)
+    assert n - 3 <= i <= n + 2, i  # (the bells meet at zero speed between samples n-1 and n)
+
+
 def test_endpoint_error():
     assert m.endpoint_error([0.03, 0.04], [0, 0]) == pytest.approx(0.05)
 
