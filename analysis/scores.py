@@ -183,6 +183,9 @@ def trial_metrics(
     if patient_force is not None:
         f = m.interaction_force(patient_force)
         out["interaction_force_mean"], out["interaction_force_peak"] = f["mean"], f["peak"]
+    else:  # (not measured: unknown, the keys there as for every trial)
+        out["interaction_force_mean"] = out["interaction_force_peak"] = nan
+        out["assistance_fraction"] = nan
     if not seg.moved or seg.final_offset - seg.onset < 3:
         return out
     sl = slice(seg.onset, seg.final_offset)
@@ -494,8 +497,7 @@ def analyze_trials(
             met = dict.fromkeys(met, float("nan"))
             moved = None
         met["assist_level"] = float(level)
-        if successes is not None:
-            met["success"] = float(k in successes)
+        met["success"] = float(k in successes) if successes is not None else float("nan")
         if kind == "reach":
             z, score = score_trial(met, cohort)
         else:
@@ -609,7 +611,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
     frames = session.frames
     events = session.events
     fs = float(meta.get("fs") or meta.get("rate_hz") or 0) or _fs_from(frames)
-    targets, starts, succ, judged = {}, {}, set(), False
+    targets, starts, succ = {}, {}, set()
     rows = events.to_dict("records") if hasattr(events, "to_dict") else list(events or [])
     for e in rows:
         data = e.get("data") or {}
@@ -626,15 +628,11 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
                 starts[int(e["trial_index"])] = data["start"]
         elif e.get("kind") == "SUCCESS":
             succ.add(int(e["trial_index"]))
-            judged = True
-        elif e.get("kind") == "TRIAL_END" and "success" in data:
-            judged = True
-    # success is known where the session's events judged its trials (the plan runner's
-    # TRIAL_END carries the result, SUCCESS follows a reached one); a session loaded from
-    # its LeRobot dataset alone has trial boundaries but no results: success unknown (NaN),
-    # not every trial failed
+    # a session loaded from its LeRobot dataset alone has the trials' boundaries (derived
+    # events) but not their results: success unknown (NaN), not every trial failed
+    known = meta.get("source") != "lerobot"
     trials = analyze_trials(
-        frames, fs, targets=targets, starts=starts, successes=succ if judged else None,
+        frames, fs, targets=targets, starts=starts, successes=succ if known else None,
         cohort=cohort, force_measured=patient_force_measured(meta),
     )  # fmt: skip
     reach = [t for t in trials if t.get("kind", "reach") == "reach"]

@@ -176,12 +176,12 @@ def export_lerobot(
             plan = sess.info.get("plan") or manifest.get("plan") or {}
             trials, cut_off = _trials(sess.frames, sess.events)
             widths = channel_widths(sess.events)
+            sid = _session_key(manifest, sess.info) or ""
+            pid = str(manifest.get("patient_id") or sess.info.get("patient_id") or "")
             for t in trials:
                 width = widths.get(int(t["trial_index"][0]), math.nan)
                 writer.add_episode(
-                    t, trial_task(t, plan), width,
-                    session_id=str(manifest.get("session_id") or sess.info.get("session_id", "")),
-                    patient_id=str(manifest.get("patient_id") or sess.info.get("patient_id", "")),
+                    t, trial_task(t, plan), width, session_id=sid, patient_id=pid
                 )  # fmt: skip
             per_session.append(
                 {

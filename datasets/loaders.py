@@ -188,18 +188,37 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
                 flat = col.flatten().to_numpy(zero_copy_only=False)
                 parts.append(flat.reshape(-1, *f.shape))
         fr[f.name] = np.concatenate(parts).astype(f.dtype, copy=False)
+    sessions = _episode_sessions(root)
     if n:
         order = np.argsort(fr["tick"], kind="stable")
         fr = fr[order]
-        if np.any(np.diff(fr["tick"]) == 0):  # one tick twice: the trials of many sessions
-            raise SessionLoadError(
-                f"{root}: holds the episodes of more than one session (an export, say), not "
-                "one session's; load it with lerobot's LeRobotDataset, or load each session "
-                "from its own folder"
-            )
+    # the episodes of many sessions (an export): named so, or, in a dataset from before the
+    # episodes named their session, one tick twice
+    if len(sessions) > 1 or (n and np.any(np.diff(fr["tick"]) == 0)):
+        raise SessionLoadError(
+            f"{root}: holds the episodes of more than one session (an export, say), not "
+            "one session's; load it with lerobot's LeRobotDataset, or load each session "
+            "from its own folder"
+        )
     _, manifest = _folder_and_manifest(root.parent)
     meta = {**manifest, "fs": float(info.get("fps")), "source": "lerobot"}
     return fr, meta
+
+
+def _episode_sessions(root: Path) -> set[str]:
+    """The sessions the episodes table names (``rehab/session_id``; none in a dataset written
+    before it did, or by lerobot's own writer)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out: set[str] = set()
+    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        try:
+            col = pq.read_table(f, columns=["rehab/session_id"]).column(0).to_pylist()
+        except (OSError, ValueError, KeyError, pa.ArrowException):
+            continue
+        out.update(str(v) for v in col if v)
+    return out
 
 
 def _episode_channel_widths(path: str | Path) -> dict[int, float]:

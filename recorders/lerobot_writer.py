@@ -397,7 +397,10 @@ def _restore_stats(root: Path, info: dict[str, Any], rows: list[dict[str, Any]])
         counted = int(np.asarray(counted).ravel()[0])
     except (OSError, ValueError, KeyError, TypeError, IndexError):
         counted = -1
-    if counted == int(info["total_frames"]) or not rows:
+    if not rows:  # (no episode committed: a new dataset has no stats)
+        path.unlink(missing_ok=True)
+        return
+    if counted == int(info["total_frames"]):
         return
     keys = list(info.get("features") or {})
     stats = aggregate_stats([_stats_from_row(r, keys) for r in rows])

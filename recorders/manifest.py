@@ -178,7 +178,23 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
             f"{path}: not a valid session manifest (status {m['status']!r} is none of "
             f"{', '.join(STATUSES)})"
         )
+    for key in ("started_utc", "ended_utc"):  # (times are read: progress, recover, the dashboard)
+        if m[key] is not None and not _is_iso_time(m[key]):
+            raise ManifestError(
+                f"{path}: not a valid session manifest ({key} {m[key]!r} is not an ISO 8601 "
+                "time such as 2026-03-02T09:00:00Z)"
+            )
     return m
+
+
+def _is_iso_time(text: str) -> bool:
+    import datetime as dt
+
+    try:
+        dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        return False
+    return True
 
 
 #: what the readers of a manifest rely on: key, types, the types in words

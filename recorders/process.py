@@ -144,11 +144,12 @@ def recorder_main(
         by_user = cut is not None and cut.is_set()  # (Ctrl-C or SIGTERM of the command)
         short = by_user or stopped_by_signal(st["reason"]) or orphaned.is_set()
         status = "complete" if phase == int(LoopPhase.STOPPED) and not short else "interrupted"
-        why = (
-            "stopped by Ctrl-C or SIGTERM"
-            if by_user
-            else f"control loop: {st['reason'] or 'gone with the command that started it'}"
-        )
+        if by_user:
+            why = "stopped by Ctrl-C or SIGTERM"
+        elif orphaned.is_set():  # (the loop's reason is then our own stop request, or none)
+            why = "the command that started the session ended"
+        else:
+            why = f"control loop: {st['reason'] or 'gone'}"
         extra = {"interruption": {"reason": why}} if short else {}
         writer.close(
             status,

@@ -42,7 +42,7 @@ import numpy as np
 from rehabdata.schema import FRAME_DTYPE, SCHEMA_VERSION
 
 MAGIC = 0x52454842  # "REHB"
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2  # (2: the status block's `reason`)
 _ALIGN = 64
 
 # header words (uint64)

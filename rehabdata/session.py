@@ -331,7 +331,6 @@ def run_session(
         finish_manifest,
         new_session_id,
         read_manifest,
-        write_manifest,
     )
     from rehabdata.recorders.process import recorder_main
     from rehabdata.ring import STOP, LoopShm
@@ -380,8 +379,9 @@ def run_session(
             stop.set()  # stopped before the loop started: the recorder closes the session
         gone_at = None
         while (feeder is not None and feeder.is_alive()) or rec.is_alive():
-            if signals[0] and not shm.control[STOP]:
+            if signals[0] and not cut.is_set():  # (the loop may have seen the signal first)
                 cut.set()  # (first: the recorder reads it once the loop has stopped)
+            if signals[0] and not shm.control[STOP]:
                 shm.request_stop()
             if progress is not None:
                 progress(int(shm.status["tick"]))
@@ -410,10 +410,7 @@ def run_session(
             {},
             interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": control_code},
         )
-    if signals[0]:  # cut short by the user: the session says so, and so does the command
-        if manifest["status"] == "complete":
-            manifest = {**manifest, "status": "interrupted"}
-            manifest["interruption"] = {"reason": "stopped by Ctrl-C or SIGTERM"}
-            write_manifest(folder, manifest)
+    if signals[0]:  # cut short by the user: the command says so (the session, closed by the
+        # recorder, says so where the signal came before it closed: `cut`)
         raise KeyboardInterrupt
     return manifest

@@ -261,7 +261,9 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     if args.faults:
         from rehabdata.drivers.emulator import parse_faults
 
-        parse_faults(args.faults).check_within(args.seconds, f"--faults {args.faults}")
+        # (a plan ends the run at its end, before --seconds' bound)
+        ends = min(args.seconds, expected_s) if plan is not None and expected_s else args.seconds
+        parse_faults(args.faults).check_within(ends, f"--faults {args.faults}")
     frames, events, info = run_sim(
         cfg,
         args.seconds,

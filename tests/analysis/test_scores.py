@@ -193,7 +193,7 @@ def test_success_is_unknown_where_the_events_give_no_result(tmp_path):
     )
     lerobot_only = analyze_session(load_session_lerobot(folder))["trials"]
     assert len(lerobot_only) == len(trials)
-    assert all(math.isnan(t["metrics"].get("success", math.nan)) for t in lerobot_only)
+    assert all(math.isnan(t["metrics"]["success"]) for t in lerobot_only)
 
 
 def test_a_window_that_ends_while_the_hand_moves_has_no_filter_edge():
@@ -249,7 +249,7 @@ def test_without_a_force_sensor_the_patients_force_is_unknown_not_zero(tmp_path)
 
     def force_metrics():
         trials = analyze_session(load_session(folder))["trials"]
-        return [t["metrics"].get(k, math.nan) for t in trials for k in keys]
+        return [t["metrics"][k] for t in trials for k in keys]
 
     with_sensor = force_metrics()
     assert with_sensor and all(math.isfinite(v) for v in with_sensor[:2])

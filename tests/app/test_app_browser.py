@@ -185,10 +185,11 @@ def test_session_from_the_page(app, chromium):
     # day the probe lost 14 % of the time, mostly 2-4 ms at a time, and a press took 38 ms with
     # only its one stall over 4 ms seen. The probe cannot see everything the host takes (a host
     # whose memory is slow for minutes has no stalls to see; without SCHED_FIFO it sees
-    # nothing), so a press is not judged by what it saw: a slow STOP is slow in every press.
+    # nothing), so one slow press it does not explain is forgiven, but not two: a STOP slow
+    # one press in two fails, as does one slow in every press.
     page.click("#tab-patient")
     first = None
-    presses = []  # (press -> zero torque ms, app -> zero torque ms, report) of each press
+    presses = []  # (press -> zero torque ms, app -> zero torque ms, report, slow unexplained)
     for attempt in range(3):
         if attempt:
             page.click("#start")
@@ -221,13 +222,15 @@ def test_session_from_the_page(app, chromium):
                   "click call, which includes its own round trips); "
                   f"host stalls in it: {seen}")  # fmt: skip
         print(report)
-        presses.append((total_ms, server_ms, report))
+        presses.append((total_ms, server_ms, report, total_ms - frozen_ms > 20.0))
         if total_ms <= 20.0:
             break
-    total_ms, server_ms, report = min(presses)
-    reports = "\n".join(r for _, _, r in presses)
+    total_ms, server_ms, report, _ = min(presses)
+    reports = "\n".join(p[2] for p in presses)
     assert server_ms <= 20.0, reports
     assert total_ms <= 20.0, reports
+    # (and a STOP that is slow one press in two, with no stall seen to explain it, fails)
+    assert sum(p[3] for p in presses) <= 1, reports
     assert last["control_result"]["reason"] == "estop"
     _wait(page, lambda v: v["last"] and not v["last"]["running"], 10, "the stopped state")
     assert "Stopped" in page.inner_text("#status-text")

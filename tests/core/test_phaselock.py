@@ -355,11 +355,28 @@ def _held_up(frames: np.ndarray) -> np.ndarray:
 STREAM_TRIES = 3
 
 
+#: share of a run's ticks the host held up (:func:`_held_up`) from which a run with too few
+#: ticks left to judge is the host's doing (a `make test` run: 92 of 356 left to judge)
+HOST_SPOILED = 0.3
+
+
+def _too_few(frames: np.ndarray, n: int, least: int, what: str) -> None:
+    """None when the host held up :data:`HOST_SPOILED` of the run's ticks (the run says nothing
+    of the loop: run again); else too few ticks to judge is the loop's doing, and fails."""
+    share = float(np.mean(_held_up(frames))) if len(frames) else 0.0
+    if share >= HOST_SPOILED:
+        return None
+    raise AssertionError(
+        f"{n} ticks to judge ({what}), not more than {least}, with the host holding up only "
+        f"{share:.0%} of the run's ticks: the loop's doing, not the host's"
+    )
+
+
 def _judgeable(run):
-    """``run()`` until it returns what it measured, not None (too few ticks left to judge): a
-    host that held up most of a run's ticks (steal, seen in a `make test` run: 92 of 356 left)
-    says nothing of the loop, and after :data:`STREAM_TRIES` such runs the test is skipped,
-    saying so."""
+    """``run()`` until it returns what it measured, not None (too few ticks left to judge, with
+    the host holding up much of the run: :func:`_too_few`): such a run says nothing of the
+    loop, and after :data:`STREAM_TRIES` of them the test is skipped, saying so. Too few ticks
+    with the host not to blame fails at once."""
     for _ in range(STREAM_TRIES):
         out = run()
         if out is not None:
@@ -376,7 +393,7 @@ def _stream_once(lock: bool, seconds: float):
     """The loop over a stream arriving from 100 us before to 100 us after the loop's read in
     each tick; the ticks after the lock's shift (without it: after the first second) are
     looked at, but not those the host held up, nor the ticks after them. None when no more
-    than 200 are left."""
+    than 200 are left and the host is to blame (:func:`_too_few`)."""
     board = StreamBoard(P, -100 * US, 200 * US)
     res, frames, events = _run_loop(board, seconds, phase_lock=lock)
     shifts = [e for e in events if e["message"].startswith("deadlines shifted")]
@@ -389,7 +406,7 @@ def _stream_once(lock: bool, seconds: float):
     judged = ~held[:-1] & ~held[1:]
     n = int(np.count_nonzero(judged))
     if n <= 200:
-        return None
+        return _too_few(frames, n, 200, f"of {len(after)} after the last shift, at tick {start}")
     missed = int(np.count_nonzero(same & judged))
     # how long before each tick its state arrived; not in held-up ticks
     k = after["board_time_us"].astype(np.int64) * 1000 // P
@@ -439,7 +456,9 @@ def test_a_state_read_at_the_first_poll_does_not_hide_the_next():
         # judged: the ticks the host held up
         first = np.r_[True, np.diff(k) != 0]
         on_time = first & (k % 5 != 0) & ~_held_up(f)
-        return (age, on_time) if on_time.sum() > 200 else None
+        if on_time.sum() <= 200:
+            return _too_few(f, int(on_time.sum()), 200, "states first used at their own tick")
+        return age, on_time
 
     age, on_time = _judgeable(once)
     assert np.median(age[on_time]) < P // 4
@@ -473,7 +492,7 @@ def test_with_the_arrivals_clear_of_the_deadline_the_tick_does_not_read_again(mo
         read[read_at[read_at >= 0]] = True
         judged = (t >= t[-1] - 1_500_000_000) & ~_held_up(f)
         m, r = int(judged.sum()), int(np.count_nonzero(read & judged))
-        return (res, m, r) if m > 150 else None
+        return (res, m, r) if m > 150 else _too_few(f, m, 150, "in the last 1.5 s")
 
     for lock, seconds in ((True, 7.0), (False, 3.0)):
         res, m, r = _judgeable(lambda: once(lock, seconds))  # noqa: B023 - called at once

@@ -63,6 +63,14 @@ def test_export_two_sessions(tmp_path, capsys):
     with pytest.raises(SessionLoadError, match="more than one session") as e:
         load_session_lerobot(out)
     assert "\n" not in str(e.value)
+    # so is one whose sessions' ticks never meet: the episodes name their sessions
+    late = b.copy()
+    late["tick"] += 10**6
+    fc = write_session_from_frames(tmp_path, "P002", late, ev_b, session_id="c", lerobot=False)
+    apart = tmp_path / "apart"
+    export_lerobot([fa, fc], apart)
+    with pytest.raises(SessionLoadError, match="more than one session"):
+        load_session_lerobot(apart)
 
 
 def test_sessions_of_two_robots_are_not_exported_together(tmp_path):

@@ -82,6 +82,22 @@ def test_bad_arguments_are_one_line_errors(capsys) -> None:
         assert err.endswith("3: disconnect@3 comes after the run's end (2 s)\n"), err
 
 
+def test_a_fault_after_the_plans_end_is_refused(tmp_path, capsys) -> None:
+    """With a plan, the run ends where the plan does, before --seconds' default bound (1.2 x
+    the plan and 5 s more): a fault timed between the two would never be injected."""
+    plan = tmp_path / "plan.toml"
+    plan.write_text('[[block]]\nexercise = "centre_out"\nlevel = 3\nseconds = 4\n')
+    from rehabdata.config import Config
+    from rehabdata.plan import build_plan
+
+    ends = build_plan(Config(), str(plan), None, None, None, seed=0).expected_duration
+    late = f"reset@{ends * 1.1 + 2:g}"  # (after the plan's end, before --seconds' bound)
+    assert main(["run", "--sim", "--json", "--plan", str(plan), "--faults", late]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1, err
+    assert f"{late} comes after the run's end ({ends:g} s)" in err, err
+
+
 def test_the_hold_loop_never_sends_more_than_the_torque_limit() -> None:
     """Against a board whose joints sit far from the held pose, the PD would ask for
     kp * 3 rad; what is sent is clipped to the limit on each joint."""

@@ -164,6 +164,16 @@ def test_a_crash_before_the_commit_point_leaves_the_committed_stats_and_tasks(
     with pytest.raises(OSError):
         w.add_episode(trials[2], tasks[2])
     monkeypatch.setattr(lw, "atomic_write_bytes", real)
+    first = tmp_path / "first"  # the same, in the first episode: nothing was committed
+    w0 = LeRobotFastWriter(first, fps=FPS, robot_type="fivebar", fsync=False)
+    monkeypatch.setattr(lw, "atomic_write_bytes", power_cut)
+    with pytest.raises(OSError):
+        w0.add_episode(trials[0], tasks[0])
+    monkeypatch.setattr(lw, "atomic_write_bytes", real)
+    assert (first / "meta/stats.json").exists()
+    reconcile(first)
+    assert not (first / "meta/stats.json").exists()  # (as a new dataset: no stats)
+    assert len(pq.read_table(first / "meta/tasks.parquet")) == 0
     stale = json.loads((crashed / "meta/stats.json").read_text())
     assert (
         stale["index"]["count"]

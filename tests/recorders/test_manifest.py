@@ -86,6 +86,10 @@ def test_bad_manifests(tmp_path):
         ({"files": []}, "files must be an object"),
         ({"session_id": 5}, "session_id must be a string"),
         ({"started_utc": 3}, "started_utc must be a string or null"),
+        # (read as a time by recover, progress and the dashboard: it crashed recover, after it
+        # had rewritten the MCAP, and every recovery after)
+        ({"started_utc": "1 Jan 2026"}, "started_utc '1 Jan 2026' is not an ISO 8601 time"),
+        ({"ended_utc": "yesterday"}, "ended_utc 'yesterday' is not an ISO 8601 time"),
         ({"plan": None}, "plan must be an object"),
         ({"counts": ...}, "no 'counts'"),
     ],
