@@ -34,10 +34,11 @@ def test_app_session_is_a_normal_recording(tmp_path, capsys):
         time.sleep(0.05)
     assert b.session is not None, b._start_error
     assert b.pause()[0]
-    t_end = time.monotonic() + 5  # (the snapshot follows the loop's status: a tick or two)
-    while b.snapshot()["paused"] is not True and time.monotonic() < t_end:
-        time.sleep(0.05)
-    assert b.snapshot()["paused"] is True
+    assert b.snapshot()["paused"] is True  # (the flag, at once)
+    t_end = time.monotonic() + 5  # the loop pauses at its next tick (and records the PAUSE)
+    while b.session.shm.status_dict()["phase"] != "paused" and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert b.session.shm.status_dict()["phase"] == "paused"
     assert b.resume()[0]
     last = b.wait_ended(90)  # the plan runs to its end
     assert last is not None and last["status"] == "complete" and not last["stopped"]
