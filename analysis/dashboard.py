@@ -1192,11 +1192,12 @@ def check_out(
     is, and is not counted as the site's.
     """
     out = Path(out)
+    record = site_record(out)  # (None for a missing folder, or a file)
     if data_dir is not None:
         why = _data_relation(out, data_dir)
         # inside the data folder: the demo's own site, or one built there before (rebuilt in
         # place: the demo's, say); never a new folder there
-        inside_ok = allow_inside_data or (out.is_dir() and site_record(out) is not None)
+        inside_ok = allow_inside_data or record is not None
         if why and not (inside_ok and why.startswith("is inside")):
             raise DashboardError(
                 f"--out {out} {why}; choose a new folder for the site, outside the data folder"
@@ -1207,7 +1208,6 @@ def check_out(
         raise DashboardError(f"--out {out} exists and is not a folder; choose a new folder")
     if not any(out.iterdir()):
         return {}
-    record = site_record(out)
     if record is None:
         raise DashboardError(
             f"--out {out} is not empty and holds no dashboard site built by rehab dashboard "

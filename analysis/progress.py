@@ -38,6 +38,7 @@ from scipy import stats
 
 from rehabdata.analysis.scores import SCORED
 from rehabdata.config import PatientConfig
+from rehabdata.recorders.manifest import as_utc, parse_utc
 
 MDC_Z = 1.96
 TREND_METRICS = (*SCORED, "score")
@@ -178,16 +179,9 @@ def _parse(ts: str | None) -> _dt.datetime | None:
     if not ts:
         return None
     try:
-        t = _dt.datetime.fromisoformat(ts.replace("Z", "+00:00"))
+        return parse_utc(ts)
     except ValueError:
         return None
-    return _utc(t)
-
-
-def _utc(t: _dt.datetime) -> _dt.datetime:
-    """``t`` with a time zone: one without is taken as UTC (what the recorder writes), so a
-    hand-made manifest's ``2026-01-01T10:00:00`` compares with the rest."""
-    return t.replace(tzinfo=_dt.UTC) if t.tzinfo is None else t
 
 
 def progress_from_tables(
@@ -253,7 +247,7 @@ def progress_from_tables(
     # dose
     starts = [_parse(s.get("started_at")) for s in sessions]
     starts = [s for s in starts if s is not None]
-    today = _utc(today) if today is not None else _dt.datetime.now(_dt.UTC)
+    today = as_utc(today) if today is not None else _dt.datetime.now(_dt.UTC)
     dose: dict[str, Any] = {
         "sessions": len(sessions),
         "prescribed_sessions_per_week": p.sessions_per_week,

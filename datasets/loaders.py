@@ -205,41 +205,40 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     return fr, meta
 
 
-def _episode_sessions(root: Path) -> set[str]:
-    """The sessions the episodes table names (``rehab/session_id``; none in a dataset written
-    before it did, or by lerobot's own writer)."""
+def _episode_columns(root: Path, columns: list[str]) -> list[list[Any]]:
+    """``columns`` of the episodes table, each a list over its rows; empty lists where the
+    table lacks one (a dataset written before it, or by lerobot's own writer)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    out: set[str] = set()
+    out: list[list[Any]] = [[] for _ in columns]
     for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
         try:
-            col = pq.read_table(f, columns=["rehab/session_id"]).column(0).to_pylist()
+            tab = pq.read_table(f, columns=columns)
         except (OSError, ValueError, KeyError, pa.ArrowException):
-            continue
-        out.update(str(v) for v in col if v)
+            continue  # (no such column: nothing recorded; the frames were read already)
+        for o, c in zip(out, columns, strict=True):
+            o.extend(tab.column(c).to_pylist())
     return out
+
+
+def _episode_sessions(root: Path) -> set[str]:
+    """The sessions the episodes table names (``rehab/session_id``)."""
+    (ids,) = _episode_columns(root, ["rehab/session_id"])
+    return {str(v) for v in ids if v}
 
 
 def _episode_channel_widths(path: str | Path) -> dict[int, float]:
     """Trial index -> channel width [m] from the episodes table (``rehab/channel_width``, NaN
-    or absent when not recorded: a dataset written by lerobot's own writer, or before)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
+    or absent when not recorded)."""
     p = Path(path)
     root = p if (p / "meta" / "info.json").is_file() else p / "lerobot"
-    want = ["stats/rehab.trial_index/min", "rehab/channel_width"]
+    trials, widths = _episode_columns(root, ["stats/rehab.trial_index/min", "rehab/channel_width"])
     out: dict[int, float] = {}
-    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        try:
-            tab = pq.read_table(f, columns=want)
-        except (OSError, ValueError, KeyError, pa.ArrowException):
-            continue  # (no such column: nothing recorded; the frames were read already)
-        for k, w in zip(*(tab.column(c).to_pylist() for c in want), strict=True):
-            k = k[0] if isinstance(k, list) else k
-            if k is not None and w is not None and math.isfinite(w):
-                out[int(k)] = float(w)
+    for k, w in zip(trials, widths, strict=True):
+        k = k[0] if isinstance(k, list) else k
+        if k is not None and w is not None and math.isfinite(w):
+            out[int(k)] = float(w)
     return out
 
 

@@ -37,12 +37,12 @@ from rehabdata.recorders.manifest import (
     read_manifest,
     session_info,
     sha256_file,
+    utc_after,
     utc_now,
     write_manifest,
 )
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.mcap_writer import PROFILE, SESSION_METADATA, session_metadata_record
-from rehabdata.recorders.session_writer import utc_after
 
 
 class RecoverError(UserError):

@@ -209,6 +209,9 @@ class LeRobotFastWriter:
             )
             ep_path = self.root / EPISODES_PATH
             self._episode_rows = pq.read_table(ep_path).to_pylist() if ep_path.exists() else []
+            for r in self._episode_rows:  # (rows of a dataset written before these columns)
+                r.setdefault("rehab/session_id", "")
+                r.setdefault("rehab/patient_id", "")
             keys = list(self.features)
             self._episode_stats = [_stats_from_row(r, keys) for r in self._episode_rows]
         else:
@@ -299,9 +302,6 @@ class LeRobotFastWriter:
                 row[f"stats/{k}/{s}"] = np.asarray(v).tolist()
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
-        for r in self._episode_rows:  # (rows of a dataset written before these columns)
-            r.setdefault("rehab/session_id", "")
-            r.setdefault("rehab/patient_id", "")
         rows = [*self._episode_rows, row]
         all_stats = [*self._episode_stats, stats]
         # pooled statistics are count-weighted, so the running aggregate merges with one more

@@ -90,6 +90,24 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
+def parse_utc(text: str) -> _dt.datetime:
+    """A manifest's ISO 8601 time (``...Z`` or ``+00:00``; one without a zone is taken as UTC,
+    what the recorder writes, so a hand-made ``2026-01-01T10:00:00`` compares with the rest).
+    ValueError when it is not one."""
+    return as_utc(_dt.datetime.fromisoformat(text.replace("Z", "+00:00")))
+
+
+def as_utc(t: _dt.datetime) -> _dt.datetime:
+    """``t`` with a time zone: one without is taken as UTC."""
+    return t.replace(tzinfo=_dt.UTC) if t.tzinfo is None else t
+
+
+def utc_after(started_utc: str, seconds: float) -> str:
+    """``started_utc`` plus ``seconds``, in the manifest's format (UTC, ``...Z``)."""
+    t = parse_utc(started_utc) + _dt.timedelta(seconds=float(seconds))
+    return t.astimezone(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
 def new_session_id(now: _dt.datetime | None = None) -> str:
     """``YYYYmmddTHHMMSS-<6 hex>`` in UTC."""
     import secrets
@@ -179,22 +197,15 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
             f"{', '.join(STATUSES)})"
         )
     for key in ("started_utc", "ended_utc"):  # (times are read: progress, recover, the dashboard)
-        if m[key] is not None and not _is_iso_time(m[key]):
+        try:
+            if m[key] is not None:
+                parse_utc(m[key])
+        except ValueError:
             raise ManifestError(
                 f"{path}: not a valid session manifest ({key} {m[key]!r} is not an ISO 8601 "
                 "time such as 2026-03-02T09:00:00Z)"
-            )
+            ) from None
     return m
-
-
-def _is_iso_time(text: str) -> bool:
-    import datetime as dt
-
-    try:
-        dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
-    except ValueError:
-        return False
-    return True
 
 
 #: what the readers of a manifest rely on: key, types, the types in words

@@ -19,7 +19,7 @@ import numpy as np
 from rehabdata.schema import EventKind
 
 from .lerobot_writer import LeRobotFastWriter
-from .manifest import finish_manifest, new_manifest, session_info, write_manifest
+from .manifest import finish_manifest, new_manifest, session_info, utc_after, write_manifest
 from .mcap_writer import McapSessionWriter
 
 MCAP_NAME = "session.mcap"
@@ -54,14 +54,6 @@ def trial_task(trial: np.ndarray, plan: dict[str, Any] | None = None) -> str:
     levels = np.asarray(trial["assist_level"], dtype=np.int64)
     level = int(np.bincount(levels[levels >= 0]).argmax()) if (levels >= 0).any() else None
     return default_task(int(trial["exercise_id"][0]), plan, level)
-
-
-def utc_after(started_utc: str, seconds: float) -> str:
-    """``started_utc`` plus ``seconds``, in the manifest's format."""
-    import datetime as dt
-
-    t = dt.datetime.fromisoformat(started_utc.replace("Z", "+00:00"))
-    return (t + dt.timedelta(seconds=float(seconds))).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def channel_widths(events: Iterable[Mapping[str, Any]]) -> dict[int, float]:

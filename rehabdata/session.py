@@ -379,10 +379,10 @@ def run_session(
             stop.set()  # stopped before the loop started: the recorder closes the session
         gone_at = None
         while (feeder is not None and feeder.is_alive()) or rec.is_alive():
-            if signals[0] and not cut.is_set():  # (the loop may have seen the signal first)
+            if signals[0]:  # (the loop may have seen the signal first: cut all the same)
                 cut.set()  # (first: the recorder reads it once the loop has stopped)
-            if signals[0] and not shm.control[STOP]:
-                shm.request_stop()
+                if not shm.control[STOP]:
+                    shm.request_stop()
             if progress is not None:
                 progress(int(shm.status["tick"]))
             if feeder is not None and feeder.is_alive() and not rec.is_alive():
