@@ -1139,11 +1139,13 @@ def site_record(out: str | Path) -> dict[str, str | None] | None:
 def foreign_entries(out: str | Path, record: Mapping[str, str | None] | None) -> list[str]:
     """What in ``out`` is not the site's own as it wrote it (relative paths, sorted): a file it
     did not write or that was changed since, a folder other than its own, any link."""
+    from rehabdata.recorders.lerobot_writer import temp_name
+
     out = Path(out)
     record = record or {}
     foreign = []
     for rel, e in walk_tree(out):
-        if rel == f".{MODEL_NAME}.tmp" and e.is_file(follow_symlinks=False):
+        if rel == temp_name(MODEL_NAME) and e.is_file(follow_symlinks=False):
             continue  # (left by a build cut off while writing its mark; replaced by the next)
         if e.is_symlink():
             foreign.append(rel)

@@ -177,11 +177,15 @@ def existing_catalog(location: str | Path) -> str | Path:
     mistyped one would be created empty and read as holding nothing); a URL is the database's
     business."""
     s = str(location)
-    if "://" not in s:
-        d = Path(s)
-        if not (d / CATALOG_FILE if d.suffix not in (".sqlite", ".db") else d).exists():
-            raise CatalogError(f"{d}: no such catalog")
+    if "://" not in s and not _sqlite_file(Path(s)).exists():
+        raise CatalogError(f"{s}: no such catalog")
     return location
+
+
+def _sqlite_file(d: Path) -> Path:
+    """The SQLite file of a catalog given as a path: the file itself (``.sqlite``, ``.db``) or
+    the catalog file inside a folder."""
+    return d if d.suffix in (".sqlite", ".db") else d / CATALOG_FILE
 
 
 class Catalog:
@@ -192,13 +196,9 @@ class Catalog:
         if "://" in s:
             url = s
         else:
-            d = Path(s)
-            if d.suffix in (".sqlite", ".db"):
-                d.parent.mkdir(parents=True, exist_ok=True)
-                url = f"sqlite:///{d}"
-            else:
-                d.mkdir(parents=True, exist_ok=True)
-                url = f"sqlite:///{d / CATALOG_FILE}"
+            f = _sqlite_file(Path(s))
+            f.parent.mkdir(parents=True, exist_ok=True)
+            url = f"sqlite:///{f}"
         self.url = url
         try:
             self.engine = create_engine(url, future=True)

@@ -70,10 +70,22 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def temp_name(name: str) -> str:
+    """The name of the temporary file :func:`atomic_write_bytes` writes ``name`` through."""
+    return f".{name}.tmp"
+
+
+def temp_of(name: str) -> str | None:
+    """The file whose atomic write's temporary ``name`` is (:func:`temp_name`), else None."""
+    if name.startswith(".") and name.endswith(".tmp") and len(name) > len(temp_name("")):
+        return name[1:-4]
+    return None
+
+
 def atomic_write_bytes(path: Path, data: bytes, fsync: bool = True) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(temp_name(path.name))
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()

@@ -358,9 +358,12 @@ def _recorder_wrote(rel: str, entry: os.DirEntry) -> bool:
         return bool(SESSION_DIRS.fullmatch(rel))
     if not entry.is_file():
         return False
+    from rehabdata.recorders.lerobot_writer import temp_of
+
     head, _, name = rel.rpartition("/")
-    if name.startswith(".") and name.endswith(".tmp") and len(name) > len("..tmp"):
-        rel = f"{head}/{name[1:-4]}" if head else name[1:-4]  # an atomic write's temporary
+    of = temp_of(name)
+    if of is not None:  # an atomic write's temporary
+        rel = f"{head}/{of}" if head else of
     return bool(SESSION_FILES.fullmatch(rel))
 
 

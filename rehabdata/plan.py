@@ -153,6 +153,28 @@ def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
     )  # fmt: skip
 
 
+def plan_to_dict(plan: Plan) -> dict[str, Any]:
+    """The plan dict that :func:`plan_from_dict` reads back as ``plan`` (how a plan validated
+    in one process is handed to another)."""
+    blocks = []
+    for b in plan.blocks:
+        d: dict[str, Any] = {"exercise": b.exercise, "level": b.level}
+        if b.seconds is not None:
+            d["seconds"] = b.seconds
+        else:
+            d["repetitions"] = b.repetitions
+        if b.assessment:
+            d["assessment"] = True
+        if b.spasm_damping is not None:
+            d["spasm_damping"] = b.spasm_damping
+        if b.aan is not None:
+            d["aan"] = b.aan
+        if b.params:
+            d["params"] = dict(b.params)
+        blocks.append(d)
+    return {"name": plan.name, "block": blocks}
+
+
 def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
     for k in data:
         if k not in _PLAN_KEYS:

@@ -81,22 +81,12 @@ def _plan_dict(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any] | 
         if args.level is not None:
             raise UserError("--level goes with --exercise")
         return None, 0.0
-    import tomllib
-
-    from rehabdata.plan import build_plan, read_plan_file
+    from rehabdata.plan import build_plan, plan_to_dict
 
     # with a plan, --seconds bounds the run; with one exercise it is the block's length
     seconds = None if args.plan else args.seconds
     runner = build_plan(cfg, args.plan, args.exercise, args.level, seconds, seed=args.seed)
-    if args.plan:
-        return tomllib.loads(read_plan_file(args.plan)), runner.expected_duration
-    b = runner.plan.blocks[0]
-    block: dict[str, Any] = {"exercise": b.exercise, "level": b.level}
-    if b.seconds is not None:
-        block["seconds"] = b.seconds
-    else:
-        block["repetitions"] = b.repetitions
-    return {"name": runner.plan.name, "block": [block]}, runner.expected_duration
+    return plan_to_dict(runner.plan), runner.expected_duration
 
 
 def controller_spec(

@@ -11,7 +11,14 @@ import pytest
 from rehabdata.aan import error_based_update, success_rate_update
 from rehabdata.config import Config
 from rehabdata.control import ControlState
-from rehabdata.plan import PlanError, build_plan, load_plan, plan_from_dict, summary
+from rehabdata.plan import (
+    PlanError,
+    build_plan,
+    load_plan,
+    plan_from_dict,
+    plan_to_dict,
+    summary,
+)
 from rehabdata.schema import EVENT_FIELDS, FRAME_DTYPE, EventKind, Phase, Safety
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -21,6 +28,43 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_shipped_plans_load(name):
     runner = build_plan(Config(), ROOT / "plans" / name)
     assert len(runner.plan.blocks) >= 2 and runner.expected_duration > 30
+
+
+MIXED_PLAN = """
+name = "mixed"
+spasm_damping = true
+aan = "error"
+[[block]]
+exercise = "centre_out"
+level = 2
+repetitions = 4
+params = { hold = 0.3 }
+[[block]]
+exercise = "free"
+level = 3
+seconds = 12.5
+aan = "off"
+spasm_damping = false
+[[block]]
+exercise = "centre_out"
+assessment = true
+repetitions = 8
+"""
+
+
+@pytest.mark.parametrize("name", ["home-week1.toml", "assessment.toml", "mixed.toml"])
+def test_a_plan_handed_on_as_a_dict_reads_back_the_same(name, tmp_path):
+    # rehab run validates a plan in its own process and hands it to the control process as
+    # the dict of plan_to_dict: every block's level, length, assessment, damping, AAN and params
+    # must come back as they were read from the file
+    path = ROOT / "plans" / name
+    if name == "mixed.toml":
+        path = tmp_path / name
+        path.write_text(MIXED_PLAN)
+    plan = load_plan(path)
+    back = plan_from_dict(plan_to_dict(plan), str(path))
+    assert back == plan
+    assert len(back.blocks) >= 2
 
 
 @pytest.mark.parametrize(
