@@ -136,11 +136,12 @@ def channel_force(
     x: Array, v: Array, path: Array, width: float, K: float, B: float
 ) -> tuple[Array, float]:
     """Virtual channel (a haptic tunnel around ``path``): with n the unit normal from the
-    nearest path point to the hand and d the distance,
+    nearest path point to the hand and d the distance, beyond the wall (d > width/2)
 
-        F = -K max(0, d - width/2) n - B (v . n) n,
+        F = -K (d - width/2) n - B (v . n) n,
 
-    stiff and damped normal to the path, free along it. Returns (F, d)."""
+    a spring-damper normal to the path, and no force inside the channel or along the path
+    (the patient's own deviation inside it is not held back). Returns (F, d)."""
     f0, f1, d = channel_force_xy(
         float(x[0]), float(x[1]), float(v[0]), float(v[1]), path, width, K, B
     )
@@ -156,10 +157,11 @@ def channel_force_xy(
         n0, n1 = (x0 - nx) / d, (x1 - ny) / d
     else:  # on the path: the normal is the tangent turned by 90 degrees
         n0, n1 = -ty, tx
-    pen = max(0.0, d - width / 2)
-    kp = -K * pen
-    bv = B * (v0 * n0 + v1 * n1)
-    return kp * n0 - bv * n0, kp * n1 - bv * n1, d
+    pen = d - width / 2
+    if pen <= 0.0:
+        return 0.0, 0.0, d
+    c = -K * pen - B * (v0 * n0 + v1 * n1)
+    return c * n0, c * n1, d
 
 
 def gravity_torque(robot, q: Array, link_mass: float, handle_mass: float) -> Array:

@@ -27,9 +27,11 @@ allows.
 
 Start-up: handshake (``board.open``), zeroing (``board.zero``), a rest window with zero torque
 in which the accelerometer bias is measured (:func:`rehabdata.estimation.rest_bias`), then a
-linear torque ramp over ``control.ramp_s`` (again after any fault clears). Shutdown on the stop
-or e-stop flag, SIGTERM/SIGINT (process mode), ``seconds`` elapsed, ``output.done`` (end of
-plan), a board fault that does not clear, or an exception: torque is zeroed on every path.
+linear torque ramp over ``control.ramp_s``, again from zero after a pause and from the tick a
+fault clears (never before the rest window's end). A fault zeroes the torque while it lasts;
+the run goes on. Shutdown on the stop or e-stop flag, SIGTERM/SIGINT (process mode),
+``seconds`` elapsed, ``output.done`` (end of plan), or an exception: torque is zeroed on every
+path.
 
 Plug-ins: the controller and the limiter are built inside the loop's process from a
 :data:`PluginSpec` (``"module:callable"`` plus keyword arguments, or a module-level callable),
@@ -970,12 +972,12 @@ class ControlLoop:
                     )
                     self._phase(LoopPhase.PAUSED if p else LoopPhase.RUNNING)
                     if not p:
-                        ramp_start = tick
+                        ramp_start = max(tick, rest_ticks)
             elif paused:
                 paused = False
                 self._event(EventKind.RESUME, "resumed")
                 self._phase(LoopPhase.RUNNING)
-                ramp_start = tick
+                ramp_start = max(tick, rest_ticks)
             if commands.pending():
                 self._commands()
             # ---- newest board state -----------------------------------------------------------
@@ -1045,6 +1047,10 @@ class ControlLoop:
             if prof:
                 p2 = p3 = p4 = pc()
             # ---- control ----------------------------------------------------------------------
+            if prev_faults and not faults:
+                # a fault cleared: the torque ramps in again from zero, from this tick's on (and
+                # not before the rest window's end, where the first ramp begins)
+                ramp_start = max(tick, rest_ticks)
             safety = 0
             out = None
             if tick >= rest_ticks:
@@ -1117,8 +1123,6 @@ class ControlLoop:
                     -1 if out is None else int(out.trial_index),  # (the trial it hit)
                     faults=faults,
                 )
-            elif prev_faults and not faults:
-                ramp_start = tick  # ramp back in after a fault clears
             prev_faults = faults
             # ---- the frame ----------------------------------------------------------------------
             fr[f_t] = t_ns

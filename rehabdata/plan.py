@@ -32,7 +32,7 @@ import functools
 import math
 import tomllib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,11 @@ class Plan:
     blocks: tuple[Block, ...]
     source: str = ""
 
+
+#: a block whose attractor or channel would, on its first tick, pull harder than the block before
+#: it did on its last by more than this (N) starts its first reference at the hand instead of at
+#: the last reference's end: after a free block or a free assessment the hand is anywhere
+MAX_FORCE_STEP_N = 2.0
 
 #: the assistance level of an exercise given without one (``rehab run/record --exercise``, a
 #: one-block plan file): free movement, which every exercise allows
@@ -260,6 +265,7 @@ class PlanRunner:
         self.results: list[dict] = []
         self._screen_xy: tuple[float, float] | None = None  # self.screen as floats
         self._k_lim_cache = [math.nan, math.nan]  # damping, stiffness_limit(damping)
+        self._f_last = (0.0, 0.0)  # the handle force of the last step (N)
 
     # --- validation (before any torque) --------------------------------------------------------
     def _validate(self, i: int, b: Block) -> dict[str, float]:
@@ -284,6 +290,16 @@ class PlanRunner:
         lim = stiffness_limit(self.cfg, lp.damping)
         if lp.stiffness > lim + 1e-9:
             raise PlanError(f"{where}: stiffness {lp.stiffness:g} N/m exceeds the limit {lim:g}")
+        mode = self._aan_mode(b)
+        if mode != "off":  # (the config's own check covers its aan.mode only)
+            a = self.cfg.aan
+            for key, k in (("aan.k_min", a.k_min), ("aan.k_max", a.k_max)):
+                if k > lim + 1e-9:
+                    raise PlanError(
+                        f"{where}: assist-as-needed ({mode}) may set the stiffness up to {key} "
+                        f"= {k:g} N/m, above the limit {lim:g} N/m for its damping "
+                        f"{lp.damping:g} N s/m"
+                    )
         return p
 
     def _rng(self, i: int) -> np.random.Generator:
@@ -302,7 +318,7 @@ class PlanRunner:
             return "off"
         return b.aan if b.aan is not None else self.cfg.aan.mode
 
-    def _start_block(self, state: ControlState, from_pos: Array) -> None:
+    def _start_block(self, state: ControlState, from_pos: Array, hand: Any = None) -> None:
         prev_level = self.block.level if self.block_i >= 0 else None
         self.block_i += 1
         b = self.block
@@ -350,7 +366,27 @@ class PlanRunner:
                 _event(state, EventKind.LEVEL_CHANGE, -1, f"assistance level {b.level}",
                        level=b.level, previous=prev_level)
             )  # fmt: skip
+        self.pert_t = 0.0  # the perturbations' clock: trial time of the block
+        if self._from_hand(from_pos, hand):
+            from_pos = np.array([float(hand[0]), float(hand[1])])
         self._next_trial(state, from_pos)
+
+    def _from_hand(self, ref: Array, hand: Any) -> bool:
+        """Whether the new block's first reference must start at the hand rather than at
+        ``ref`` (the last block's last reference end): its attractor or channel would pull
+        harder at once than the force of the last tick by more than :data:`MAX_FORCE_STEP_N`
+        (its stiffness times how far the hand is from ``ref``, beyond the channel's half
+        width). Between the trials of a block the force goes on as it was: no step."""
+        lp = self.lp
+        if hand is None or lp.level not in (1, 2) or lp.stiffness <= 0.0:
+            return False
+        h0, h1 = float(hand[0]), float(hand[1])
+        if not (h0 - h0 == 0.0 and h1 - h1 == 0.0):  # (no finite estimate of the hand)
+            return False
+        off = math.hypot(h0 - float(ref[0]), h1 - float(ref[1]))
+        if lp.level == 2:
+            off -= lp.channel_width / 2
+        return lp.stiffness * off > MAX_FORCE_STEP_N + math.hypot(*self._f_last)
 
     def _next_trial(self, state: ControlState, from_pos: Array) -> None:
         trial = next(self.gen)
@@ -389,7 +425,7 @@ class PlanRunner:
             )
         )  # fmt: skip
 
-    def _end_trial(self, state: ControlState) -> None:
+    def _end_trial(self, state: ControlState, hand: Any = None) -> None:
         seg = self.seg
         assert seg is not None and seg.score is not None
         res = seg.score.result(self.ws)
@@ -418,7 +454,7 @@ class PlanRunner:
         if b_done:
             self._end_block(state)
             if self.block_i + 1 < len(self.plan.blocks):
-                self._start_block(state, last)
+                self._start_block(state, last, hand)
             else:
                 self.done = True
                 self.pending.append(
@@ -479,7 +515,7 @@ class PlanRunner:
             if self.seg.kind == "transition":
                 self._begin_trial(state, self.next_trial)
             else:
-                self._end_trial(state)
+                self._end_trial(state, (x0, x1))
         events, self.pending = self.pending, []
         if self.done or self.seg is None:
             self._show(None)
@@ -502,8 +538,10 @@ class PlanRunner:
         k_lim = self._stiffness_limit(bd)
         if k > k_lim:  # adaptation or overrides never exceed the passivity bound
             k, flags = clamp_gain(k, bd, k_lim)
-            g = k / max(lp.stiffness, 1e-9)
-            f0, f1 = f0 * g, f1 * g
+            # the law again at the bound, its damping kept (the bound is the damping's)
+            f0, f1, k, bd = self.controller.handle_force_xy(
+                replace(lp, stiffness=k), x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
+            )
         if self.spasm is not None:
             v = np.array([v0, v1])
             what = self.spasm.update(
@@ -533,7 +571,10 @@ class PlanRunner:
                                      peak_speed=self.spasm.peak_speed,
                                      duration_s=self.t - self.spasm.started_at))  # fmt: skip
         if b.level == 4 and seg.kind == "trial":
-            fp, started = self.pert.force(self.block_t)
+            # the pulses' clock runs in the block's trials only: a transition neither holds a
+            # pulse back nor makes the next trial catch up with the onsets it passed
+            self.pert_t += dt
+            fp, started = self.pert.force(self.pert_t)
             f0, f1 = f0 + float(fp[0]), f1 + float(fp[1])
             if started:
                 events.append(
@@ -541,6 +582,7 @@ class PlanRunner:
                            perturbation=self.pert.count, amplitude_n=self.pert.amplitude,
                            duration_s=self.pert.duration, direction=fp.tolist())
                 )  # fmt: skip
+        self._f_last = force = (f0, f1)
         t0, t1 = self.controller.joint_torques_xy(state, f0, f1)
         scr = rows.screen[i]
         s0, s1 = scr
@@ -551,7 +593,7 @@ class PlanRunner:
         elif self.screen is not None:
             self._show(None)
         return ControlOutput(
-            tau=(t0, t1), force=(f0, f1), target_pos=(xd0, xd1),
+            tau=(t0, t1), force=force, target_pos=(xd0, xd1),
             target_vel=(vd0, vd1), assist_level=b.level, stiffness=float(k),
             damping=float(bd), exercise_id=EXERCISES[b.exercise], trial_index=self.trial_index,
             phase=rows.phase[i], flags=flags, events=events, screen=self.screen,

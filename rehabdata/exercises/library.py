@@ -90,6 +90,10 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "time_limit": (0.3, 60.0), "duration": (1.0, 1800.0),
 }  # fmt: skip
 
+#: the largest tracking amplitude (a fraction of the workspace's semi-axes, on each axis): with
+#: both axes at their peak at once the target is amp * sqrt 2 of the way to the ellipse's edge
+TRACKING_MAX_AMPLITUDE = 1.0 / math.sqrt(2.0)
+
 #: Levels each exercise allows (free exploration has no path to attract to or guide along).
 LEVELS: dict[str, tuple[int, ...]] = {name: (1, 2, 3, 4) for name in TASKS} | {"free": (3, 4)}
 
@@ -272,6 +276,12 @@ def exercise_params(name: str, params: dict[str, Any] | None, ws: Workspace) -> 
                 f"exercise {name}: parameter {k} = {v!r} is out of range [{lo:g}, {hi:g}]"
             )
         p[k] = float(v)
+    if name == "tracking" and p["amplitude"] > TRACKING_MAX_AMPLITUDE:
+        raise UserError(
+            f"exercise tracking: parameter amplitude = {p['amplitude']:g} could take the moving "
+            f"target out of the workspace (at most {TRACKING_MAX_AMPLITUDE:.3f} of its "
+            "semi-axes on both axes at once: 1/sqrt 2)"
+        )
     a, b = ws.semi_axes
     fit = {
         "centre_out": ("radius", min(a, b)),
@@ -439,5 +449,4 @@ def generate(
 
 def check_trial_in_workspace(trial: Trial, ws: Workspace) -> None:
     """Refuse (UnreachableError, a UserError) a trial whose reference leaves the workspace."""
-    ws.check(trial.pos[:: max(1, trial.n // 200)], what=f"{trial.exercise} reference point")
-    ws.check(trial.pos[-1:], what=f"{trial.exercise} reference point")
+    ws.check(trial.pos, what=f"{trial.exercise} reference point")  # (every row)

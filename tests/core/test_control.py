@@ -49,7 +49,11 @@ def test_channel_is_free_inside_and_stiff_outside():
     f, _ = channel_force([0.5, 0.03], [0.0, 0.0], path, 0.02, 1000.0, 20.0)
     assert np.allclose(f, [0, -1000 * 0.02])
     f, _ = channel_force([0.5, -0.005], [0.0, -0.1], path, 0.02, 1000.0, 20.0)
-    assert np.allclose(f, [0, 20 * 0.1])  # normal damping only
+    assert np.allclose(f, 0)  # inside, moving towards the wall: still free
+    f, _ = channel_force([0.5, -0.03], [0.1, -0.1], path, 0.02, 1000.0, 20.0)
+    assert np.allclose(f, [0, 1000 * 0.02 + 20 * 0.1])  # beyond it: spring and normal damping
+    f, _ = channel_force([0.5, 0.03], [0.0, -0.1], path, 0.02, 1000.0, 20.0)
+    assert np.allclose(f, [0, -1000 * 0.02 + 20 * 0.1])  # coming back in: damped too
 
 
 def test_gravity_compensation_is_the_potential_gradient():

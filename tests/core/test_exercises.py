@@ -115,6 +115,26 @@ def test_explicit_size_that_does_not_fit_is_refused():
         exercise_params("square", {"radius": 0.1}, ws)
 
 
+def test_a_tracking_target_stays_in_the_workspace_at_any_phase():
+    """Each axis of the tracking target is a sum of two sines bounded by amplitude x
+    semi-axis, so both peak together at amplitude x sqrt 2 of the ellipse: an amplitude above
+    1/sqrt 2 is refused (random phases could reach beyond the edge in some later trial, which a
+    check of the first trials does not see), and at the bound every row of 100 trials is in."""
+    from rehabdata.exercises.library import TRACKING_MAX_AMPLITUDE
+
+    ws = user_workspace(robot_from_config(Config().robot))
+    with pytest.raises(UserError, match="out of the workspace"):
+        exercise_params("tracking", {"amplitude": 0.72}, ws)
+    p = exercise_params("tracking", {"amplitude": TRACKING_MAX_AMPLITUDE}, ws)
+    a, b = ws.semi_axes
+    for seed in range(3):
+        gen = generate("tracking", p, ws, 0.004, np.random.default_rng(seed))
+        for _ in range(100):
+            pos = next(gen).pos
+            rho = np.hypot((pos[:, 0] - ws.c[0]) / a, (pos[:, 1] - ws.c[1]) / b)
+            assert rho.max() <= 1.0 + 1e-9
+
+
 def test_success_rules():
     ws = user_workspace(robot_from_config(Config().robot))
     for ex, offset, expect in [("square", 0.0, True), ("square", 0.03, False)]:

@@ -220,6 +220,54 @@ def test_pause_zeroes_torque_and_resume_ramps_back():
     assert 0 < tau[410] < 0.4 and tau[-1] == pytest.approx(0.4, rel=1e-6)
 
 
+@pytest.mark.parametrize("clears_at", [310, 12])
+def test_a_fault_that_clears_ramps_the_torque_in_from_zero(clears_at):
+    """A board fault zeroes the torque; when it clears, the torque ramps in again from zero on
+    the very tick it cleared (not one tick of full torque first), and a fault that clears
+    inside the rest window leaves the first ramp to start at the window's end."""
+    from rehabdata.schema import Fault
+
+    class Faulty:
+        """The real driver, reporting a stale state for the ten ticks before ``clears_at``."""
+
+        def __init__(self, board):
+            self.__dict__.update(board=board, n=0)
+
+        def __getattr__(self, name):
+            return getattr(self.board, name)
+
+        @property
+        def faults(self):
+            if clears_at - 10 <= self.n < clears_at:
+                return int(Fault.STALE_STATE)
+            return self.board.faults
+
+        def send_torque(self, tau, enable):
+            self.__dict__["n"] += 1
+            return self.board.send_torque(tau, enable)
+
+    cfg = Config()
+    emu, shm, loop = _virtual(cfg, FailingController(cfg, after=10**9, torque=0.4), 2.0)
+    loop.board = Faulty(loop.board)
+    try:
+        loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    tau = np.abs(frames["joint_torque_cmd"][:, 0])
+    faults = frames["fault_flags"]
+    rest = round(0.2 * cfg.control.rate_hz)
+    ramp = round(cfg.control.ramp_s * cfg.control.rate_hz)
+    assert faults[clears_at - 1] != 0 and faults[clears_at] == 0
+    assert np.all(tau[faults != 0] == 0)
+    start = max(clears_at, rest)  # the tick from which the torque ramps in again
+    assert np.all(tau[:rest] == 0) and np.all(tau[clears_at - 10 : start + 1] == 0)
+    np.testing.assert_allclose(tau[start : start + 20], 0.4 / ramp * np.arange(20), atol=1e-6)
+    assert tau[start + ramp + 5] == pytest.approx(0.4, rel=1e-6)
+
+
 @pytest.mark.slow
 def test_sigterm_mid_run_ends_cleanly_with_zero_torque():
     cfg = Config()

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from rehabdata.aan import error_based_update, success_rate_update
-from rehabdata.config import Config
+from rehabdata.config import Config, config_from_dict
 from rehabdata.control import ControlState
 from rehabdata.plan import (
     PlanError,
+    PlanRunner,
     build_plan,
     load_plan,
     plan_from_dict,
@@ -331,3 +332,96 @@ def test_exercise_parameters_out_of_range_or_too_fast_are_refused(block, match):
 
     with pytest.raises(PlanError, match=match):
         PlanRunner(Config(), plan_from_dict({"block": [block]}))
+
+
+def _drive(runner, hand, ticks, dt=0.004):
+    """Step ``runner`` with the hand held still at ``hand``: the outputs, tick by tick."""
+    outs = []
+    q = runner.robot.inverse_kinematics(hand)
+    for tick in range(ticks):
+        s = ControlState(t=tick * dt, q=q, qd=np.zeros(2), hand_pos=hand, hand_vel=np.zeros(2),
+                         tick=tick)  # fmt: skip
+        outs.append(runner.step(s, dt))
+        if outs[-1].done:
+            break
+    return outs
+
+
+@pytest.mark.parametrize("level", [1, 2])
+def test_assistance_after_a_free_block_starts_at_the_hand(level):
+    """After a free block the hand is anywhere: the attractor (level 1) or channel (level 2)
+    of the next block starts from where the hand is and pulls in gradually, not with its
+    stiffness times the distance to the last reference's end at once (160 N for 20 cm)."""
+    from rehabdata.plan import MAX_FORCE_STEP_N
+
+    plan = {"block": [{"exercise": "free", "level": 3, "seconds": 2.0, "params": {"duration": 2.0}},
+                      {"exercise": "centre_out", "level": level, "repetitions": 1}]}  # fmt: skip
+    runner = PlanRunner(Config(), plan_from_dict(plan), seed=0)
+    hand = runner.ws.c + np.array([0.2, 0.0])  # a patient who rests the hand 20 cm aside
+    outs = _drive(runner, hand, 2000)  # (a 2 s transition to the free block's centre first)
+    first = next(i for i, o in enumerate(outs) if o.assist_level == level)
+    f = np.array([o.force for o in outs[first : first + 250]])
+    assert np.hypot(*f[0]) <= MAX_FORCE_STEP_N
+    assert np.allclose(outs[first].target_pos, hand, atol=1e-3)
+    assert np.max(np.hypot(*np.diff(f, axis=0).T)) < 1.0  # N a tick
+    if level == 1:  # (and it does pull the still hand along, in time; a channel guides only)
+        assert np.max(np.hypot(*f.T)) > 20
+
+
+def test_the_passivity_clamp_keeps_the_damping():
+    """A stiffness above the passivity bound K <= (b + B)/T (here set mid-block, as only a
+    bypassed check could) is clamped to the bound with the damping B kept: the force is that
+    of the law at the bound, not the whole force scaled down (which lowers B and so the bound
+    itself)."""
+    from rehabdata.control import LevelParams
+    from rehabdata.safety import stiffness_limit
+
+    cfg = Config()
+    runner = build_plan(cfg, exercise="centre_out", level=1, repetitions=1)
+    hand = runner.ws.c.copy()
+    _drive(runner, hand, 5)
+    lp = runner.lp
+    runner.lp = LevelParams(**{**lp.__dict__, "stiffness": 50_000.0})
+    x, v = hand + np.array([0.01, -0.005]), np.array([0.1, 0.05])
+    s = ControlState(t=0.1, q=runner.robot.inverse_kinematics(x), qd=np.zeros(2), hand_pos=x,
+                     hand_vel=v, tick=25)  # fmt: skip
+    out = runner.step(s, 0.004)
+    k_lim = stiffness_limit(cfg, lp.damping)
+    want = k_lim * (np.array(out.target_pos) - x) + lp.damping * (np.array(out.target_vel) - v)
+    np.testing.assert_allclose(out.force, want, rtol=1e-9)
+    assert out.stiffness == pytest.approx(k_lim) and out.damping == lp.damping
+    assert out.flags & int(Safety.PASSIVITY)
+
+
+def test_a_block_with_assist_as_needed_is_refused_when_its_gains_may_exceed_the_bound():
+    """The config checks aan.k_min/k_max only for its own aan.mode; a plan that turns the
+    adaptation on for a block is checked against that block's damping before any torque."""
+    cfg = config_from_dict({"impedance": {"attractor_damping": 2.0},
+                            "aan": {"mode": "off", "k_min": 100.0, "k_max": 2000.0}})  # fmt: skip
+    plan = {"block": [{"exercise": "centre_out", "level": 1, "repetitions": 2}]}
+    PlanRunner(cfg, plan_from_dict(plan))  # no adaptation: the preset alone is checked
+    plan["block"][0]["aan"] = "error"
+    with pytest.raises(PlanError, match=r"aan\.k_max = 2000 N/m, above the limit 1000"):
+        PlanRunner(cfg, plan_from_dict(plan))
+
+
+def test_perturbations_after_a_transition_are_applied_as_logged():
+    """Level 4 pulses run on the block's trial time: after a long transition to the first
+    trial, no burst of catch-up onsets (each logged, none applied); every NOTE is a pulse of
+    the configured length in the commanded force."""
+    amp, dur = 5.0, 0.1
+    cfg = config_from_dict({"impedance": {"perturbation_amplitude": amp,
+                                          "perturbation_duration": dur,
+                                          "perturbation_rate": 3.0}})  # fmt: skip
+    plan = {"block": [{"exercise": "centre_out", "level": 4, "repetitions": 2}]}
+    runner = PlanRunner(cfg, plan_from_dict(plan), seed=0)
+    hand = runner.ws.c + np.array([0.25, 0.0])  # 25 cm from the start: a 2.5 s transition
+    outs = _drive(runner, hand, 3000)
+    assert outs[0].trial_index == -1  # (the transition)
+    notes = [i for i, o in enumerate(outs) for e in o.events
+             if e["kind"] == "NOTE" and "perturbation" in e["data"]]  # fmt: skip
+    on = np.array([np.hypot(*o.force) > amp / 2 for o in outs])
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    starts, lens = edges[::2], edges[1::2] - edges[::2]
+    assert len(notes) >= 5 and notes == starts.tolist()
+    assert np.all(np.abs(lens - dur / 0.004) <= 1)
