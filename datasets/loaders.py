@@ -188,7 +188,8 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
                 flat = col.flatten().to_numpy(zero_copy_only=False)
                 parts.append(flat.reshape(-1, *f.shape))
         fr[f.name] = np.concatenate(parts).astype(f.dtype, copy=False)
-    sessions = _episode_sessions(root)
+    ids, patients = _episode_columns(root, ["rehab/session_id", "rehab/patient_id"])
+    sessions = {str(v) for v in ids if v}
     if n:
         order = np.argsort(fr["tick"], kind="stable")
         fr = fr[order]
@@ -202,6 +203,11 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
         )
     _, manifest = _folder_and_manifest(root.parent)
     meta = {**manifest, "fs": float(info.get("fps")), "source": "lerobot"}
+    # a dataset without its session folder (an export of one session): named by its episodes
+    pats = {str(v) for v in patients if v}
+    for key, named in (("session_id", sessions), ("patient_id", pats)):
+        if not meta.get(key) and len(named) == 1:
+            meta[key] = next(iter(named))
     return fr, meta
 
 
@@ -220,12 +226,6 @@ def _episode_columns(root: Path, columns: list[str]) -> list[list[Any]]:
         for o, c in zip(out, columns, strict=True):
             o.extend(tab.column(c).to_pylist())
     return out
-
-
-def _episode_sessions(root: Path) -> set[str]:
-    """The sessions the episodes table names (``rehab/session_id``)."""
-    (ids,) = _episode_columns(root, ["rehab/session_id"])
-    return {str(v) for v in ids if v}
 
 
 def _episode_channel_widths(path: str | Path) -> dict[int, float]:

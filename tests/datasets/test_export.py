@@ -71,6 +71,12 @@ def test_export_two_sessions(tmp_path, capsys):
     export_lerobot([fa, fc], apart)
     with pytest.raises(SessionLoadError, match="more than one session"):
         load_session_lerobot(apart)
+    # an export of one session loads as that session, named by its episodes (no manifest)
+    one = tmp_path / "one"
+    export_lerobot([fb], one)
+    s = load_session_lerobot(one)
+    assert (s.meta["session_id"], s.meta["patient_id"]) == ("b", "P002")
+    assert len(s.trials) == 3 and len(s.frames) == int((b["trial_index"] >= 0).sum())
 
 
 def test_sessions_of_two_robots_are_not_exported_together(tmp_path):
