@@ -1073,7 +1073,7 @@ class ControlLoop:
                     p3 = pc()
                 ct = out.tau
                 c1, c2 = float(ct[0]), float(ct[1])
-                if c1 != c1 or c2 != c2:
+                if not (c1 - c1 == 0.0 and c2 - c2 == 0.0):  # NaN or infinite: none
                     c1 = c2 = 0.0
                     safety |= _ZERO_TORQUE
                 safety |= int(getattr(out, "flags", 0))
@@ -1086,6 +1086,9 @@ class ControlLoop:
                 if prof:
                     p4 = pc()
                 safety |= int(lf)
+                if not (t1 - t1 == 0.0 and t2 - t2 == 0.0):  # (a plug-in limiter's NaN or inf)
+                    t1 = t2 = 0.0
+                    safety |= _ZERO_TORQUE
                 if t1 > max_tau:
                     t1, safety = max_tau, safety | _TORQUE_LIMIT
                 elif t1 < -max_tau:

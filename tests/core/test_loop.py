@@ -268,6 +268,41 @@ def test_a_fault_that_clears_ramps_the_torque_in_from_zero(clears_at):
     assert tau[start + ramp + 5] == pytest.approx(0.4, rel=1e-6)
 
 
+@pytest.mark.parametrize("where", ["controller", "limiter"])
+def test_an_infinite_or_nan_torque_from_a_plug_in_is_not_sent(where):
+    """A controller's infinite torque (a plug-in's limiter letting it through), or a limiter's
+    NaN, is sent as zero with ZERO_TORQUE set, not clipped to the torque limit or sent as NaN."""
+    from rehabdata.loop import ControllerOutput, PassThroughLimiter
+    from rehabdata.schema import Safety
+
+    class Bad:
+        def step(self, state, dt):
+            bad = state.tick % 50 == 0
+            return ControllerOutput(tau=(math.inf if bad else 0.2, -0.2))
+
+    class NanLimiter:
+        def apply(self, tau, state):
+            return (math.nan, float(tau[1])) if state.tick % 50 == 0 else tau, 0
+
+    cfg = Config()
+    controller = Bad() if where == "controller" else FailingController(cfg, 10**9, 0.2)
+    emu, shm, loop = _virtual(cfg, controller, 1.5)
+    loop.limiter = PassThroughLimiter() if where == "controller" else NanLimiter()
+    try:
+        loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    tau, flags, ticks = frames["joint_torque_cmd"], frames["safety_flags"], frames["tick"]
+    assert np.all(np.isfinite(tau))
+    hit = (ticks % 50 == 0) & (ticks >= round(0.2 * cfg.control.rate_hz))
+    assert hit.sum() >= 5
+    assert np.all(tau[hit] == 0) and np.all(flags[hit] & int(Safety.ZERO_TORQUE))
+    assert np.abs(tau[~hit][-1]).max() == pytest.approx(0.2, rel=1e-6)
+
+
 @pytest.mark.slow
 def test_sigterm_mid_run_ends_cleanly_with_zero_torque():
     cfg = Config()
