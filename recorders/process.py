@@ -67,6 +67,12 @@ def drain_once(
     return len(frames)
 
 
+#: the loop's reasons (``LoopResult.reason``) for the end a session was meant to have: the end
+#: of its plan, or the run time it was given; a session that ends otherwise (the e-stop, a
+#: signal, a fault that did not clear, a failure, a lost process) is closed as interrupted
+PLANNED_ENDS = ("end of plan", "duration reached")
+
+
 def recorder_main(
     shm_name: str,
     folder: str,
@@ -85,7 +91,7 @@ def recorder_main(
     and every event go there too, for the session app (:mod:`rehabdata.recorders.app_tap`)."""
     from rehabdata import rt
     from rehabdata.config import config_from_dict
-    from rehabdata.ring import LoopPhase, LoopShm, stopped_by_signal
+    from rehabdata.ring import LoopPhase, LoopShm
 
     from .live import make_live_view
     from .session_writer import SessionWriter
@@ -142,15 +148,22 @@ def recorder_main(
         # may see that first and stop the loop before ours wakes), did not end as planned
         st = shm.status_dict()
         by_user = cut is not None and cut.is_set()  # (Ctrl-C or SIGTERM of the command)
-        short = by_user or stopped_by_signal(st["reason"]) or orphaned.is_set()
-        status = "complete" if phase == int(LoopPhase.STOPPED) and not short else "interrupted"
+        reason = str(st["reason"])
+        planned = phase == int(LoopPhase.STOPPED) and reason in PLANNED_ENDS
+        status = "complete" if planned and not by_user and not orphaned.is_set() else "interrupted"
         if by_user:
             why = "stopped by Ctrl-C or SIGTERM"
         elif orphaned.is_set():  # (the loop's reason is then our own stop request, or none)
             why = "the command that started the session ended"
+        elif reason == "estop":
+            why = "stopped with the e-stop (STOP)"
+        elif phase == int(LoopPhase.FAILED):
+            why = f"control loop failed: {st.get('error') or reason or 'no reason given'}"
+        elif phase != int(LoopPhase.STOPPED):
+            why = "the control loop ended without stopping (its process died)"
         else:
-            why = f"control loop: {st['reason'] or 'gone'}"
-        extra = {"interruption": {"reason": why}} if short else {}
+            why = f"control loop: {reason or 'stopped'}"
+        extra = {"interruption": {"reason": why}} if status == "interrupted" else {}
         writer.close(
             status,
             ring={"overflows": shm.frames.overflows, "tick_gaps": ticks[1]},

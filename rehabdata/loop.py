@@ -110,8 +110,23 @@ WARM_MIN_PERIOD_NS = 4_000_000
 WARM_MAX_PENDING = 8
 #: rest window before torque ramps in (accelerometer bias measured here)
 REST_S = 0.2
+#: a fault that lasts this long (s) ends the run: time for a board to come back after its link
+#: dropped (the driver reconnects by itself), not for a session at zero torque without end
+FAULT_TIMEOUT_S = 30.0
+#: with no new sample the estimate is extrapolated this far (s; three periods at the least) at
+#: most, then held: a few missing samples are bridged; a lost link does not run the joint
+#: angles away
+MAX_AHEAD_S = 0.02
 
 PluginSpec = tuple[str | Callable[..., Any], dict[str, Any]] | str | Callable[..., Any] | None
+
+
+def _fault_name(faults: int) -> str:
+    """Fault bits in words (``DISCONNECTED|STALE_STATE``)."""
+    try:
+        return Fault(faults).name or str(faults)
+    except ValueError:
+        return f"0x{faults:x}"
 
 
 class LoopError(RehabError):
@@ -551,6 +566,7 @@ class ControlLoop:
         rest_s: float = REST_S,
         wait_timeout_s: float = 0.5,
         sections: bool = False,
+        fault_timeout_s: float = FAULT_TIMEOUT_S,
     ) -> None:
         self.cfg = cfg
         #: time the tick's sections (perf_counter_ns; result.sections: median/p99 us each)
@@ -570,6 +586,9 @@ class ControlLoop:
         self.rest_ticks = max(1, round(rest_s * self.rate_hz))
         self.ramp_ticks = max(1, round(cfg.control.ramp_s * self.rate_hz))
         self.wait_timeout_s = wait_timeout_s
+        #: a fault that lasts this long ends the run (reason "board fault for ..."): the
+        #: session is then closed as interrupted, not left running at zero torque for ever
+        self.fault_timeout_s = float(fault_timeout_s)
         self._own_shm = shm is None
         self.shm = shm if shm is not None else LoopShm.create(cfg.control.ring_frames)
         self.controller = controller if controller is not None else HoldController(cfg)
@@ -799,6 +818,13 @@ class ControlLoop:
         pc = time.perf_counter_ns
         marks: list[tuple[int, ...]] = []
         p0 = p1 = p2 = p3 = p4 = p5 = p6 = 0
+        if not virtual:  # the first tick estimates from the board's first state, not from none
+            give_up = monotonic_ns() + int(1e9 * max(1.0, self.wait_timeout_s))
+            while board.latest() is None and monotonic_ns() < give_up:
+                sleep(0.001)
+        max_ahead = max(MAX_AHEAD_S, 3.0 / self.rate_hz)  # (three periods at the least)
+        fault_since = 0  # the tick the faults of the moment began
+        fault_ticks = max(1, round(self.fault_timeout_s * self.rate_hz))
         t_start = monotonic_ns()
         t_next = t_start
         t_prev = t_start
@@ -1014,7 +1040,7 @@ class ControlLoop:
                 if tick < rest_ticks:
                     rest[tick, 0], rest[tick, 1] = tan1, tan2
                 last_seq, last_btime = s.seq, bt
-                last_sample_ns = now
+                last_sample_ns = t_ns  # (the tick's time: virtual in virtual time)
                 if lock is not None and timed:  # (read at the tick: decoded after the wake-up)
                     lock.observe(s.rx_ns, bt, s.seq, s.rx_ns >= t_ns)
                 q1, q2, w1, w2, al1, al2 = est.q1, est.q2, est.qd1, est.qd2, est.qdd1, est.qdd2
@@ -1033,7 +1059,9 @@ class ControlLoop:
                     fr[f_emg], fr[f_emg + 1] = em[0], em[1] if len(em) > 1 else em[0]
             else:
                 res.missed_samples += 1
-                q1, q2, w1, w2, al1, al2 = est.predicted((now - last_sample_ns) * 1e-9)
+                # (extrapolated for a few missing samples; then held where the last one left it)
+                ahead = min((t_ns - last_sample_ns) * 1e-9, max_ahead)
+                q1, q2, w1, w2, al1, al2 = est.predicted(ahead)
             state.fresh = fresh
             ok = hand.update(q1, q2, w1, w2, al1, al2)
             # the state's arrays, for plug-ins, from these floats when one is read (LoopState);
@@ -1051,6 +1079,11 @@ class ControlLoop:
                 # a fault cleared: the torque ramps in again from zero, from this tick's on (and
                 # not before the rest window's end, where the first ramp begins)
                 ramp_start = max(tick, rest_ticks)
+            elif faults and not prev_faults:
+                fault_since = tick
+            elif faults and tick - fault_since >= fault_ticks:  # (the torque has been zero)
+                res.reason = f"board fault for {self.fault_timeout_s:g} s: {_fault_name(faults)}"
+                break
             safety = 0
             out = None
             if tick >= rest_ticks:
@@ -1122,7 +1155,7 @@ class ControlLoop:
                 res.faults_seen += 1
                 self._event(
                     EventKind.FAULT,
-                    getattr(board, "fault_reason", "") or f"fault {Fault(faults)!r}",
+                    getattr(board, "fault_reason", "") or f"fault {_fault_name(faults)}",
                     -1 if out is None else int(out.trial_index),  # (the trial it hit)
                     faults=faults,
                 )

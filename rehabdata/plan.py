@@ -499,6 +499,11 @@ class PlanRunner:
             x = np.asarray(state.hand_pos, float)
             hv = state.hand_vel
             x0, x1, v0, v1 = float(x[0]), float(x[1]), float(hv[0]), float(hv[1])
+        # a board fault (no state, no torque): the plan waits, as in a pause; no score, no
+        # spasm detection, on an estimate no sample backs
+        faulted = getattr(state, "faults", 0)
+        if faulted:
+            dt = 0.0
         if not self.started:
             x = np.array([x0, x1])
             self.started = True
@@ -529,7 +534,7 @@ class PlanRunner:
         # the impedance law in plain floats: no per-tick NumPy (docs/realtime.md)
         xd0, xd1 = rows.pos[i]
         vd0, vd1 = rows.vel[i]
-        if seg.score is not None:
+        if seg.score is not None and not faulted:
             seg.score.update(i, x)
         f0, f1, k, bd = self.controller.handle_force_xy(
             lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
@@ -542,7 +547,7 @@ class PlanRunner:
             f0, f1, k, bd = self.controller.handle_force_xy(
                 replace(lp, stiffness=k), x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
             )
-        if self.spasm is not None:
+        if self.spasm is not None and not faulted:
             v = np.array([v0, v1])
             what = self.spasm.update(
                 self.t, v, state.hand_acc, dt, rows.peak_speed, self._peak_acc(tr)

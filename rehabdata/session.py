@@ -269,6 +269,28 @@ def sim_control_loop(
 LOOP_GONE_S = 2.0
 
 
+def close_abandoned(
+    folder: Path, recorder_exitcode: int | None, control_exitcode: int | None
+) -> dict[str, Any]:
+    """The session's manifest, closed as interrupted (with both processes' exit codes) when
+    its recorder ended without closing it (killed, or failed)."""
+    from rehabdata.recorders.manifest import finish_manifest, read_manifest
+
+    manifest = read_manifest(folder)
+    if recorder_exitcode != 0 and manifest["status"] == "recording":
+        manifest = finish_manifest(
+            folder,
+            manifest,
+            "interrupted",
+            {},
+            interruption={
+                "recorder_exitcode": recorder_exitcode,
+                "control_exitcode": control_exitcode,
+            },
+        )
+    return manifest
+
+
 def _sim_control_main(
     shm_name: str, cfg_dict: dict, plan: dict, seed: int, realtime: bool, patient: Any = None
 ) -> None:
@@ -327,11 +349,7 @@ def run_session(
     import multiprocessing as mp
 
     from rehabdata.config import Config
-    from rehabdata.recorders.manifest import (
-        finish_manifest,
-        new_session_id,
-        read_manifest,
-    )
+    from rehabdata.recorders.manifest import new_session_id
     from rehabdata.recorders.process import recorder_main
     from rehabdata.ring import STOP, LoopShm
 
@@ -400,16 +418,7 @@ def run_session(
             signal.signal(sig, handler)
         shm.close()
         shm.unlink()
-    manifest = read_manifest(folder)
-    control_code = feeder.exitcode if feeder is not None else None
-    if rec.exitcode != 0 and manifest["status"] == "recording":
-        manifest = finish_manifest(
-            folder,
-            manifest,
-            "interrupted",
-            {},
-            interruption={"recorder_exitcode": rec.exitcode, "control_exitcode": control_code},
-        )
+    manifest = close_abandoned(folder, rec.exitcode, feeder.exitcode if feeder else None)
     if signals[0]:  # cut short by the user: the command says so (the session, closed by the
         # recorder, says so where the signal came before it closed: `cut`)
         raise KeyboardInterrupt

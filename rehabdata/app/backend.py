@@ -222,6 +222,7 @@ class _Session:
     control: Any = None
     recorder: Any = None
     queue: Any = None
+    rec_stop: Any = None  # the recorder's stop event (the control process is gone)
     started_ns: int = 0
     first_t_ns: int | None = None
     frame: dict[str, Any] | None = None
@@ -371,6 +372,7 @@ class SessionBackend:
         s = _Session(sid, folder, plan, runner)
         ctx = mp.get_context("spawn")
         s.queue = ctx.Queue()
+        s.rec_stop = ctx.Event()  # set when the control process is gone (see _monitor)
         s.shm = LoopShm.create(int(cfg.control.ring_frames))
         with self.lock:
             self._launching = s
@@ -382,7 +384,7 @@ class SessionBackend:
             s.recorder = ctx.Process(
                 target=recorder_main,
                 args=(s.shm.name, str(folder), sid, self.patient, cfg.to_dict(), info,
-                      {"lerobot": self.lerobot}, None, s.queue),
+                      {"lerobot": self.lerobot}, s.rec_stop, s.queue),
                 name="rehab-recorder", daemon=True,
             )  # fmt: skip
             s.recorder.start()
@@ -531,7 +533,10 @@ class SessionBackend:
 
     # --- the live feed -----------------------------------------------------------------------
     def _monitor(self, s: _Session) -> None:
+        from rehabdata.session import LOOP_GONE_S
+
         recorder_done = False
+        gone_at = None
         while True:
             try:
                 while True:
@@ -545,6 +550,10 @@ class SessionBackend:
             if not r_alive and c_alive and not recorder_done:
                 recorder_done = True
                 s.shm.estop()  # no recording: stop the robot
+            if not c_alive and r_alive:  # the loop ended, or died: once what it sent is
+                gone_at = gone_at or time.monotonic()  # drained, the recorder closes
+                if time.monotonic() - gone_at > LOOP_GONE_S:
+                    s.rec_stop.set()
             if not c_alive and not r_alive:
                 break
         self._finish(s)
@@ -625,7 +634,7 @@ class SessionBackend:
         })  # fmt: skip
 
     def _finish(self, s: _Session) -> None:
-        from rehabdata.recorders.manifest import read_manifest
+        from rehabdata.session import close_abandoned
 
         s.control.join(5.0)
         s.recorder.join(10.0)
@@ -639,8 +648,8 @@ class SessionBackend:
         latency = None
         if s.stop_ns is not None and s.emu is not None:
             latency = zero_torque_latency_ms(s.emu.torque_log, s.stop_ns)
-        try:
-            manifest = read_manifest(s.folder)
+        try:  # (a recorder that died left it open: closed as interrupted)
+            manifest = close_abandoned(s.folder, s.recorder.exitcode, s.control.exitcode)
         except Exception:  # noqa: BLE001
             manifest = {"status": "unknown"}
         with self._ended:
@@ -649,6 +658,7 @@ class SessionBackend:
                 "folder": str(s.folder),
                 "status": manifest.get("status"),
                 "reps": s.reps,
+                "reps_total": self._reps_total(s.runner),
                 "successes": s.successes,
                 "stopped": s.stop_ns is not None,
                 "stop_to_zero_torque_ms": latency,
@@ -813,10 +823,17 @@ class SessionBackend:
                 "text": "Ready.",
                 "action": "Sit comfortably, hold the handle, and press Start.",
             }
+        if last is None:
+            reps, total, progress = 0, self._plan_reps(), 0.0
+        else:  # how far the last session got, of its own plan's total
+            reps, total = last["reps"], last.get("reps_total")
+            if last.get("status") == "complete":
+                progress = 1.0
+            else:
+                progress = min(1.0, reps / total) if total else 0.0
         out = {"running": False, "paused": False, "status": status,
-               "exercise_label": "–", "reps": last["reps"] if last else 0,
-               "reps_total": self._plan_reps() if last is None else last["reps"],
-               "time_left_s": None, "progress": 1.0 if last else 0.0}  # fmt: skip
+               "exercise_label": "–", "reps": reps, "reps_total": total,
+               "time_left_s": None, "progress": progress}  # fmt: skip
         return out
 
     def _status(self, s: _Session, st: dict[str, Any], paused: bool) -> dict[str, str]:

@@ -62,7 +62,6 @@ class AppController:
     def __init__(self, cfg: Config, runner: PlanRunner) -> None:
         self.cfg, self.runner = cfg, runner
         self.notes: list[dict[str, Any]] = []
-        self.tick, self.t_ns = 0, 0
 
     def set_params(self, params: dict[str, Any]) -> bool:
         """Take a preset change; False (and a NOTE event) when it is refused."""
@@ -85,15 +84,15 @@ class AppController:
         return True
 
     def _note(self, message: str) -> None:
+        # (no time: the loop stamps it with the tick it goes out with, the first tick of the
+        # change; set_params runs between ticks, and the last tick's time was one before it)
         self.notes.append(
-            {"t_ns": self.t_ns, "tick": self.tick, "kind": EventKind.NOTE.name,
-             "trial_index": -1, "message": message, "data": {}}
-        )  # fmt: skip
+            {"kind": EventKind.NOTE.name, "trial_index": -1, "message": message, "data": {}}
+        )
 
     def step(self, state: Any, dt: float) -> ControlOutput:
         """One tick of the plan; while the loop is paused the plan's clock stands still (the
         loop zeroes the torque), so a pause does not eat into the patient's trial."""
-        self.tick, self.t_ns = int(state.tick), int(getattr(state, "time_ns", 0) or 0)
         out = self.runner.step(state, 0.0 if getattr(state, "paused", False) else dt)
         if self.notes:
             out.events.extend(self.notes)

@@ -236,12 +236,14 @@ def test_session_from_the_page(app, chromium):
     assert "Stopped" in page.inner_text("#status-text")
     assert not [e for e in page.console_errors if "WebSocket" not in e], page.console_errors
 
-    # the recorded session: complete, with the parameter change as an event in the MCAP
+    # the recorded session: cut short by the e-stop (so interrupted, saying so), whole on disk,
+    # with the parameter change as an event in the MCAP
     from rehabdata.datasets.loaders import load_session_mcap, structured_mcap
     from rehabdata.recorders.manifest import read_manifest
 
     folder = Path(first["folder"])  # the session of the stiffness change
-    assert read_manifest(folder)["status"] == "complete"
+    man = read_manifest(folder)
+    assert man["status"] == "interrupted" and "e-stop" in man["interruption"]["reason"], man
     assert load_session_mcap(folder / "session.mcap").complete
     frames, events, _, complete = structured_mcap(folder / "session.mcap")
     assert complete

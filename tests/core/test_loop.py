@@ -268,6 +268,65 @@ def test_a_fault_that_clears_ramps_the_torque_in_from_zero(clears_at):
     assert tau[start + ramp + 5] == pytest.approx(0.4, rel=1e-6)
 
 
+def test_a_lost_board_is_held_not_extrapolated_and_a_lasting_fault_ends_the_run():
+    """The board's states stop coming (its link lost) and it reports DISCONNECTED: the torque
+    is zero, the joint estimate is extrapolated a few periods at most and then held (it ran
+    away to 140 rad before), and after ``fault_timeout_s`` the run ends, saying why."""
+    from rehabdata.loop import MAX_AHEAD_S
+    from rehabdata.schema import Fault
+
+    lost_at = 400
+
+    class Lost:
+        """The real driver until tick ``lost_at``; then its last state again and again (the
+        torques still go to the emulator, whose virtual clock they step)."""
+
+        def __init__(self, board):
+            self.__dict__.update(board=board, n=0, last=None)
+
+        def __getattr__(self, name):
+            return getattr(self.board, name)
+
+        @property
+        def faults(self):
+            return int(Fault.DISCONNECTED) if self.n >= lost_at else self.board.faults
+
+        def wait_state(self, timeout_s, for_cmd=None):
+            if self.n < lost_at:
+                self.__dict__["last"] = self.board.wait_state(timeout_s, for_cmd)
+            return self.last
+
+        def send_torque(self, tau, enable):
+            self.__dict__["n"] += 1
+            return self.board.send_torque(tau, enable)  # (the virtual clock's steps)
+
+    cfg = Config()
+    emu, shm, loop = _virtual(
+        cfg, FailingController(cfg, after=10**9, torque=0.4), 10.0, fault_timeout_s=1.0
+    )
+    loop.board = Lost(loop.board)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.reason == "board fault for 1 s: DISCONNECTED"
+    n = len(frames)
+    assert lost_at + 240 <= n <= lost_at + 260  # (1 s at 250 Hz after the loss)
+    q = frames["joint_angle"]
+    lost = frames["tick"] >= lost_at
+    assert np.all(frames["fault_flags"][lost] != 0) and np.all(
+        frames["joint_torque_cmd"][lost] == 0
+    )
+    qd_max = np.abs(frames["joint_velocity"][~lost]).max(axis=0)
+    drift = np.abs(q[lost] - q[~lost][-1]).max(axis=0)
+    assert np.all(drift <= qd_max * (MAX_AHEAD_S + 0.004) + 1e-3), (drift, qd_max)
+    held = frames["tick"] >= lost_at + 10
+    assert np.all(q[held] == q[held][0]) and res.missed_samples >= 240
+
+
 @pytest.mark.parametrize("where", ["controller", "limiter"])
 def test_an_infinite_or_nan_torque_from_a_plug_in_is_not_sent(where):
     """A controller's infinite torque (a plug-in's limiter letting it through), or a limiter's

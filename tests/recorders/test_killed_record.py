@@ -127,13 +127,22 @@ def test_a_control_process_that_dies_leaves_a_closed_interrupted_session(tmp_pat
 
 @pytest.mark.parametrize(
     ("reason", "status"),
-    [("end of plan", "complete"), ("signal SIGTERM", "interrupted"), ("estop", "complete")],
+    [
+        ("end of plan", "complete"),
+        ("duration reached", "complete"),
+        ("signal SIGTERM", "interrupted"),
+        ("estop", "interrupted"),
+        ("stop requested", "interrupted"),
+        ("board fault for 30 s: DISCONNECTED", "interrupted"),
+    ],
 )
 def test_the_recorder_closes_a_session_as_the_loop_says_it_ended(tmp_path, reason, status):
-    """A loop a signal stopped (its own watch of the killed command may wake before the
+    """Only the end a session was meant to have (its plan's, or its run time's) closes it as
+    complete. A loop a signal stopped (its own watch of the killed command may wake before the
     recorder's) cut the session short, whatever the recorder has seen of its parent: the loop's
-    reason, not the race between the two watches, decides. (The recorder runs in a thread here,
-    with no parent to watch.)"""
+    reason, not the race between the two watches, decides; so do the e-stop (the app's STOP),
+    a stop request and a fault that did not clear. (The recorder runs in a thread here, with no
+    parent to watch.)"""
     import threading
 
     from rehabdata.config import Config
@@ -161,4 +170,4 @@ def test_the_recorder_closes_a_session_as_the_loop_says_it_ended(tmp_path, reaso
     assert m["status"] == status, m
     assert ("interruption" in m) == (status == "interrupted"), m
     if status == "interrupted":
-        assert reason in m["interruption"]["reason"]
+        assert (reason if reason != "estop" else "e-stop") in m["interruption"]["reason"]
