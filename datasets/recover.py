@@ -11,7 +11,9 @@
   LeRobot parquet file (readable). Damage that cannot be repaired here (a changed or unreadable
   file) is reported, never deleted: status ``damaged`` and ``ok: false`` (exit code 1).
 * ``manifest.json``: status ``recovered`` with what was found and what was lost (``recovery``,
-  the latest; ``recoveries``, every one in order).
+  the latest; ``recoveries``, every one in order). The recorded checksum of a damaged file stays
+  in ``files`` (also of a ``session.mcap`` rewritten from its damaged original), so every later
+  recovery still reports the damage.
 """
 
 from __future__ import annotations
@@ -203,6 +205,19 @@ def check_lerobot(root: Path) -> list[dict[str, str]]:
     return problems
 
 
+def _mcap_damage(manifest: dict[str, Any]) -> dict[str, Any] | None:
+    """The first recovery record that found ``session.mcap`` changed after it was recorded and
+    rewrote it (``files_before`` holds the checksum recorded before), or None."""
+    recoveries = manifest.get("recoveries")
+    if not isinstance(recoveries, list):
+        recoveries = [manifest["recovery"]] if isinstance(manifest.get("recovery"), dict) else []
+    for r in recoveries:
+        before = r.get("files_before") if isinstance(r, dict) else None
+        if isinstance(before, dict) and isinstance(before.get("session.mcap"), dict):
+            return r
+    return None
+
+
 def recover_session(folder: str | Path) -> dict[str, Any]:
     """Make the session folder readable again and mark its manifest ``recovered``.
 
@@ -218,12 +233,24 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     before = read_mcap(mcap)
     # an MCAP the manifest recorded (bytes, SHA-256) that has changed since: damage done after
     # the recording, not a crash (a crash leaves no record, or one of the file as it was cut)
-    recorded = manifest.get("files") if isinstance(manifest.get("files"), dict) else {}
+    recorded = dict(manifest["files"]) if isinstance(manifest.get("files"), dict) else {}
+    # an earlier recovery that rewrote a changed MCAP: the damage stays (the rewritten file
+    # holds only what was readable), so the file is still checked against the record it kept
+    # (a manifest written before that record was kept in `files` lists the rewritten file)
+    earlier_damage = _mcap_damage(manifest)
+    if earlier_damage is not None:
+        recorded["session.mcap"] = earlier_damage["files_before"]["session.mcap"]
     changed = (
         check_files(folder, {"files": {"session.mcap": recorded["session.mcap"]}}, set())
         if isinstance(recorded.get("session.mcap"), dict)
         else []
     )
+    # the frames the recorded MCAP held: counted before the first recovery that found it
+    # changed (the counts since are of the rewritten file), else the manifest's
+    counts_recorded = (
+        earlier_damage.get("counts_before") if earlier_damage is not None else None
+    ) or manifest.get("counts")
+    n_rec = counts_recorded.get("frames") if isinstance(counts_recorded, dict) else None
     if before.complete:
         out["mcap"] = {"frames": len(before.frames), "rewritten": False}
     else:
@@ -233,16 +260,19 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         damaged = keep_backup(mcap)
         os.replace(tmp, mcap)
         fsync_dir(folder)
-        out["mcap"] = {**info, "rewritten": True, "damaged_copy": damaged.name}
+        out["mcap"] = {
+            **info,
+            "rewritten": True,
+            "damaged_copy": damaged.name,
+            # the rewritten file (the manifest's `files` keeps the recorded one if it changed)
+            "file": {"bytes": mcap.stat().st_size, "sha256": sha256_file(mcap)},
+        }
     after = read_mcap(mcap)
     if not after.complete:
         raise RecoverError(f"{mcap}: rewritten file is still incomplete")
-    # the session.mcap the manifest describes was damaged and is now kept as its backup
-    problems = check_files(
-        folder, manifest, {"session.mcap"} if out["mcap"]["rewritten"] else set()
-    )
+    # session.mcap is checked against its record above (`changed`)
+    problems = check_files(folder, manifest, {"session.mcap"})
     if changed and out["mcap"]["rewritten"]:
-        n_rec = (manifest.get("counts") or {}).get("frames")
         problems.insert(0, {
             "file": "session.mcap",
             "problem": f"changed after it was recorded ({changed[0]['problem']}); "
@@ -250,6 +280,16 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
             f"as {out['mcap']['damaged_copy']}",
         })  # fmt: skip
         out["files_before"] = {"session.mcap": recorded["session.mcap"]}  # kept, never lost
+    elif changed and earlier_damage is not None:
+        copy = (earlier_damage.get("mcap") or {}).get("damaged_copy")
+        problems.insert(0, {
+            "file": "session.mcap",
+            "problem": f"changed after it was recorded ({changed[0]['problem']}); rewritten by "
+            f"rehab recover on {earlier_damage.get('recovered_utc')} with {len(after.frames)} "
+            f"frames of {n_rec} recorded, the damaged file kept as {copy}",
+        })  # fmt: skip
+    elif changed:
+        problems.insert(0, changed[0])
     lr = folder / "lerobot"
     lr_problems = check_lerobot(lr) if lr.exists() else []
     seen = {p["file"] for p in problems}
@@ -306,15 +346,10 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         extra["ended_utc"] = utc_after(manifest["started_utc"], counts["duration_s"])
     m = finish_manifest(folder, manifest, "recovered", counts, **extra)
     if problems:
-        # keep the recorded checksums of the damaged files, so the damage stays visible
-        # (not a session.mcap rewritten here: its entry describes the repaired file, and the
-        # recorded one is in the recovery record, files_before)
-        kept = {
-            p["file"]: recorded[p["file"]]
-            for p in problems
-            if p["file"] in recorded
-            and not (p["file"] == "session.mcap" and out["mcap"]["rewritten"])
-        }
+        # keep the recorded checksums of the damaged files, so the damage stays visible to every
+        # later check (also of a session.mcap rewritten here: the rewritten file's checksum is
+        # in the recovery record, mcap.file; a recorded one never gives way to it)
+        kept = {p["file"]: recorded[p["file"]] for p in problems if p["file"] in recorded}
         if kept:
             m["files"] = {**m["files"], **kept}
             write_manifest(folder, m)

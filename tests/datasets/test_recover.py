@@ -16,7 +16,12 @@ import pytest
 
 from rehabdata.config import Config
 from rehabdata.datasets.recover import recover_session
-from rehabdata.recorders.manifest import finish_manifest, read_manifest, write_manifest
+from rehabdata.recorders.manifest import (
+    finish_manifest,
+    read_manifest,
+    sha256_file,
+    write_manifest,
+)
 from rehabdata.recorders.mcap_reader import read_mcap
 from rehabdata.recorders.synthetic import synthetic_frames
 from rehabdata.session import frames_for_plan, session_folder, write_session_from_frames
@@ -142,7 +147,9 @@ def test_a_second_recovery_keeps_the_first_backup(tmp_path):
     mcap.write_bytes(second)
     out = recover_session(folder)
     assert out["status"] == "damaged" and out["mcap"]["damaged_copy"] == "session.mcap.damaged.2"
-    assert out["files_before"]["session.mcap"] == repaired["files"]["session.mcap"]
+    assert repaired["files"]["session.mcap"] == recorded["files"]["session.mcap"]
+    assert out["files_before"]["session.mcap"] == recorded["files"]["session.mcap"]
+    assert f"of {len(fr)} recorded" in out["damaged"][0]["problem"]
     assert (folder / "session.mcap.damaged").read_bytes() == first
     assert (folder / "session.mcap.damaged.2").read_bytes() == second
     m = read_manifest(folder)
@@ -185,6 +192,84 @@ def test_recover_reports_a_corrupt_lerobot_file_and_keeps_it(tmp_path, capsys, h
         assert (folder / "manifest.json").read_bytes() == before
     else:  # the MCAP was repaired and the damage recorded
         assert m["status"] == "recovered" and m["recovery"]["damaged"] == out["damaged"]
+
+
+def _damage(folder, kind):
+    """Damage a closed session folder after it was recorded (as a disk or a person might)."""
+    mcap = folder / "session.mcap"
+    data_file = folder / "lerobot/data/chunk-000/file-000.parquet"
+    if kind == "mcap_empty":  # `: > session.mcap`
+        mcap.write_bytes(b"")
+    elif kind == "mcap_truncated":
+        mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    elif kind in ("mcap_flipped", "mcap_flipped_unreadable"):
+        data = bytearray(mcap.read_bytes())
+        # a bit in the middle (a chunk's data: still reads), or in the top byte of the length
+        # of the record after the header (the file reads as cut off there)
+        at = len(data) // 2 if kind == "mcap_flipped" else _header_end(bytes(data)) + 8
+        data[at] ^= 0x01
+        mcap.write_bytes(bytes(data))
+    elif kind == "lerobot_missing":
+        data_file.unlink()
+    elif kind == "lerobot_changed":
+        data = bytearray(data_file.read_bytes())
+        data[len(data) // 2] ^= 0x10
+        data_file.write_bytes(bytes(data))
+    else:
+        raise AssertionError(kind)
+
+
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "mcap_empty",
+        "mcap_truncated",
+        "mcap_flipped",
+        "mcap_flipped_unreadable",
+        "lerobot_missing",
+        "lerobot_changed",
+    ],
+)
+def test_damage_is_reported_by_every_later_recovery(tmp_path, capsys, kind):
+    """A file changed or lost after a complete session was recorded is damage that recover
+    cannot repair: the first run reports it (exit code 1), and so do the second and third, as
+    the manifest keeps the file's recorded checksum (also when the first run rewrote a cut
+    session.mcap into a readable one from what was left: that one holds fewer frames than
+    were recorded, so `rehab recover` never calls it intact)."""
+    from rehabdata.cli import main
+
+    fr, ev = synthetic_frames(n_trials=2, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    recorded = read_manifest(folder)
+    _damage(folder, kind)
+    damaged_file = (
+        "session.mcap" if kind.startswith("mcap") else "lerobot/data/chunk-000/file-000.parquet"
+    )
+    rewritten = kind in ("mcap_empty", "mcap_truncated", "mcap_flipped_unreadable")
+    for run in range(3):
+        assert main(["recover", str(folder), "--json"]) == 1, run
+        out = json.loads(capsys.readouterr().out)
+        assert out["status"] == "damaged" and out["ok"] is False, (run, out)
+        assert [d["file"] for d in out["damaged"]] == [damaged_file], (run, out["damaged"])
+        assert out["mcap"]["rewritten"] == (rewritten and run == 0), run
+        m = read_manifest(folder)
+        for name, rec in recorded["files"].items():  # nothing recorded is lost or replaced
+            assert m["files"][name] == rec, (run, name)
+        assert m["status"] == ("recovered" if rewritten else "complete"), run
+        if rewritten:
+            first = m["recoveries"][0]
+            assert len(m["recoveries"]) == 1, run  # a later run repairs nothing, writes nothing
+            assert first["files_before"]["session.mcap"] == recorded["files"]["session.mcap"]
+            assert first["counts_before"] == recorded["counts"]
+            assert first["mcap"]["file"]["sha256"] == sha256_file(folder / "session.mcap")
+            if run:
+                problem = out["damaged"][0]["problem"]
+                assert f"of {len(fr)} recorded" in problem and "session.mcap.damaged" in problem
+        assert main(["recover", str(folder)]) == 1, run
+        text = capsys.readouterr().out
+        assert f"damaged, not repaired (left as found): {damaged_file}" in text, text
+        if kind.startswith("mcap"):
+            assert "is intact" not in text, text
 
 
 def test_info_says_a_truncated_mcap_is_damaged(tmp_path, capsys):
