@@ -100,6 +100,10 @@ class Plan:
 #: the last reference's end: after a free block or a free assessment the hand is anywhere
 MAX_FORCE_STEP_N = 2.0
 
+#: the most repetitions a block may ask for (as its seconds, at most 7200: a block is a part of
+#: one session, not a programme)
+MAX_REPETITIONS = 1000
+
 #: the assistance level of an exercise given without one (``rehab run/record --exercise``, a
 #: one-block plan file): free movement, which every exercise allows
 DEFAULT_LEVEL = 3
@@ -137,8 +141,12 @@ def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
     reps, secs = d.get("repetitions"), d.get("seconds")
     if (reps is None) == (secs is None):
         raise PlanError(f"{where}: give exactly one of repetitions or seconds")
-    if reps is not None and (isinstance(reps, bool) or not isinstance(reps, int) or reps < 1):
-        raise PlanError(f"{where}.repetitions = {reps!r} must be a whole number >= 1")
+    if reps is not None and (
+        isinstance(reps, bool) or not isinstance(reps, int) or not 1 <= reps <= MAX_REPETITIONS
+    ):
+        raise PlanError(
+            f"{where}.repetitions = {reps!r} must be a whole number from 1 to {MAX_REPETITIONS}"
+        )
     if secs is not None and (
         isinstance(secs, bool) or not isinstance(secs, (int, float)) or not 0 < secs <= 7200
     ):
@@ -187,6 +195,9 @@ def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
     blocks = data.get("block")
     if not isinstance(blocks, list) or not blocks:
         raise PlanError(f"{source}: a plan needs at least one [[block]]")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise PlanError(f"{source}: {key} = {data[key]!r} must be text (in quotes)")
     defaults = {k: data[k] for k in ("spasm_damping", "aan") if k in data}
     out = tuple(_block(b, f"{source}: block[{i}]", defaults) for i, b in enumerate(blocks))
     return Plan(str(data.get("name", Path(source).stem)), out, source)

@@ -497,6 +497,7 @@ class SessionBackend:
         why = check_preset(self.cfg, level, stiffness, damping)
         if why:
             return False, f"Refused: {why}. Nothing was changed."
+        stiffness, damping = stiffness + 0.0, damping + 0.0  # (-0 is 0: shown "0 N/m")
         who = (who or "specialist").strip() or "specialist"
         try:
             with pfiles.FILES_LOCK:  # (presets from two pages: one after the other)

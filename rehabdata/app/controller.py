@@ -68,7 +68,7 @@ class AppController:
         r = self.runner
         try:
             ex, lvl = str(params["exercise"]), int(params["level"])
-            k, b = float(params["stiffness"]), float(params["damping"])
+            k, b = float(params["stiffness"]) + 0.0, float(params["damping"]) + 0.0
         except (KeyError, TypeError, ValueError) as e:
             self._note(f"parameters refused: {e}")
             return False

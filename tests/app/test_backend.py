@@ -119,7 +119,7 @@ def test_backend_without_a_session(tmp_path):
     assert (
         SessionBackend(Config(), tmp_path, "P001").presets()["centre_out"]["2"]["stiffness"] == 350
     )
-    ok, msg = b.set_plan("name = 1\n[[block]]\nexercise = 'free'\nlevel = 3\nseconds = 20\n")
+    ok, msg = b.set_plan("name = 'short'\n[[block]]\nexercise = 'free'\nlevel = 3\nseconds = 20\n")
     assert ok, msg
     assert "free" in (tmp_path / "P001" / "plan.toml").read_text()
     assert SessionBackend(Config(), tmp_path, "P001").plan["block"][0]["exercise"] == "free"

@@ -78,11 +78,19 @@ def test_a_plan_handed_on_as_a_dict_reads_back_the_same(name, tmp_path):
         ({"exercise": "free", "level": 1, "seconds": 3}, "allows levels"),
         ({"exercise": "square", "level": 1, "repetitions": 1, "colour": 1}, "unknown key"),
         ({"exercise": "square", "level": 1, "repetitions": 1, "assessment": True}, "unassisted"),
+        ({"exercise": "square", "level": 1, "repetitions": 100_000_000}, "from 1 to 1000"),
     ],
 )
 def test_bad_blocks_are_refused(block, match):
     with pytest.raises(PlanError, match=match):
         plan_from_dict({"block": [block]})
+
+
+def test_a_plan_name_that_is_no_text_is_refused():
+    block = {"exercise": "square", "level": 1, "repetitions": 1}
+    with pytest.raises(PlanError, match="name = 5 must be text"):
+        plan_from_dict({"name": 5, "block": [block]})
+    assert plan_from_dict({"name": "Week 1", "block": [block]}).name == "Week 1"
 
 
 def test_missing_plan_file(tmp_path):
