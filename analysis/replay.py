@@ -549,6 +549,10 @@ def _config_of(meta: Mapping[str, Any]) -> Config:
             return config_from_dict(dict(data))
         except UserError:
             pass
+    if meta.get("robot_type") == "serial2r":  # (a dataset without its session folder)
+        from rehabdata.config import serial2r_config
+
+        return serial2r_config()
     return Config()
 
 

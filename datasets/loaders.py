@@ -208,6 +208,8 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     for key, named in (("session_id", sessions), ("patient_id", pats)):
         if not meta.get(key) and len(named) == 1:
             meta[key] = next(iter(named))
+    if isinstance(info.get("robot_type"), str):  # (the robot's kind, when no manifest says more)
+        meta.setdefault("robot_type", info["robot_type"])
     return fr, meta
 
 

@@ -320,3 +320,28 @@ def test_a_viewer_that_will_not_start_is_one_line_of_error(session, monkeypatch,
         "PATH.); use --save FILE.rrd"
     )
     assert len(err) == 2 and err[0].startswith("replaying ")  # (the progress line before it)
+
+
+def test_a_serial_arms_dataset_without_its_session_folder_replays_as_the_serial_arm(tmp_path):
+    """A LeRobot dataset alone (no manifest beside it) says its robot only in info.json's
+    robot_type: the replay draws the serial arm's two links from it, not the five-bar's four."""
+    import shutil
+
+    from rehabdata.recorders.synthetic import synthetic_frames
+    from rehabdata.session import write_session_from_frames
+
+    cfg = serial2r_config()
+    robot = robot_from_config(cfg.robot)
+    fr, ev = synthetic_frames(n_trials=2, trial_s=0.4, rest_s=0.1, seed=3)
+    a = np.linspace(0, 2 * math.pi, len(fr))
+    fr["hand_pos"] = np.stack([-0.18 + 0.03 * np.cos(a), 0.06 + 0.03 * np.sin(a)], -1)
+    fr["joint_angle"] = np.array([robot.inverse_kinematics(p) for p in fr["hand_pos"]])
+    folder = write_session_from_frames(tmp_path / "data", "P001", fr, ev, cfg, session_id="s")
+    alone = tmp_path / "alone"
+    shutil.copytree(folder / "lerobot", alone / "lerobot")  # (no manifest.json, no MCAP)
+    rrd = tmp_path / "a.rrd"
+    assert cli.main(["replay", str(alone), "--save", str(rrd), "--source", "lerobot"]) == 0
+    _, strips = read_column(rrd, "world/robot/links", "LineStrips2D:strips")
+    pts = np.array([s[0] for s in strips])
+    assert pts.shape[1] == 3  # base, elbow, hand
+    np.testing.assert_allclose(np.linalg.norm(pts[:, 1] - pts[:, 0], axis=1), 0.2, atol=1e-6)
