@@ -818,10 +818,10 @@ class ControlLoop:
         pc = time.perf_counter_ns
         marks: list[tuple[int, ...]] = []
         p0 = p1 = p2 = p3 = p4 = p5 = p6 = 0
-        if not virtual:  # the first tick estimates from the board's first state, not from none
-            give_up = monotonic_ns() + int(1e9 * max(1.0, self.wait_timeout_s))
-            while board.latest() is None and monotonic_ns() < give_up:
-                sleep(0.001)
+        wait_state = getattr(board, "wait_state", None)
+        if not virtual and wait_state is not None and board.latest() is None:
+            # the first tick estimates from the board's first state, not from none (q = 0)
+            wait_state(max(1.0, self.wait_timeout_s))
         max_ahead = max(MAX_AHEAD_S, 3.0 / self.rate_hz)  # (three periods at the least)
         fault_since = 0  # the tick the faults of the moment began
         fault_ticks = max(1, round(self.fault_timeout_s * self.rate_hz))

@@ -8,6 +8,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rehabdata.app.backend import SessionBackend
@@ -57,6 +58,12 @@ def test_app_session_is_a_normal_recording(tmp_path, capsys):
     assert len(m.trials) == 2 and len(r.trials) == 2
     kinds = set(m.events["kind"])
     assert {"SESSION_START", "TRIAL_START", "TRIAL_END", "PAUSE", "RESUME"} <= kinds
+    # from its first frame on, the estimate is the board's (the first tick waits for the
+    # board's first state: no frame at q = 0, the hand at the base)
+    from rehabdata.datasets.loaders import structured_mcap
+
+    frames = structured_mcap(folder / "session.mcap")[0]
+    assert np.all(np.hypot(*frames["hand_pos"].T) > 0.1)  # (the workspace is 0.2-0.5 m out)
     assert main(["analyze", str(folder), "--no-store", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert len(res["trials"]) == 2

@@ -469,6 +469,49 @@ class _WarmedController(HoldController):
 WALL_TRIES = 3
 
 
+def test_the_first_wall_clock_tick_waits_for_the_boards_first_state():
+    """A board whose first state has not come yet when the loop starts (the session app starts
+    the loop right after the emulator): the loop waits for it (``wait_state``) before its
+    first tick, so no frame is estimated from no state (q = 0, the hand at the base) and no
+    fault of an estimate out of bounds is raised."""
+    cfg = Config()
+    emu = emulator_for(cfg, transport="pty", time_mode="wall")
+    real = BoardDriver(emu.start(), cfg)
+
+    class Late:
+        """The real driver, as if it had no state yet until someone waits for one."""
+
+        def __init__(self, board):
+            self.__dict__.update(board=board, waited=False)
+
+        def __getattr__(self, name):
+            return getattr(self.board, name)
+
+        def latest(self, read=True):
+            return self.board.latest(read) if self.waited else None
+
+        def wait_state(self, timeout_s, for_cmd=None):
+            self.__dict__["waited"] = True
+            return self.board.wait_state(timeout_s, for_cmd)
+
+    shm = LoopShm.create(8192)
+    try:
+        res = ControlLoop(
+            cfg, Late(real), shm=shm, controller=FailingController(cfg, 10**9, 0.0),
+            seconds=0.5,
+        ).run()  # fmt: skip
+        frames = shm.frames.read()
+        events = shm.events.pop_json()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.error == "", res.error
+    assert len(frames) > 50 and frames["tick"][0] == 0
+    assert np.all(np.hypot(*frames["hand_pos"].T) > 0.1)  # (the workspace is 0.2-0.5 m out)
+    assert not [e for e in events if e["kind"] == "FAULT"], events
+
+
 def _wall_run(controller, seconds: float, commands=(), **control):
     """An in-process wall-clock run over the pty emulator (no real-time requests); ``commands``
     wait on the command ring from the start."""
