@@ -280,9 +280,14 @@ def record_session(out: str | Path, spec: dict[str, Any], cfg_dict: dict | None 
         res = loop.run()
         ctl.drain()
         writer.ring_overflows = shm.frames.overflows
-        status = "complete" if not res.error else "interrupted"
+        from rehabdata.recorders.process import PLANNED_ENDS
+
+        planned = not res.error and res.reason in PLANNED_ENDS  # (as the recorder's rule)
+        status = "complete" if planned else "interrupted"
+        extra = {} if planned else {"interruption": {"reason": res.error or res.reason}}
         manifest = writer.close(
             status,
+            **extra,
             ring={"overflows": shm.frames.overflows, "tick_gaps": ctl.ticks[1]},
             loop_error=res.error,
             loop={"reason": res.reason, "ticks": res.ticks, "link": res.link},

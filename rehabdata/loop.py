@@ -567,6 +567,7 @@ class ControlLoop:
         wait_timeout_s: float = 0.5,
         sections: bool = False,
         fault_timeout_s: float = FAULT_TIMEOUT_S,
+        seconds_bound: bool = False,
     ) -> None:
         self.cfg = cfg
         #: time the tick's sections (perf_counter_ns; result.sections: median/p99 us each)
@@ -589,6 +590,9 @@ class ControlLoop:
         #: a fault that lasts this long ends the run (reason "board fault for ..."): the
         #: session is then closed as interrupted, not left running at zero torque for ever
         self.fault_timeout_s = float(fault_timeout_s)
+        #: ``seconds`` is a bound on a plan's run, not the run time asked for: reaching it is
+        #: not the session's planned end (reason "time bound reached before the plan's end")
+        self.seconds_bound = seconds_bound
         self._own_shm = shm is None
         self.shm = shm if shm is not None else LoopShm.create(cfg.control.ring_frames)
         self.controller = controller if controller is not None else HoldController(cfg)
@@ -1079,9 +1083,8 @@ class ControlLoop:
                 # a fault cleared: the torque ramps in again from zero, from this tick's on (and
                 # not before the rest window's end, where the first ramp begins)
                 ramp_start = max(tick, rest_ticks)
-            elif faults and not prev_faults:
-                fault_since = tick
-            elif faults and tick - fault_since >= fault_ticks:  # (the torque has been zero)
+            elif faults and prev_faults and tick - fault_since >= fault_ticks:
+                # (fault_since: the tick its first bits were seen, here or in the send below)
                 res.reason = f"board fault for {self.fault_timeout_s:g} s: {_fault_name(faults)}"
                 break
             safety = 0
@@ -1152,6 +1155,7 @@ class ControlLoop:
             if sent_faults:
                 faults |= int(sent_faults)
             if faults and not prev_faults:
+                fault_since = tick
                 res.faults_seen += 1
                 self._event(
                     EventKind.FAULT,
@@ -1227,7 +1231,11 @@ class ControlLoop:
                 res.reason = "end of plan"
                 break
             if n_ticks is not None and tick >= n_ticks:
-                res.reason = "duration reached"
+                res.reason = (
+                    "time bound reached before the plan's end"
+                    if self.seconds_bound
+                    else "duration reached"
+                )
                 break
             # ---- next deadline ----------------------------------------------------------------
             if not virtual:

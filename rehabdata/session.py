@@ -257,6 +257,7 @@ def sim_control_loop(
             limiter=SafetyLimiter(cfg, runner.robot, runner.ws),
             virtual_time=not realtime,
             seconds=runner.expected_duration * 1.5 + 10.0,
+            seconds_bound=True,  # (a bound on the plan's run: reaching it is no planned end)
         )
     except BaseException:
         emu.stop()

@@ -39,6 +39,8 @@ from rehabdata.errors import MAX_TEXT_FILE_BYTES, UserError
 STATIC = resources.files("rehabdata.app") / "static"
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 SPECIALIST_COMMANDS = {"select", "set_preset", "set_plan"}
+#: commands a STOP voids when they still wait their turn (sent before it, run after it)
+VOIDED_BY_STOP = {"start", "resume", "select"}
 #: wrong PINs a connection may send before it is refused. PINs are checked one at a time for
 #: every connection together, and after a wrong one no PIN (on any connection) is checked for
 #: ``PIN_DELAY_S`` times the wrong PINs sent so far on all of them, at most ``PIN_MAX_DELAY_S``:
@@ -324,9 +326,11 @@ class AppServer:
         """Read the page's messages. A STOP is taken here at once, whatever waits; every other
         command goes to this connection's worker (:meth:`_work`), which runs them one after the
         other in the order they came (a command after a login waits for the login)."""
-        client: dict[str, Any] = {"specialist": False, "wrong_pins": 0, "closed": False}
-        self._clients[ws] = client
         waiting: asyncio.Queue[tuple[str, dict[str, Any]] | None] = asyncio.Queue()
+        client: dict[str, Any] = {
+            "specialist": False, "wrong_pins": 0, "closed": False, "waiting": waiting
+        }  # fmt: skip
+        self._clients[ws] = client
         worker = asyncio.ensure_future(self._work(ws, client, waiting))
         self._tasks.add(worker)
         worker.add_done_callback(self._tasks.discard)
@@ -338,7 +342,8 @@ class AppServer:
                 await self._send(ws, {"type": "trial", **trial})
             async for raw in ws:
                 item = self._read(raw)
-                if item is None:
+                if item is None:  # a STOP, taken: a Start or Continue any page sent before
+                    self._void_starts()  # it (still waiting its turn) is not run after it
                     continue
                 if waiting.qsize() >= MAX_WAITING:
                     text = f"busy: {MAX_WAITING} commands are waiting; wait for their answers"
@@ -373,6 +378,25 @@ class AppServer:
         except Exception as e:  # noqa: BLE001 - one bad command never ends the page
             return "reply", self._failed(e)
         return "cmd", msg
+
+    def _void_starts(self) -> None:
+        """Drop the Start and Continue commands waiting in every page's queue (a STOP came
+        after them), each answered as not run."""
+        for client in list(self._clients.values()):
+            q = client.get("waiting")
+            if q is None:
+                continue
+            keep = []
+            while not q.empty():
+                item = q.get_nowait()
+                if item is not None and item[0] == "cmd" and item[1].get("cmd") in VOIDED_BY_STOP:
+                    text = "Not done: STOP was pressed after it."
+                    note = {"type": "result", "target": "feedback", "ok": False, "message": text}
+                    keep.append(("reply", note))
+                else:
+                    keep.append(item)
+            for item in keep:
+                q.put_nowait(item)
 
     @staticmethod
     def _failed(e: Exception) -> dict[str, Any]:

@@ -268,7 +268,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     )
     res = info["result"]
     out: dict[str, Any] = {
-        "ok": not res.get("error"),
+        # (a run a lasting board fault ended did not run: not ok)
+        "ok": not res.get("error") and not str(res.get("reason", "")).startswith("board fault"),
         "mode": "virtual" if args.virtual else "wall",
     }
     timing = timing_summary(frames, cfg.control.rate_hz, res.get("skipped_deadlines", 0))

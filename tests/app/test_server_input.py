@@ -262,3 +262,20 @@ def test_a_command_right_after_login_waits_for_it(app, monkeypatch):
         assert login["type"] == "login" and login["ok"] is False
         assert not result["ok"] and "PIN" in result["message"]
         assert [c[0] for c in b.calls] == ["set_preset", "stop"]
+
+
+def test_a_start_waiting_behind_a_login_is_void_after_a_stop(app, monkeypatch):
+    """A Start the page sent before STOP, still waiting its turn behind a slow (wrong) PIN, is
+    not run after the STOP: the page is told it was not done."""
+    from websockets.sync.client import connect
+
+    monkeypatch.setattr(app_server, "PIN_DELAY_S", 0.3)
+    b, _, url = app
+    with connect(url) as ws:
+        ws.send(json.dumps({"cmd": "login", "pin": "0000"}))  # a mistyped PIN
+        ws.send(json.dumps({"cmd": "start"}))
+        ws.send(json.dumps({"cmd": "stop"}))  # then STOP
+        login, result = _replies(ws, 2)
+        assert login["type"] == "login" and login["ok"] is False
+        assert result["ok"] is False and "STOP" in result["message"], result
+    assert [c[0] for c in b.calls] == ["stop"]

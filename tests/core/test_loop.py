@@ -327,6 +327,64 @@ def test_a_lost_board_is_held_not_extrapolated_and_a_lasting_fault_ends_the_run(
     assert np.all(q[held] == q[held][0]) and res.missed_samples >= 240
 
 
+@pytest.mark.parametrize("bound", [False, True])
+def test_a_run_time_bound_is_no_planned_end(bound):
+    """``seconds`` asked for ends the run as "duration reached" (a planned end); ``seconds``
+    as a bound on a plan's run (the simulated session's 1.5 x the plan + 10 s) says the plan
+    did not end, so the recorder closes the session as interrupted."""
+    from rehabdata.recorders.process import PLANNED_ENDS
+
+    cfg = Config()
+    emu, shm, loop = _virtual(cfg, HoldController(cfg), 0.5, seconds_bound=bound)
+    try:
+        res = loop.run()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert (res.reason in PLANNED_ENDS) is not bound, res.reason
+
+
+def test_a_short_fault_first_seen_by_the_send_does_not_end_the_run():
+    """A fault the driver first reports from send_torque (a stale state crossing its limit
+    between the tick's read and its send) starts the fault's clock too: a 5-tick blip late in
+    a run is not taken for a fault that has lasted since the run began."""
+    from rehabdata.schema import Fault
+
+    on, off = 400, 405
+
+    class Blip:
+        def __init__(self, board):
+            self.__dict__.update(board=board, n=0)
+
+        def __getattr__(self, name):
+            return getattr(self.board, name)
+
+        @property
+        def faults(self):
+            return int(Fault.STALE_STATE) if on < self.n < off else self.board.faults
+
+        def send_torque(self, tau, enable):
+            self.__dict__["n"] += 1
+            self.board.send_torque(tau, enable)
+            return int(Fault.STALE_STATE) if on <= self.n - 1 < off else 0
+
+    cfg = Config()
+    emu, shm, loop = _virtual(
+        cfg, FailingController(cfg, after=10**9, torque=0.4), 4.0, fault_timeout_s=1.0
+    )
+    loop.board = Blip(loop.board)
+    try:
+        res = loop.run()
+        frames = shm.frames.read()
+    finally:
+        shm.close()
+        shm.unlink()
+        emu.stop()
+    assert res.reason == "duration reached", res.reason
+    assert res.faults_seen == 1 and np.count_nonzero(frames["fault_flags"]) == off - on
+
+
 @pytest.mark.parametrize("where", ["controller", "limiter"])
 def test_an_infinite_or_nan_torque_from_a_plug_in_is_not_sent(where):
     """A controller's infinite torque (a plug-in's limiter letting it through), or a limiter's

@@ -134,6 +134,7 @@ def test_a_control_process_that_dies_leaves_a_closed_interrupted_session(tmp_pat
         ("estop", "interrupted"),
         ("stop requested", "interrupted"),
         ("board fault for 30 s: DISCONNECTED", "interrupted"),
+        ("time bound reached before the plan's end", "interrupted"),
     ],
 )
 def test_the_recorder_closes_a_session_as_the_loop_says_it_ended(tmp_path, reason, status):
