@@ -28,10 +28,10 @@ allows.
 Start-up: handshake (``board.open``), zeroing (``board.zero``), a rest window with zero torque
 in which the accelerometer bias is measured (:func:`rehabdata.estimation.rest_bias`), then a
 linear torque ramp over ``control.ramp_s``, again from zero after a pause and from the tick a
-fault clears (never before the rest window's end). A fault zeroes the torque while it lasts;
-the run goes on. Shutdown on the stop or e-stop flag, SIGTERM/SIGINT (process mode),
-``seconds`` elapsed, ``output.done`` (end of plan), or an exception: torque is zeroed on every
-path.
+fault clears (never before the rest window's end). A fault zeroes the torque while it lasts,
+and the run goes on unless it lasts :data:`FAULT_TIMEOUT_S`. Shutdown on the stop or e-stop
+flag, SIGTERM/SIGINT (process mode), ``seconds`` elapsed, ``output.done`` (end of plan), a
+fault that lasted ``fault_timeout_s``, or an exception: torque is zeroed on every path.
 
 Plug-ins: the controller and the limiter are built inside the loop's process from a
 :data:`PluginSpec` (``"module:callable"`` plus keyword arguments, or a module-level callable),

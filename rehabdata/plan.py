@@ -277,6 +277,7 @@ class PlanRunner:
         self._screen_xy: tuple[float, float] | None = None  # self.screen as floats
         self._k_lim_cache = [math.nan, math.nan]  # damping, stiffness_limit(damping)
         self._f_last = (0.0, 0.0)  # the handle force of the last step (N)
+        self._clamped: tuple[Any, float, LevelParams] | None = None  # (lp, bound, clamped lp)
 
     # --- validation (before any torque) --------------------------------------------------------
     def _validate(self, i: int, b: Block) -> dict[str, float]:
@@ -554,9 +555,13 @@ class PlanRunner:
         k_lim = self._stiffness_limit(bd)
         if k > k_lim:  # adaptation or overrides never exceed the passivity bound
             k, flags = clamp_gain(k, bd, k_lim)
-            # the law again at the bound, its damping kept (the bound is the damping's)
+            # the law again at the bound, its damping kept (the bound is the damping's); the
+            # clamped parameters made once for these (no object a tick)
+            c = self._clamped
+            if c is None or c[0] is not lp or c[1] != k:
+                c = self._clamped = (lp, k, replace(lp, stiffness=k))
             f0, f1, k, bd = self.controller.handle_force_xy(
-                replace(lp, stiffness=k), x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
+                c[2], x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
             )
         if self.spasm is not None and not faulted:
             v = np.array([v0, v1])

@@ -532,6 +532,8 @@ def test_the_first_wall_clock_tick_waits_for_the_boards_first_state():
     the loop right after the emulator): the loop waits for it (``wait_state``) before its
     first tick, so no frame is estimated from no state (q = 0, the hand at the base) and no
     fault of an estimate out of bounds is raised."""
+    from rehabdata.schema import Fault
+
     cfg = Config()
     emu = emulator_for(cfg, transport="pty", time_mode="wall")
     real = BoardDriver(emu.start(), cfg)
@@ -567,7 +569,11 @@ def test_the_first_wall_clock_tick_waits_for_the_boards_first_state():
     assert res.error == "", res.error
     assert len(frames) > 50 and frames["tick"][0] == 0
     assert np.all(np.hypot(*frames["hand_pos"].T) > 0.1)  # (the workspace is 0.2-0.5 m out)
-    assert not [e for e in events if e["kind"] == "FAULT"], events
+    # (a stale state on a loaded host may fault a wall-clock run; an estimate from no state may
+    # not)
+    est = int(Fault.ESTIMATE_OUT_OF_BOUNDS)
+    bad = [e for e in events if e["kind"] == "FAULT" and e["data"].get("faults", 0) & est]
+    assert not bad, bad
 
 
 def _wall_run(controller, seconds: float, commands=(), **control):
