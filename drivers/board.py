@@ -40,6 +40,12 @@ _STALE = int(Fault.STALE_STATE)
 _BAD_FRAMES = int(Fault.BAD_FRAMES)
 _BOARD_FAULT = int(Fault.BOARD_FAULT)
 
+#: zeroing: the request is sent again this often (s) until its reply comes
+ZERO_RESEND_S = 0.2
+#: a state whose clock is behind the newest one's, but by less than LATE_US and whose number is
+#: at most LATE_SEQ behind, came late (delayed on the way), not from a board that restarted
+#: (which counts from 0 again, its clock too)
+LATE_SEQ, LATE_US = 1 << 16, 1_000_000
 _ROBOT_NAMES = {P.RobotType.FIVEBAR: "fivebar", P.RobotType.SERIAL2R: "serial2r"}
 #: Board-reported fault bits that block torque.
 _BLOCKING_BOARD = int(
@@ -126,6 +132,7 @@ class BoardDriver:
         self.fault_log: deque[tuple[int, int, str]] = deque(maxlen=1000)
         self.fault_events = 0
         self.board_resets = 0
+        self.late_states = 0  # states that came after a newer one (dropped, not a reset)
         self.blocked_commands = 0
         self.last_sent: tuple[int, bool, float, float] = (0, False, 0.0, 0.0)
 
@@ -210,6 +217,16 @@ class BoardDriver:
             t = m.TYPE
             if t == _T_STATE:
                 if m.board_time_us < self._last_board_us:
+                    last = self._state
+                    if (
+                        last is not None
+                        and 0 < (last.seq - m.seq) & 0xFFFFFFFF < LATE_SEQ
+                        and self._last_board_us - m.board_time_us < LATE_US
+                    ):
+                        # an older state delivered late (after a newer one): not a reset;
+                        # the newest stays the newest
+                        self.late_states += 1
+                        continue
                     self._board_reset("its clock went backwards")
                 self._last_board_us = m.board_time_us
                 m.rx_ns = now
@@ -367,13 +384,24 @@ class BoardDriver:
         """Zeroing/homing; returns and stores the joint angle offsets [rad]."""
         self._zero_seq = (self._zero_seq + 1) & 0xFFFFFFFF
         self._zero_reply = None
-        self.link.send(P.ZeroRequest(self._zero_seq, int(method), q_ref[0], q_ref[1]))
-        deadline = time.monotonic() + timeout_s
+        request = P.ZeroRequest(self._zero_seq, int(method), q_ref[0], q_ref[1])
+        self.link.send(request)
+        now = time.monotonic()
+        deadline, resend = now + timeout_s, now + ZERO_RESEND_S
+        resets = self.board_resets
         while self._zero_reply is None:
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= deadline:
                 raise BoardFaultError(f"board at {self.url}: no zeroing reply in {timeout_s:g} s")
+            if now >= resend:  # (the request or its reply lost on the way: ask again)
+                self.link.send(request)
+                resend = now + ZERO_RESEND_S
             self.link.wait(0.002)
             self._pump()
+            if self.board_resets != resets:  # the board restarted meanwhile: what it answered
+                self._zero_reply = None  # before is of the board it was; ask the new one
+                resets = self.board_resets
+                self.link.send(request)
         r = self._zero_reply
         if r.result != P.ZeroResult.OK:
             raise BoardFaultError(
@@ -404,6 +432,7 @@ class BoardDriver:
         d.update(
             fault_events=self.fault_events,
             board_resets=self.board_resets,
+            late_states=self.late_states,
             blocked_commands=self.blocked_commands,
             commands_sent=self._seq,
         )

@@ -191,6 +191,7 @@ class _PtyTransport:
     """Pseudo-terminal with a stable symlink the driver opens."""
 
     def __init__(self, link_path: str | None) -> None:
+        self._dir: str | None = None
         if link_path is None:
             self._dir = tempfile.mkdtemp(prefix="rehab-emu-")
             link_path = os.path.join(self._dir, "ttyEMU0")
@@ -199,6 +200,8 @@ class _PtyTransport:
         self.slave = -1
 
     def up(self) -> None:
+        if self._dir is not None:  # (removed by a stop: an emulator may start again)
+            os.makedirs(self._dir, exist_ok=True)
         self.master, self.slave = os.openpty()
         self._write = functools.partial(os.write, self.master)  # (a new master each time)
         tty.setraw(self.master)
@@ -861,6 +864,12 @@ class FirmwareEmulator:
                 self.transport.close()
             else:
                 self.transport.down()
+                dir_ = getattr(self.transport, "_dir", None)
+                if dir_ is not None:  # (the pty's own temporary folder: empty once it is down)
+                    try:
+                        os.rmdir(dir_)
+                    except OSError:
+                        pass
 
     def __enter__(self) -> FirmwareEmulator:
         self.start()

@@ -223,7 +223,9 @@ class SerialLink:
             return data
         try:
             n = self._port.in_waiting
-            return self._port.read(n) if n else b""
+            # (a socket:// port says 1 for "readable", not a byte count: read what has come,
+            # up to a large size; reads do not block, timeout 0)
+            return self._port.read(max(n, 65536)) if n else b""
         except (serial.SerialException, OSError) as e:
             self._lost(f"read failed: {e}")
             return b""
@@ -263,6 +265,11 @@ class SerialLink:
         last = self._last_seq
         self._last_seq = seq
         if last is None:
+            return
+        if (last - seq) & 0xFFFFFFFF < 100_000:  # a state older than the last, come late: it
+            self._last_seq = last  # was counted as lost when the gap it left was seen
+            if st.drops:
+                st.drops -= 1
             return
         gap = (seq - last - 1) & 0xFFFFFFFF
         if gap == 0:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from rehabdata import __version__, commands
+from rehabdata.drivers.errors import DriverError
 from rehabdata.errors import UserError
 
 
@@ -145,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         sys.stderr.write(f"rehab: error: {e}\n")
         return 2
+    except DriverError as e:  # the board failed a request (no zeroing reply, a latched fault)
+        sys.stderr.write(f"rehab: error: {e}\n")
+        return 1
     except OSError as e:
         # a path the user gave that cannot be made, read or written (a file where a folder
         # goes, a folder that cannot be created, no permission): one line, as for a UserError;

@@ -256,3 +256,55 @@ def test_the_warming_pass_sends_nothing_and_changes_nothing() -> None:
     assert s.cmd_seq == seq + 1 == b.last_sent[0] and b.stats.frames_out == out + 1
     b.close()
     emu.stop()
+
+
+def test_a_state_that_comes_late_is_no_board_reset() -> None:
+    """A state delayed on the way arrives after newer ones (its clock behind theirs): it is
+    counted as late and dropped, the newest state stays the newest, and no board reset is
+    latched (which wiped the zeroing and held the torque at zero for good)."""
+    from rehabdata.drivers.emulator import parse_faults
+
+    emu, b = make()
+    b.open()
+    b.zero()
+    emu.faults = parse_faults("delay=0.05,delay_ms=10")  # (from now: a lock-step emulator
+    # releases a delayed frame on its ticks, and zeroing sends none)
+    seqs = []
+    for _ in range(300):
+        s = b.step((0.1, -0.1), timeout_s=0.02)  # (a delayed answer: the next tick's comes)
+        if s is not None:
+            seqs.append(s.seq)
+    emu_delayed = emu.report().get("frames_delayed", 0)
+    resets, offsets, late = b.board_resets, b.offsets, b.late_states
+    b.close()
+    emu.stop()
+    assert emu_delayed > 5 and late > 0
+    assert resets == 0 and offsets is not None
+    assert all(n >= m for m, n in zip(seqs, seqs[1:], strict=False))  # never back in time
+    assert b.stats_dict()["late_states"] == b.late_states
+
+
+def test_zeroing_asks_again_when_its_request_is_lost() -> None:
+    """A zeroing request (or its reply) lost on the way is sent again within the timeout
+    (link-test with half the frames dropped ended in a traceback: no zeroing reply in 1 s)."""
+    from rehabdata.drivers import protocol as proto
+
+    emu, b = make()
+    b.open()
+    lost = []
+    real_send = b.link.send
+
+    def send(msg):
+        if isinstance(msg, proto.ZeroRequest) and not lost:
+            lost.append(msg)
+            return True  # (gone on the wire)
+        return real_send(msg)
+
+    b.link.send = send
+    offsets = b.zero(timeout_s=1.0)
+    assert lost and offsets == b.offsets and b.faults == 0
+    s = b.step((0.0, 0.0))
+    truth = emu.sim.truth()["q"]
+    np.testing.assert_allclose(b.joint_angles(s), truth, atol=2e-3)
+    b.close()
+    emu.stop()

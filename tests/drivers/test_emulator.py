@@ -9,7 +9,7 @@ import pytest
 
 from rehabdata.config import Config
 from rehabdata.drivers.board import BoardDriver
-from rehabdata.drivers.emulator import FaultSpecError, FirmwareEmulator, parse_faults
+from rehabdata.drivers.emulator import FaultSpecError, FirmwareEmulator, emulator_for, parse_faults
 from rehabdata.drivers.patient import VirtualPatient
 from rehabdata.drivers.physics import RobotSim
 from rehabdata.errors import UserError
@@ -217,3 +217,18 @@ def test_the_emulator_process_refuses_bad_arguments_in_one_line(capsys, args, ne
     line = err.strip().splitlines()[-1]
     assert line.startswith("python -m rehabdata.drivers.emulator: error:") and needle in line, err
     assert "Traceback" not in err
+
+
+def test_a_pty_emulator_leaves_no_temporary_folder() -> None:
+    """The pty's own temporary folder goes with the emulator (1500 of them were left in /tmp),
+    and an emulator started again makes it anew."""
+    import os
+
+    emu = emulator_for(transport="pty", time_mode="wall")
+    folder = os.path.dirname(emu.start())
+    assert os.path.isdir(folder)
+    emu.stop()
+    assert not os.path.exists(folder)
+    assert os.path.dirname(emu.start()) == folder and os.path.isdir(folder)
+    emu.stop()
+    assert not os.path.exists(folder)

@@ -86,6 +86,37 @@ def test_socket_url() -> None:
     srv.close()
 
 
+def test_a_socket_poll_takes_in_everything_that_came() -> None:
+    """Over socket:// pyserial's in_waiting says 1 for "readable", not a byte count: one poll
+    still takes in every frame that has come (it read one byte a poll, and a 250 Hz stream fell
+    behind: 5 of 500 states received)."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    frames = b"".join(P.encode(P.State(seq=k, board_time_us=4000 * k)) for k in range(20))
+    sent = threading.Event()
+
+    def send() -> None:
+        c, _ = srv.accept()
+        c.sendall(frames)
+        sent.set()
+        time.sleep(0.5)
+        c.close()
+
+    th = threading.Thread(target=send, daemon=True)
+    th.start()
+    link = SerialLink(f"socket://127.0.0.1:{port}")
+    link.open()
+    assert sent.wait(5)
+    time.sleep(0.05)  # (all on the local socket by now)
+    msgs = link.poll()
+    assert [m.seq for m in msgs] == list(range(20))
+    link.close()
+    th.join(1)
+    srv.close()
+
+
 def test_no_device_names_the_port(tmp_path) -> None:
     path = str(tmp_path / "ttyACM9")
     with pytest.raises(NoDeviceError) as e:
