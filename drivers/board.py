@@ -40,6 +40,7 @@ _STALE = int(Fault.STALE_STATE)
 _BAD_FRAMES = int(Fault.BAD_FRAMES)
 _BOARD_FAULT = int(Fault.BOARD_FAULT)
 
+_S_ZEROED = int(P.Status.ZEROED)
 #: zeroing: the request is sent again this often (s) until its reply comes
 ZERO_RESEND_S = 0.2
 #: a state whose clock is behind the newest one's, but by less than LATE_US and whose number is
@@ -228,6 +229,10 @@ class BoardDriver:
                         self.late_states += 1
                         continue
                     self._board_reset("its clock went backwards")
+                elif self.offsets is not None and not m.status & _S_ZEROED:
+                    # zeroed here, but the board says it is not: it restarted unseen (while the
+                    # link was down, its announcement lost)
+                    self._board_reset("it reports it is not zeroed")
                 self._last_board_us = m.board_time_us
                 m.rx_ns = now
                 self._state = m

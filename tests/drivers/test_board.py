@@ -308,3 +308,19 @@ def test_zeroing_asks_again_when_its_request_is_lost() -> None:
     np.testing.assert_allclose(b.joint_angles(s), truth, atol=2e-3)
     b.close()
     emu.stop()
+
+
+def test_a_board_that_restarted_while_the_link_was_down_is_found_out() -> None:
+    """The board resets while the link is down, so its boot announcement is lost; its states
+    after the reconnect say it is not zeroed: the driver takes that for the reset (the old
+    offsets made the joint angles wrong by degrees, with torque on)."""
+    emu, b = make(faults="disconnect@0.2:1.0,reset@0.3")
+    b.open()
+    b.zero()
+    for _ in range(400):
+        b.step((0.2, 0.1), timeout_s=0.02)
+    resets, offsets, faults, sent = b.board_resets, b.offsets, b.faults, b.last_sent
+    b.close()
+    emu.stop()
+    assert resets >= 1 and offsets is None
+    assert faults & int(Fault.BOARD_FAULT) and sent[1] is False and sent[2:] == (0.0, 0.0)
