@@ -41,6 +41,8 @@ _BAD_FRAMES = int(Fault.BAD_FRAMES)
 _BOARD_FAULT = int(Fault.BOARD_FAULT)
 
 _S_ZEROED = int(P.Status.ZEROED)
+#: after a reconnect, HELLO is sent again this often (ns) until its reply comes
+HELLO_RESEND_NS = 50_000_000
 #: zeroing: the request is sent again this often (s) until its reply comes
 ZERO_RESEND_S = 0.2
 #: a state whose clock is behind the newest one's, but by less than LATE_US and whose number is
@@ -134,6 +136,8 @@ class BoardDriver:
         self.fault_events = 0
         self.board_resets = 0
         self.late_states = 0  # states that came after a newer one (dropped, not a reset)
+        self._refused = ""  # why the board on the link is not the one zeroed (never cleared)
+        self._hello_due: int | None = None  # when to send HELLO again after a reconnect (ns)
         self.blocked_commands = 0
         self.last_sent: tuple[int, bool, float, float] = (0, False, 0.0, 0.0)
 
@@ -197,7 +201,9 @@ class BoardDriver:
 
     def _on_reconnect(self) -> None:
         self.link.send(P.Hello(P.PROTOCOL_VERSION))
-        self._last_rx = self.clock.now_ns()  # staleness counts from the reconnect
+        now = self.clock.now_ns()
+        self._last_rx = now  # staleness counts from the reconnect
+        self._hello_due = now + HELLO_RESEND_NS  # (until its reply comes: see latest)
 
     # -- receiving -----------------------------------------------------------------------
     def receive(self) -> bool:
@@ -239,19 +245,37 @@ class BoardDriver:
                 self._last_rx = now
                 self._board_faults = m.faults
             elif t == P.MsgType.HELLO_REPLY:
-                if m.reason == P.HelloReason.BOOT and self.info is not None:
-                    self._board_reset("the board announced it")
-                elif m.protocol != P.PROTOCOL_VERSION and self.info is not None:
-                    self._latch(
-                        Fault.BOARD_FAULT, f"board at {self.url} now speaks protocol {m.protocol}"
-                    )
+                if self.info is not None:
+                    changed = self._changed_board(m)
+                    if changed:  # (a latch zeroing does not clear: not the board we zeroed)
+                        self._refused = f"board at {self.url} {changed}"
+                        self._latch(Fault.BOARD_FAULT, self._refused)
+                    elif m.reason == P.HelloReason.BOOT:
+                        self._board_reset("the board announced it")
                 self._hello = m
+                self._hello_due = None
             elif t == P.MsgType.ZERO_REPLY:
                 if m.seq == self._zero_seq:
                     self._zero_reply = m
             elif t == P.MsgType.FAULT_REPORT:
                 self._board_faults |= m.faults
                 self.fault_log.append((now, int(m.faults), f"board fault report code {m.code}"))
+
+    def _changed_board(self, h: P.HelloReply) -> str:
+        """How a HELLO_REPLY after the first differs from the board the handshake found (its
+        protocol, robot, encoder resolution or identity), or ''."""
+        i = self.info
+        assert i is not None
+        if h.protocol != P.PROTOCOL_VERSION:
+            return f"now speaks protocol {h.protocol}, not {P.PROTOCOL_VERSION}"
+        robot = _ROBOT_NAMES.get(h.robot_type, f"type {h.robot_type}")
+        if robot != i.robot_type:
+            return f"is now a {robot}, not the {i.robot_type} it was"
+        if h.encoder_cpr != i.encoder_cpr:
+            return f"now reports {h.encoder_cpr} encoder counts/rev, not {i.encoder_cpr}"
+        if h.board_uid != i.board_uid:
+            return f"is another board (id 0x{h.board_uid:x}, not 0x{i.board_uid:x})"
+        return ""
 
     def _board_reset(self, why: str) -> None:
         self.board_resets += 1
@@ -267,6 +291,8 @@ class BoardDriver:
 
     def _update_faults(self, now: int) -> int:
         f = self._latched
+        if self._refused:
+            f |= _BOARD_FAULT
         if not self.link.connected:
             f |= _DISCONNECTED
         elif now - self._last_rx > self.stale_ns:
@@ -300,7 +326,9 @@ class BoardDriver:
                 f"(last: {self.link.decoder.last_bad})"
             )
         if f & Fault.BOARD_FAULT:
-            if self._latched & Fault.BOARD_FAULT:
+            if self._refused:
+                parts.append(self._refused)
+            elif self._latched & Fault.BOARD_FAULT:
                 parts.append(getattr(self, "_latched_reason", "board fault"))
             if self._board_faults:
                 parts.append(f"board reports {Fault(self._board_faults & 0xFFFF)!r}")
@@ -318,6 +346,10 @@ class BoardDriver:
         if now >= self._next_hb:
             self._next_hb = now + self.heartbeat_ns
             self.link.heartbeat()
+        due = self._hello_due
+        if due is not None and now >= due and self.link.connected:  # (a HELLO lost on the
+            self.link.send(P.Hello(P.PROTOCOL_VERSION))  # way: the board streams only after
+            self._hello_due = now + HELLO_RESEND_NS  # one)
         return self._state
 
     def wait_state(self, timeout_s: float, for_cmd: int | None = None) -> P.State | None:
@@ -387,6 +419,8 @@ class BoardDriver:
         timeout_s: float = 1.0,
     ) -> tuple[float, float]:
         """Zeroing/homing; returns and stores the joint angle offsets [rad]."""
+        if self._refused:
+            raise BoardFaultError(f"{self._refused}: reconnect to the board you mean")
         self._zero_seq = (self._zero_seq + 1) & 0xFFFFFFFF
         self._zero_reply = None
         request = P.ZeroRequest(self._zero_seq, int(method), q_ref[0], q_ref[1])

@@ -491,6 +491,7 @@ class FirmwareEmulator:
         self.seq = 0
         self.boot_s = float(self.sim.t)
         self.streaming = False
+        self.host_ok = True  # the host's HELLO was of our protocol (or none came yet)
         self.zeroed = False
         self.enable = False
         self._tau = (0.0, 0.0)  # last commanded torques (plain floats; .tau as an array)
@@ -555,6 +556,8 @@ class FirmwareEmulator:
     def _handle(self, m: Any) -> int:
         t = m.TYPE
         if t == _T_TORQUE:
+            if not self.host_ok:  # (a host of another protocol: its commands are not ours)
+                return 0
             self.commands += 1
             now = float(self.sim.t)
             if self.tripped:
@@ -567,8 +570,12 @@ class FirmwareEmulator:
             self._apply()
             return 1
         if t == P.MsgType.HELLO:
-            self.streaming = True
+            # (a host of another protocol learns ours from the reply; nothing more is said)
+            self.host_ok = m.protocol == self.protocol
+            self.streaming = self.host_ok
             self._out(P.encode(self._hello(P.HelloReason.REPLY)))
+            if not self.host_ok:
+                return 0
             if self.time_mode == "lockstep":
                 self._send_state()  # the host has a state before its first command
         elif t == P.MsgType.HEARTBEAT:

@@ -15,6 +15,7 @@ from rehabdata.drivers.board import BoardDriver, RobotMismatchError
 from rehabdata.drivers.clock import VirtualClock
 from rehabdata.drivers.emulator import FirmwareEmulator
 from rehabdata.drivers.errors import (
+    BoardFaultError,
     HandshakeError,
     NoDeviceError,
     PortBusyError,
@@ -324,3 +325,66 @@ def test_a_board_that_restarted_while_the_link_was_down_is_found_out() -> None:
     emu.stop()
     assert resets >= 1 and offsets is None
     assert faults & int(Fault.BOARD_FAULT) and sent[1] is False and sent[2:] == (0.0, 0.0)
+
+
+def test_another_board_after_a_reconnect_is_refused_for_good() -> None:
+    """After a reconnect the board's HELLO_REPLY is checked again: another board (its id) is
+    a fault that zeroing does not clear, and torque stays off (it was accepted silently, with
+    the old board's offsets)."""
+    emu, b = make(faults="disconnect@0.2:0.1")
+    b.open()
+    b.zero()
+    emu.board_uid = 0x1234  # (what answers after the reconnect)
+    for _ in range(150):
+        b.step((0.2, 0.1), timeout_s=0.02)
+    faults, sent, reconnects = b.faults, b.last_sent, b.stats.reconnects
+    with pytest.raises(BoardFaultError, match="another board"):
+        b.zero()
+    b.close()
+    emu.stop()
+    assert reconnects >= 1 and faults & int(Fault.BOARD_FAULT)
+    assert sent[1] is False and sent[2:] == (0.0, 0.0)
+
+
+def test_hello_is_sent_again_after_a_reconnect_until_the_board_answers() -> None:
+    """The board streams only after a HELLO: one lost on the way after a reconnect is sent
+    again (every 50 ms), so the link does not stay stale for good."""
+    from rehabdata.drivers import protocol as proto
+
+    emu, b = make(faults="disconnect@0.2:0.1")
+    b.open()
+    b.zero()
+    lost = []
+    real_send = b.link.send
+
+    def send(msg):
+        if isinstance(msg, proto.Hello) and not lost:
+            lost.append(msg)
+            return True  # (gone on the wire)
+        return real_send(msg)
+
+    b.link.send = send
+    for _ in range(300):
+        b.step((0.0, 0.0), timeout_s=0.02)
+    streaming, faults = emu.streaming, b.faults
+    b.close()
+    emu.stop()
+    assert lost and streaming and faults == 0
+
+
+def test_the_emulator_does_not_talk_across_protocol_versions() -> None:
+    """A host of another protocol gets the board's HELLO_REPLY (so it learns the version) and
+    nothing more: no stream, and its torque commands are not applied."""
+    from rehabdata.drivers import protocol as proto
+    from rehabdata.drivers.link import SerialLink
+
+    emu = FirmwareEmulator(RobotSim(Config(), seed=1), Config(), transport="direct")
+    link = SerialLink(emu.start())
+    link.open()
+    link.send(proto.Hello(proto.PROTOCOL_VERSION + 1))
+    msgs = link.poll()
+    link.send(proto.TorqueCommand(1, True, 0.5, 0.5))
+    assert [type(m).__name__ for m in msgs] == ["HelloReply"] and not emu.streaming
+    assert emu.commands == 0 and not emu.enable
+    link.close()
+    emu.stop()
