@@ -277,6 +277,10 @@ class PlanRunner:
         self._screen_xy: tuple[float, float] | None = None  # self.screen as floats
         self._k_lim_cache = [math.nan, math.nan]  # damping, stiffness_limit(damping)
         self._f_last = (0.0, 0.0)  # the handle force of the last step (N)
+        self._was_held = False  # the last step was paused or faulted
+        #: the reference back to the trial after a pause or a fault: (positions, velocities,
+        #: the channel's path, next row), or None
+        self._ret: tuple[list, list, Array, int] | None = None
         self._clamped: tuple[Any, float, LevelParams] | None = None  # (lp, bound, clamped lp)
 
     # --- validation (before any torque) --------------------------------------------------------
@@ -400,6 +404,25 @@ class PlanRunner:
             off -= lp.channel_width / 2
         return lp.stiffness * off > MAX_FORCE_STEP_N + math.hypot(*self._f_last)
 
+    def _lead_back(self, x0: float, x1: float, xd0: float, xd1: float) -> None:
+        """After a pause or a fault (the plan stood still, the hand was free), when the
+        attractor or channel would pull at once with more than :data:`MAX_FORCE_STEP_N`: a
+        minimum-jerk reference from the hand back to where the trial stopped (as a transition,
+        at least 1 s), the trial's clock standing still until it is there."""
+        lp = self.lp
+        if lp.level not in (1, 2) or lp.stiffness <= 0.0 or not (x0 - x0 == 0.0 == x1 - x1):
+            return
+        d = math.hypot(xd0 - x0, xd1 - x1)
+        off = d - lp.channel_width / 2 if lp.level == 2 else d
+        if lp.stiffness * off <= MAX_FORCE_STEP_N:
+            return
+        a, b = np.array([x0, x1]), np.array([xd0, xd1])
+        T = max(1.0, d / 0.1)
+        t = (np.arange(max(int(round(T / self.dt_ref)), 1)) + 1) * self.dt_ref
+        pos, vel, _ = minimum_jerk(a, b, T, t)
+        self._ret = ([tuple(p) for p in pos.tolist()], [tuple(v) for v in vel.tolist()],
+                     np.stack([a, b]), 0)  # fmt: skip
+
     def _next_trial(self, state: ControlState, from_pos: Array) -> None:
         trial = next(self.gen)
         self.next_trial = trial
@@ -514,7 +537,8 @@ class PlanRunner:
         # a board fault (no state, no torque): the plan waits, as in a pause; no score, no
         # spasm detection, on an estimate no sample backs
         faulted = getattr(state, "faults", 0)
-        if faulted:
+        held = faulted or getattr(state, "paused", False)  # (no torque: the loop zeroes it)
+        if held or self._ret is not None:  # (and while the hand is led back, see _lead_back)
             dt = 0.0
         if not self.started:
             x = np.array([x0, x1])
@@ -546,10 +570,22 @@ class PlanRunner:
         # the impedance law in plain floats: no per-tick NumPy (docs/realtime.md)
         xd0, xd1 = rows.pos[i]
         vd0, vd1 = rows.vel[i]
-        if seg.score is not None and not faulted:
+        path = rows.path
+        if held:
+            self._was_held = True
+        elif self._was_held:  # torque comes back: from where the hand went meanwhile
+            self._was_held = False
+            self._lead_back(x0, x1, xd0, xd1)
+        ret = self._ret
+        if ret is not None:  # the reference leads the hand back to where the trial stopped
+            pos, vel, path, n = ret
+            xd0, xd1 = pos[n]
+            vd0, vd1 = vel[n]
+            self._ret = None if n + 1 >= len(pos) else (pos, vel, path, n + 1)
+        elif seg.score is not None and not faulted:
             seg.score.update(i, x)
         f0, f1, k, bd = self.controller.handle_force_xy(
-            lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
+            lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, path
         )
         flags = 0
         k_lim = self._stiffness_limit(bd)

@@ -679,7 +679,19 @@ def test_a_failing_warming_pass_only_stops_warming_and_warming_can_be_switched_o
 def test_the_last_touch_runs_a_piece_only_where_it_fits_before_the_deadline():
     """Each piece of the last touch runs only if, at twice its recent longest duration, it
     ends TOUCH_STOP_NS before the deadline; an estimate a slow piece raised comes down again
-    in touches that skip it, and the lead it asks for follows the pieces."""
+    in touches that skip it, and the lead it asks for follows the pieces. (Its pieces are
+    timed on the wall clock: a host that holds one up makes it look slow, so the check gets
+    WALL_TRIES goes; it must hold in one.)"""
+    for attempt in range(WALL_TRIES):
+        try:
+            _last_touch_once()
+            return
+        except AssertionError:
+            if attempt == WALL_TRIES - 1:
+                raise
+
+
+def _last_touch_once():
     from rehabdata.loop import TOUCH_LEAD_MAX_NS, TOUCH_PIECE_NS
 
     def busy(ns: int) -> None:

@@ -433,3 +433,40 @@ def test_perturbations_after_a_transition_are_applied_as_logged():
     starts, lens = edges[::2], edges[1::2] - edges[::2]
     assert len(notes) >= 5 and notes == starts.tolist()
     assert np.all(np.abs(lens - dur / 0.004) <= 1)
+
+
+@pytest.mark.parametrize("why", ["faults", "paused"])
+def test_after_a_fault_or_a_pause_the_reference_leads_the_hand_back(why):
+    """While a fault or a pause holds the plan (no torque), the hand is free and may move away;
+    when torque comes back the attractor does not pull at once with stiffness times that
+    distance (91 N for 12 cm at 800 N/m): a reference from the hand leads it back to where the
+    trial stopped, and the trial goes on from there."""
+    from rehabdata.plan import MAX_FORCE_STEP_N
+
+    runner = build_plan(Config(), exercise="centre_out", level=1, repetitions=2)
+    dt = 0.004
+    hand = runner.ws.c.copy()
+    q = runner.robot.inverse_kinematics(hand)
+    outs, held_from, held_to = [], 300, 1550
+    for tick in range(4000):
+        held = held_from <= tick < held_to
+        if tick == held_from + 10:
+            hand = hand + np.array([0.12, 0.0])  # (moved while free)
+        s = ControlState(t=tick * dt, q=q, qd=np.zeros(2), hand_pos=hand, hand_vel=np.zeros(2),
+                         tick=tick)  # fmt: skip
+        setattr(s, why, 1 if why == "faults" else True)
+        if not held:
+            setattr(s, why, 0 if why == "faults" else False)
+        out = runner.step(s, dt)
+        outs.append(out)
+        if not held:
+            hand = np.array(out.target_pos)  # (a hand that follows, when it is led)
+    f = np.array([o.force for o in outs[held_to : held_to + 300]])
+    assert np.hypot(*f[0]) <= MAX_FORCE_STEP_N
+    assert np.max(np.hypot(*np.diff(f, axis=0).T)) < 1.0
+    led = np.array([o.target_pos for o in outs[held_to - 1 : held_to + 400]])
+    moved = np.array(outs[held_from].target_pos) + [0.12, 0.0]  # (the hand, when held)
+    np.testing.assert_allclose(led[1], moved, atol=1e-3)  # from the hand
+    assert np.max(np.hypot(*np.diff(led[1:], axis=0).T)) < 2e-3  # back, smoothly
+    ends = [e for o in outs[held_to:] for e in o.events if e["kind"] == "TRIAL_END"]
+    assert ends  # (the trial goes on to its end)
