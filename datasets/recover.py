@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from rehabdata.errors import UserError
+from rehabdata.errors import UserError, read_text_file
 from rehabdata.recorders.lerobot_writer import (
     CHUNKS_SIZE,
     DATA_PATH,
@@ -180,8 +180,11 @@ def check_lerobot(root: Path) -> list[dict[str, str]]:
         return []  # nothing committed (reconcile keeps an empty dataset)
     rel = f"{root.name}/meta/info.json"
     try:
-        total = int(json.loads(info_path.read_text(encoding="utf-8"))["total_episodes"])
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        text = read_text_file(info_path, "LeRobot info.json")  # (a pipe: no endless read)
+        total = int(json.loads(text)["total_episodes"])
+    except UserError as e:
+        return [{"file": rel, "problem": f"unreadable: {str(e).split(': ', 1)[-1]}"}]
+    except (ValueError, KeyError, TypeError) as e:
         return [{"file": rel, "problem": f"unreadable: {e}"}]
     names = [
         DATA_PATH.format(chunk_index=k // CHUNKS_SIZE, file_index=k % CHUNKS_SIZE)
@@ -298,11 +301,11 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         # left as found (no orphan removal either): nothing damaged is deleted
         out["lerobot"] = {"episodes": 0, "frames": 0, "removed": 0, "damaged": True}
         try:
-            meta = json.loads((lr / "meta" / "info.json").read_text(encoding="utf-8"))
+            meta = json.loads(read_text_file(lr / "meta" / "info.json", "LeRobot info.json"))
             out["lerobot"].update(
                 episodes=int(meta["total_episodes"]), frames=int(meta["total_frames"])
             )
-        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        except (UserError, ValueError, KeyError, TypeError):
             pass
     elif lr.exists():
         out["lerobot"] = reconcile(lr)

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rehabdata import __version__, schema
-from rehabdata.errors import UserError
+from rehabdata.errors import UserError, read_text_file
 
 from .lerobot_writer import atomic_write_bytes
 
@@ -172,11 +172,13 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     path = Path(folder) / MANIFEST_NAME
     if Path(folder).is_file():
         raise ManifestError(f"{folder}: a file; give the session folder that holds it")
+    if not path.exists() and not path.is_symlink():
+        raise ManifestError(f"{folder}: not a session folder (no {MANIFEST_NAME})")
+    # (a named pipe or a device in its place would never end a read: refused in one line)
+    text = read_text_file(path, "session manifest", ManifestError)
     try:
-        m = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ManifestError(f"{folder}: not a session folder (no {MANIFEST_NAME})") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        m = json.loads(text)
+    except json.JSONDecodeError as e:
         raise ManifestError(f"{path}: unreadable manifest: {e}") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
         raise ManifestError(f"{path}: not a rehabdata session manifest")

@@ -23,6 +23,15 @@ def _analyze(args: argparse.Namespace) -> dict:
     if args.data and not args.no_store:
         existing_data_dir(args.data)  # a mistyped --data makes no new catalog
     s = load_session(path, source=args.source)
+    if not s.complete and not args.no_store and s.meta.get("status") in ("complete", "recovered"):
+        # closed whole, cut short since: what the catalog holds of it was read from the whole
+        # file, and is not replaced by what is left
+        raise CatalogError(
+            f"{path}: its recording is cut short or damaged since it was closed "
+            f"({s.meta.get('status')}, {len(s.frames)} frames readable): not stored, the "
+            "catalog keeps what it has; `rehab recover` reports the damage (--no-store "
+            "analyses what is left)"
+        )
     if not s.complete:  # analysed all the same (a session killed at once has no trials)
         what = (
             f"analysed the {len(s.frames)} frames that could be read"

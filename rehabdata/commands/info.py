@@ -25,10 +25,20 @@ def session_info(folder: Path) -> dict:
             sizes[p.relative_to(folder).as_posix()] = p.stat().st_size
     lr = folder / "lerobot" / "meta" / "info.json"
     episodes = None
-    if lr.exists():
+    if lr.exists() or lr.is_symlink():
         import json
 
-        episodes = json.loads(lr.read_text())["total_episodes"]
+        from rehabdata.errors import UserError, read_text_file
+
+        try:
+            episodes = json.loads(read_text_file(lr, "LeRobot info.json"))["total_episodes"]
+            if isinstance(episodes, bool) or not isinstance(episodes, int):
+                raise TypeError
+        except (ValueError, TypeError, KeyError):
+            raise UserError(
+                f"{lr}: not a LeRobot info.json (no whole number total_episodes): "
+                "`rehab recover` reports the damage"
+            ) from None
     return {
         "session": str(folder),
         "session_id": m["session_id"],

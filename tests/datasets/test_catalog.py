@@ -237,3 +237,25 @@ def test_one_folder_spelt_two_ways_is_one_session_not_a_copy(tmp_path, monkeypat
     assert main(["analyze", str(man.parent), "--json"]) == 0  # (analyze resolves its folder)
     assert "stored_in" in json.loads(capsys.readouterr().out)
     assert len(cat.sessions()) == 1
+
+
+def test_a_session_damaged_since_it_was_closed_does_not_replace_its_stored_analysis(
+    tmp_path, capsys
+):
+    """A session stored whole, whose MCAP is cut short later: analysing it again to store is
+    refused in one line and the catalog keeps what it had (its 2 trials became 1, then 0)."""
+    _write(tmp_path, "P001", 0)
+    folder = tmp_path / "P001" / "20260101T100000-abcdef"
+    assert main(["analyze", str(folder), "--json"]) == 0
+    stored = json.loads(capsys.readouterr().out)
+    assert "stored_in" in stored and len(stored["trials"]) >= 2
+    cat = Catalog(tmp_path)
+    before = cat.trials(stored["session_id"])
+    mcap = folder / "session.mcap"
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    assert main(["analyze", str(folder), "--json"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and "not stored" in err
+    after = cat.trials(stored["session_id"])
+    assert json.dumps(after, sort_keys=True) == json.dumps(before, sort_keys=True)
+    assert main(["analyze", str(folder), "--json", "--no-store"]) == 0  # (what is left)

@@ -490,3 +490,35 @@ def test_a_backup_copy_that_fails_leaves_no_partial_backup(tmp_path, monkeypatch
     monkeypatch.setattr(R.os, "link", no_link)
     assert R.keep_backup(f).name == "session.mcap.damaged"
     assert (tmp_path / "session.mcap.damaged").read_bytes() == f.read_bytes()
+
+
+@pytest.mark.parametrize("what", ["manifest.json", "lerobot/meta/info.json"])
+@pytest.mark.parametrize("command", ["info", "recover"])
+def test_a_named_pipe_or_bad_json_in_a_session_is_one_line_not_a_hang(
+    tmp_path, capsys, what, command
+):
+    """A named pipe where a session's manifest or LeRobot info.json goes would never end a read
+    (rehab info and recover hung), and a bad info.json gave rehab info a traceback: each is
+    reported in one line, with a non-zero exit code."""
+    import os
+
+    from rehabdata.cli import main
+
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.5, rest_s=0.2)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    target = folder / what
+    target.unlink()
+    os.mkfifo(target)
+    assert main([command, str(folder)]) != 0
+    out, err = capsys.readouterr()
+    if command == "recover" and what.endswith("info.json"):  # (reported as damage)
+        assert "damaged" in out and "info.json" in out, out
+    else:
+        assert err.count("\n") == 1 and what.rsplit("/", 1)[-1] in err, err
+    if what.endswith("info.json") and command == "info":
+        for bad in (b"{not json", b"\xff\xfe", b"[1, 2]", b"{}"):
+            target.unlink()
+            target.write_bytes(bad)
+            assert main(["info", str(folder)]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "info.json" in err, err
