@@ -7,6 +7,7 @@ process (a simulator run or synthetic data) through the real writers; :func:`run
 
 from __future__ import annotations
 
+import re
 import signal
 import threading
 import time
@@ -23,13 +24,21 @@ class SessionExistsError(UserError):
     """The session folder exists already: recordings are never overwritten."""
 
 
+#: a session id given by hand (the automatic ones are dates and hex): a plain folder name, with
+#: no room for an e-mail address or a name with spaces
+SESSION_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
 def session_folder(data_dir: str | Path, patient_id: str, session_id: str) -> Path:
     """``DATA/<patient>/<session-id>``, refusing an existing folder and a bad patient id."""
     from rehabdata.recorders.manifest import validate_patient_id
 
     validate_patient_id(patient_id)
-    if not session_id or "/" in session_id or session_id.startswith("."):
-        raise UserError(f"session id {session_id!r} is not a plain folder name")
+    if not SESSION_ID.fullmatch(session_id or ""):
+        raise UserError(
+            f"session id {session_id!r}: use 1-64 letters, digits, '-' or '_', beginning with a "
+            "letter or digit (a plain folder name that names no one)"
+        )
     folder = Path(data_dir) / patient_id / session_id
     if folder.exists():
         raise SessionExistsError(

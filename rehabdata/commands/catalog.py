@@ -13,7 +13,8 @@ def _index(args: argparse.Namespace) -> dict:
 
     existing_data_dir(args.data)
     cat = Catalog(args.catalog or args.data)
-    return cat.index(args.data, progress=not args.json)
+    r = cat.index(args.data, progress=not args.json)
+    return {**r, "ok": not r["failed"]}  # (a session that could not be indexed: exit 1)
 
 
 def _render_index(r: dict, args: argparse.Namespace) -> None:

@@ -70,10 +70,10 @@ def _record(args: argparse.Namespace) -> dict:
     cfg = load_config(args.config)
     plan = _plan(args)
     expected_s = _check_plan(cfg, plan, args.patient_model)
+    if args.session_id is not None:  # (an empty one too: not silently an automatic one)
+        session_folder(args.data, args.patient, args.session_id)  # refuse early
     # a folder that cannot be made is said now, not after the recording began
     (Path(args.data) / args.patient).mkdir(parents=True, exist_ok=True)
-    if args.session_id:
-        session_folder(args.data, args.patient, args.session_id)  # refuse early
     total = int(expected_s * cfg.control.rate_hz)
     with Progress(
         TextColumn("recording"),

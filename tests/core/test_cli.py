@@ -221,3 +221,35 @@ def test_a_one_block_plan_keeps_the_block_keys_a_plan_takes():
     assert (block.exercise, block.level, block.seconds) == ("circle", 3, 5.0)
     assert block.assessment is True and block.spasm_damping is True
     assert d["description"] == "Monday"
+
+
+@pytest.mark.parametrize("sid", ["john@example.com", "John Smith", "-rf", "", "../up", "a" * 65])
+def test_a_session_id_that_is_no_plain_name_is_refused(tmp_path, capsys, sid):
+    """A session id given by hand is a plain folder name: no e-mail address, no name with
+    spaces, nothing that reads as an option (all were recorded under their own folder)."""
+    args = ["record", "--sim", "--data", str(tmp_path), "--patient", "P001", "--exercise",
+            "free", "--seconds", "1"]  # fmt: skip
+    assert main([*args, f"--session-id={sid}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "session id" in err, err
+    assert not any(tmp_path.rglob("manifest.json"))
+
+
+def test_catalog_index_with_a_session_it_cannot_index_exits_1(tmp_path, capsys):
+    from rehabdata.recorders.synthetic import synthetic_frames
+    from rehabdata.session import write_session_from_frames
+
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.5, rest_s=0.2)
+    write_session_from_frames(tmp_path, "P001", fr, ev, session_id="good", lerobot=False)
+    bad = write_session_from_frames(tmp_path, "P001", fr, ev, session_id="bad", lerobot=False)
+    (bad / "manifest.json").write_text("{not json")
+    assert main(["catalog", "index", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "indexed 1" in out and "failed 1" in out
+
+
+def test_the_app_refuses_an_empty_host(tmp_path, capsys):
+    """An empty --host listened on every address and printed a URL that works nowhere."""
+    assert main(["app", "--sim", "--data", str(tmp_path), "--host", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--host" in err
