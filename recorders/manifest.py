@@ -260,3 +260,24 @@ def finish_manifest(
     m.update(extra)
     write_manifest(folder, m)
     return m
+
+
+def session_holding(path: str | Path) -> Path | None:
+    """The session folder ``path`` is, or is inside (the nearest folder up from it that holds a
+    ``manifest.json``), or None."""
+    p = Path(path).resolve()
+    for d in (p, *p.parents):
+        if (d / MANIFEST_NAME).is_file():
+            return d
+    return None
+
+
+def refuse_inside_session(path: str | Path, what: str) -> None:
+    """A :class:`UserError` (one line) when ``path``, where ``what`` is to be written, is a
+    session folder or inside one: nothing is ever written into a recording."""
+    s = session_holding(path)
+    if s is not None:
+        raise UserError(
+            f"{path}: inside the session folder {s}; {what} never goes into a recording "
+            "(give a folder outside it)"
+        )

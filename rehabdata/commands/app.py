@@ -36,6 +36,9 @@ def _app(args: argparse.Namespace) -> dict:
         cfg, args.data, args.patient, plan_file=args.plan, sim=True, seed=args.seed,
         lerobot=not args.no_lerobot,
     )  # fmt: skip
+    from rehabdata.recorders.manifest import refuse_inside_session
+
+    refuse_inside_session(args.data, "a new session")
     if not args.host.strip():  # (an empty host listens on every address, and no URL works)
         raise UserError("--host must name an address (default 127.0.0.1)")
     # a folder that cannot be made is said now, not when the patient presses Start

@@ -10,8 +10,10 @@ from rehabdata.cli import add_json
 
 def _index(args: argparse.Namespace) -> dict:
     from rehabdata.datasets.catalog import Catalog, existing_data_dir
+    from rehabdata.recorders.manifest import refuse_inside_session
 
     existing_data_dir(args.data)
+    refuse_inside_session(args.catalog or args.data, "the catalog")
     cat = Catalog(args.catalog or args.data)
     r = cat.index(args.data, progress=not args.json)
     return {**r, "ok": not r["failed"]}  # (a session that could not be indexed: exit 1)

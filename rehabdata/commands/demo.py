@@ -33,7 +33,10 @@ def _demo(args: argparse.Namespace) -> dict[str, Any]:
     from rehabdata.demo import check_args, max_jobs, prepare_out, run_demo
 
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from rehabdata.recorders.manifest import refuse_inside_session
+
     out = Path(args.out)
+    refuse_inside_session(out, "the demo")
     check_args(args.patients, args.weeks, args.sessions_per_week, args.jobs)
     jobs = min(args.jobs, max_jobs())
     prepare_out(out, args.force)  # refuse an earlier run before any work

@@ -29,6 +29,9 @@ def _export(args: argparse.Namespace) -> dict:
         bar.update(task, completed=i)
 
     try:
+        from rehabdata.recorders.manifest import refuse_inside_session
+
+        refuse_inside_session(args.out, "an export")
         return export_lerobot(args.sessions, args.out, repo_id=args.repo_id, progress=progress)
     finally:
         if bar is not None:

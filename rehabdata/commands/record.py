@@ -70,6 +70,9 @@ def _record(args: argparse.Namespace) -> dict:
     cfg = load_config(args.config)
     plan = _plan(args)
     expected_s = _check_plan(cfg, plan, args.patient_model)
+    from rehabdata.recorders.manifest import refuse_inside_session
+
+    refuse_inside_session(args.data, "a new session")
     if args.session_id is not None:  # (an empty one too: not silently an automatic one)
         session_folder(args.data, args.patient, args.session_id)  # refuse early
     # a folder that cannot be made is said now, not after the recording began

@@ -46,6 +46,9 @@ def _replay(args: argparse.Namespace) -> dict:
     )
 
     if args.save is not None:
+        from rehabdata.recorders.manifest import refuse_inside_session
+
+        refuse_inside_session(args.save, "a replay")
         _check_writable(check_save_path(args.save))
     data = load_replay_input(args.session, source=args.source)
     print(f"replaying {data.name}: {data.n_frames} frames from {args.source}", file=sys.stderr)

@@ -117,13 +117,23 @@ def _positive(name: str, v: float | None) -> None:
         raise WorkspaceArgumentError(f"{name} = {v!r} must be a length in [0.01, 2] m")
 
 
+def _out(args: argparse.Namespace) -> Path | None:
+    """``--out``, never a session folder or one inside it."""
+    if not args.out:
+        return None
+    from rehabdata.recorders.manifest import refuse_inside_session
+
+    refuse_inside_session(args.out, "a workspace plot")
+    return Path(args.out)
+
+
 def _fivebar(args: argparse.Namespace) -> dict:
     both = not args.ratio_sweep and not args.ellipse
     return run_fivebar(
         ratio_sweep=args.ratio_sweep or both,
         ellipse=args.ellipse or both,
         robot=_fivebar_robot(args),
-        out=Path(args.out) if args.out else None,
+        out=_out(args),
     )
 
 
@@ -139,7 +149,7 @@ def _serial2r(args: argparse.Namespace) -> dict:
         shoulder=tuple(args.shoulder) if args.shoulder else None,
         upper_arm=args.upper_arm,
         forearm=args.forearm,
-        out=Path(args.out) if args.out else None,
+        out=_out(args),
     )
 
 

@@ -253,3 +253,42 @@ def test_the_app_refuses_an_empty_host(tmp_path, capsys):
     assert main(["app", "--sim", "--data", str(tmp_path), "--host", ""]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--host" in err
+
+
+def test_nothing_is_written_into_a_session_folder(tmp_path, capsys):
+    """Every output a command writes (a new session, a catalog, an export, a replay, a plot,
+    the demo) is refused in one line inside a session folder, and the session is unchanged."""
+    import hashlib
+
+    from rehabdata.recorders.synthetic import synthetic_frames
+    from rehabdata.session import write_session_from_frames
+
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.5, rest_s=0.2)
+    s = write_session_from_frames(tmp_path / "data", "P001", fr, ev, session_id="s1")
+
+    def snapshot():
+        return {
+            p.relative_to(s).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(s.rglob("*"))
+            if p.is_file()
+        }
+
+    before = snapshot()
+    inside = [
+        ["record", "--sim", "--data", str(s), "--patient", "P002", "--exercise", "free",
+         "--seconds", "1"],
+        ["record", "--sim", "--data", str(s / "lerobot"), "--patient", "P002", "--exercise",
+         "free", "--seconds", "1"],
+        ["catalog", "index", str(s)],
+        ["catalog", "index", str(tmp_path / "data"), "--catalog", str(s / "lerobot")],
+        ["export", "lerobot", str(s), "--out", str(s / "newds")],
+        ["replay", str(s), "--save", str(s / "x.rrd")],
+        ["workspace", "serial2r", "--out", str(s)],
+        ["demo", "--out", str(s / "sub")],
+        ["app", "--sim", "--data", str(s)],
+    ]  # fmt: skip
+    for args in inside:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "inside the session folder" in err, (args, err)
+    assert snapshot() == before

@@ -183,7 +183,7 @@ def test_a_copied_session_is_refused_and_the_original_entry_kept(tmp_path, capsy
     trials_before = Catalog(tmp_path).trials(sid)
     # a copy of the folder, under another name, in the same data folder: the same session id
     shutil.copytree(orig, tmp_path / "P001" / f"{sid}-copy")
-    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 1  # (one not indexed)
     r = json.loads(capsys.readouterr().out)
     assert r["indexed"] == [] and len(r["failed"]) == 1, r
     assert f"session id '{sid}'" in r["failed"][0]["error"]
