@@ -18,7 +18,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -26,12 +25,13 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from rehabdata.errors import UserError, read_text_file
+from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import (
     CHUNKS_SIZE,
     DATA_PATH,
     EPISODES_PATH,
     fsync_dir,
+    read_info,
     reconcile,
 )
 from rehabdata.recorders.manifest import (
@@ -180,12 +180,9 @@ def check_lerobot(root: Path) -> list[dict[str, str]]:
         return []  # nothing committed (reconcile keeps an empty dataset)
     rel = f"{root.name}/meta/info.json"
     try:
-        text = read_text_file(info_path, "LeRobot info.json")  # (a pipe: no endless read)
-        total = int(json.loads(text)["total_episodes"])
+        total = read_info(info_path)["total_episodes"]  # (a pipe: no endless read)
     except UserError as e:
         return [{"file": rel, "problem": f"unreadable: {str(e).split(': ', 1)[-1]}"}]
-    except (ValueError, KeyError, TypeError) as e:
-        return [{"file": rel, "problem": f"unreadable: {e}"}]
     names = [
         DATA_PATH.format(chunk_index=k // CHUNKS_SIZE, file_index=k % CHUNKS_SIZE)
         for k in range(total)
@@ -301,7 +298,7 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
         # left as found (no orphan removal either): nothing damaged is deleted
         out["lerobot"] = {"episodes": 0, "frames": 0, "removed": 0, "damaged": True}
         try:
-            meta = json.loads(read_text_file(lr / "meta" / "info.json", "LeRobot info.json"))
+            meta = read_info(lr / "meta" / "info.json")
             out["lerobot"].update(
                 episodes=int(meta["total_episodes"]), frames=int(meta["total_frames"])
             )

@@ -180,7 +180,8 @@ class BoardDriver:
                 f"version {P.PROTOCOL_VERSION} (update the firmware or rehabdata)",
                 self.url,
             )
-        robot = _ROBOT_NAMES.get(h.robot_type, f"unknown({h.robot_type})")
+        info = self._info_of(h)
+        robot = info.robot_type
         if self.check_robot:
             want = self.cfg.robot.model
             if robot != want:
@@ -195,6 +196,10 @@ class BoardDriver:
                     f"robot.encoder_cpr = {self.cfg.robot.encoder_cpr}",
                     self.url,
                 )
+        return info
+
+    def _info_of(self, h: P.HelloReply) -> BoardInfo:
+        robot = _ROBOT_NAMES.get(h.robot_type, f"unknown({h.robot_type})")
         return BoardInfo(
             self.url, h.protocol, h.firmware, robot, h.capabilities, h.encoder_cpr, h.board_uid
         )
@@ -264,17 +269,16 @@ class BoardDriver:
     def _changed_board(self, h: P.HelloReply) -> str:
         """How a HELLO_REPLY after the first differs from the board the handshake found (its
         protocol, robot, encoder resolution or identity), or ''."""
-        i = self.info
-        assert i is not None
-        if h.protocol != P.PROTOCOL_VERSION:
-            return f"now speaks protocol {h.protocol}, not {P.PROTOCOL_VERSION}"
-        robot = _ROBOT_NAMES.get(h.robot_type, f"type {h.robot_type}")
-        if robot != i.robot_type:
-            return f"is now a {robot}, not the {i.robot_type} it was"
-        if h.encoder_cpr != i.encoder_cpr:
-            return f"now reports {h.encoder_cpr} encoder counts/rev, not {i.encoder_cpr}"
-        if h.board_uid != i.board_uid:
-            return f"is another board (id 0x{h.board_uid:x}, not 0x{i.board_uid:x})"
+        was, now = self.info, self._info_of(h)
+        assert was is not None
+        if now.protocol != was.protocol:
+            return f"now speaks protocol {now.protocol}, not {was.protocol}"
+        if now.robot_type != was.robot_type:
+            return f"is now a {now.robot_type}, not the {was.robot_type} it was"
+        if now.encoder_cpr != was.encoder_cpr:
+            return f"now reports {now.encoder_cpr} encoder counts/rev, not {was.encoder_cpr}"
+        if now.board_uid != was.board_uid:
+            return f"is another board (id 0x{now.board_uid:x}, not 0x{was.board_uid:x})"
         return ""
 
     def _board_reset(self, why: str) -> None:

@@ -70,6 +70,24 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def read_info(path: Path) -> dict[str, Any]:
+    """A dataset's ``meta/info.json``: a one-line UserError for a file that is no regular file
+    (a pipe would never end a read), not JSON, not an object, or without a whole number of
+    ``total_episodes``."""
+    from rehabdata.errors import UserError, read_text_file
+
+    try:
+        info = json.loads(read_text_file(path, "LeRobot info.json"))
+        n = info["total_episodes"]
+        if isinstance(n, bool) or not isinstance(n, int):
+            raise TypeError
+    except (ValueError, TypeError, KeyError):
+        raise UserError(
+            f"{path}: not a LeRobot info.json (no whole number total_episodes)"
+        ) from None
+    return info
+
+
 def temp_name(name: str) -> str:
     """The name of the temporary file :func:`atomic_write_bytes` writes ``name`` through."""
     return f".{name}.tmp"

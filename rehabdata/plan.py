@@ -242,6 +242,12 @@ def _event(state: ControlState, kind: EventKind, trial: int, message: str, **dat
     }
 
 
+def _first_pull(lp: LevelParams, d: float) -> float:
+    """The force (N) of an attractor (level 1) or a channel's wall (level 2) of ``lp`` on a
+    hand ``d`` metres from the reference's start, on the first tick."""
+    return lp.stiffness * (d - lp.channel_width / 2 if lp.level == 2 else d)
+
+
 class PlanRunner:
     """Runs a :class:`Plan`: the controller the loop calls each tick (see module docstring)."""
 
@@ -399,10 +405,8 @@ class PlanRunner:
         h0, h1 = float(hand[0]), float(hand[1])
         if not (h0 - h0 == 0.0 and h1 - h1 == 0.0):  # (no finite estimate of the hand)
             return False
-        off = math.hypot(h0 - float(ref[0]), h1 - float(ref[1]))
-        if lp.level == 2:
-            off -= lp.channel_width / 2
-        return lp.stiffness * off > MAX_FORCE_STEP_N + math.hypot(*self._f_last)
+        pull = _first_pull(lp, math.hypot(h0 - float(ref[0]), h1 - float(ref[1])))
+        return pull > MAX_FORCE_STEP_N + math.hypot(*self._f_last)
 
     def _lead_back(self, x0: float, x1: float, xd0: float, xd1: float) -> None:
         """After a pause or a fault (the plan stood still, the hand was free), when the
@@ -413,8 +417,7 @@ class PlanRunner:
         if lp.level not in (1, 2) or lp.stiffness <= 0.0 or not (x0 - x0 == 0.0 == x1 - x1):
             return
         d = math.hypot(xd0 - x0, xd1 - x1)
-        off = d - lp.channel_width / 2 if lp.level == 2 else d
-        if lp.stiffness * off <= MAX_FORCE_STEP_N:
+        if _first_pull(lp, d) <= MAX_FORCE_STEP_N:
             return
         a, b = np.array([x0, x1]), np.array([xd0, xd1])
         T = max(1.0, d / 0.1)

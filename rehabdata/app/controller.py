@@ -91,9 +91,9 @@ class AppController:
         )
 
     def step(self, state: Any, dt: float) -> ControlOutput:
-        """One tick of the plan; while the loop is paused the plan's clock stands still (the
-        loop zeroes the torque), so a pause does not eat into the patient's trial."""
-        out = self.runner.step(state, 0.0 if getattr(state, "paused", False) else dt)
+        """One tick of the plan (while the loop is paused the runner's clock stands still: a
+        pause does not eat into the patient's trial)."""
+        out = self.runner.step(state, dt)
         if self.notes:
             out.events.extend(self.notes)
             self.notes = []

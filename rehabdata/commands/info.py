@@ -26,19 +26,9 @@ def session_info(folder: Path) -> dict:
     lr = folder / "lerobot" / "meta" / "info.json"
     episodes = None
     if lr.exists() or lr.is_symlink():
-        import json
+        from rehabdata.recorders.lerobot_writer import read_info
 
-        from rehabdata.errors import UserError, read_text_file
-
-        try:
-            episodes = json.loads(read_text_file(lr, "LeRobot info.json"))["total_episodes"]
-            if isinstance(episodes, bool) or not isinstance(episodes, int):
-                raise TypeError
-        except (ValueError, TypeError, KeyError):
-            raise UserError(
-                f"{lr}: not a LeRobot info.json (no whole number total_episodes): "
-                "`rehab recover` reports the damage"
-            ) from None
+        episodes = read_info(lr)["total_episodes"]
     return {
         "session": str(folder),
         "session_id": m["session_id"],

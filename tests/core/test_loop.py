@@ -47,10 +47,13 @@ def _virtual(cfg: Config, controller, seconds: float, **kw):
     return emu, shm, loop
 
 
-def _run_virtual(cfg: Config, controller, seconds: float, commands=()):
-    """:func:`_virtual` run to its end (``commands`` wait on the ring from the start): the
-    result, the frames, the events and the simulator's ground truth."""
-    emu, shm, loop = _virtual(cfg, controller, seconds)
+def _run_virtual(cfg: Config, controller, seconds: float, commands=(), board=None, **kw):
+    """:func:`_virtual` run to its end (``commands`` wait on the ring from the start; ``board``
+    wraps the driver, e.g. a :class:`_BoardWrapper`; ``kw`` go to the loop): the result, the
+    frames, the events and the simulator's ground truth."""
+    emu, shm, loop = _virtual(cfg, controller, seconds, **kw)
+    if board is not None:
+        loop.board = board(loop.board)
     for c in commands:
         shm.send_command(c)
     try:
@@ -63,6 +66,20 @@ def _run_virtual(cfg: Config, controller, seconds: float, commands=()):
         shm.unlink()
         emu.stop()
     return res, frames, events, truth
+
+
+class _BoardWrapper:
+    """The real driver, counting the torques sent (``n``): tests override what it reports."""
+
+    def __init__(self, board):
+        self.__dict__.update(board=board, n=0)
+
+    def __getattr__(self, name):
+        return getattr(self.board, name)
+
+    def send_torque(self, tau, enable):
+        self.__dict__["n"] += 1
+        return self.board.send_torque(tau, enable)
 
 
 def _warmer(cfg: Config, controller=None, limiter=None, board=None):
@@ -227,14 +244,8 @@ def test_a_fault_that_clears_ramps_the_torque_in_from_zero(clears_at):
     inside the rest window leaves the first ramp to start at the window's end."""
     from rehabdata.schema import Fault
 
-    class Faulty:
+    class Faulty(_BoardWrapper):
         """The real driver, reporting a stale state for the ten ticks before ``clears_at``."""
-
-        def __init__(self, board):
-            self.__dict__.update(board=board, n=0)
-
-        def __getattr__(self, name):
-            return getattr(self.board, name)
 
         @property
         def faults(self):
@@ -242,20 +253,9 @@ def test_a_fault_that_clears_ramps_the_torque_in_from_zero(clears_at):
                 return int(Fault.STALE_STATE)
             return self.board.faults
 
-        def send_torque(self, tau, enable):
-            self.__dict__["n"] += 1
-            return self.board.send_torque(tau, enable)
-
     cfg = Config()
-    emu, shm, loop = _virtual(cfg, FailingController(cfg, after=10**9, torque=0.4), 2.0)
-    loop.board = Faulty(loop.board)
-    try:
-        loop.run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    controller = FailingController(cfg, after=10**9, torque=0.4)
+    _, frames, _, _ = _run_virtual(cfg, controller, 2.0, board=Faulty)
     tau = np.abs(frames["joint_torque_cmd"][:, 0])
     faults = frames["fault_flags"]
     rest = round(0.2 * cfg.control.rate_hz)
@@ -277,15 +277,11 @@ def test_a_lost_board_is_held_not_extrapolated_and_a_lasting_fault_ends_the_run(
 
     lost_at = 400
 
-    class Lost:
+    class Lost(_BoardWrapper):
         """The real driver until tick ``lost_at``; then its last state again and again (the
         torques still go to the emulator, whose virtual clock they step)."""
 
-        def __init__(self, board):
-            self.__dict__.update(board=board, n=0, last=None)
-
-        def __getattr__(self, name):
-            return getattr(self.board, name)
+        last = None
 
         @property
         def faults(self):
@@ -296,22 +292,9 @@ def test_a_lost_board_is_held_not_extrapolated_and_a_lasting_fault_ends_the_run(
                 self.__dict__["last"] = self.board.wait_state(timeout_s, for_cmd)
             return self.last
 
-        def send_torque(self, tau, enable):
-            self.__dict__["n"] += 1
-            return self.board.send_torque(tau, enable)  # (the virtual clock's steps)
-
     cfg = Config()
-    emu, shm, loop = _virtual(
-        cfg, FailingController(cfg, after=10**9, torque=0.4), 10.0, fault_timeout_s=1.0
-    )
-    loop.board = Lost(loop.board)
-    try:
-        res = loop.run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    controller = FailingController(cfg, after=10**9, torque=0.4)
+    res, frames, _, _ = _run_virtual(cfg, controller, 10.0, board=Lost, fault_timeout_s=1.0)
     assert res.reason == "board fault for 1 s: DISCONNECTED"
     n = len(frames)
     assert lost_at + 240 <= n <= lost_at + 260  # (1 s at 250 Hz after the loss)
@@ -335,13 +318,7 @@ def test_a_run_time_bound_is_no_planned_end(bound):
     from rehabdata.recorders.process import PLANNED_ENDS
 
     cfg = Config()
-    emu, shm, loop = _virtual(cfg, HoldController(cfg), 0.5, seconds_bound=bound)
-    try:
-        res = loop.run()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    res, _, _, _ = _run_virtual(cfg, HoldController(cfg), 0.5, seconds_bound=bound)
     assert (res.reason in PLANNED_ENDS) is not bound, res.reason
 
 
@@ -353,34 +330,18 @@ def test_a_short_fault_first_seen_by_the_send_does_not_end_the_run():
 
     on, off = 400, 405
 
-    class Blip:
-        def __init__(self, board):
-            self.__dict__.update(board=board, n=0)
-
-        def __getattr__(self, name):
-            return getattr(self.board, name)
-
+    class Blip(_BoardWrapper):
         @property
         def faults(self):
             return int(Fault.STALE_STATE) if on < self.n < off else self.board.faults
 
         def send_torque(self, tau, enable):
-            self.__dict__["n"] += 1
-            self.board.send_torque(tau, enable)
+            super().send_torque(tau, enable)
             return int(Fault.STALE_STATE) if on <= self.n - 1 < off else 0
 
     cfg = Config()
-    emu, shm, loop = _virtual(
-        cfg, FailingController(cfg, after=10**9, torque=0.4), 4.0, fault_timeout_s=1.0
-    )
-    loop.board = Blip(loop.board)
-    try:
-        res = loop.run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    controller = FailingController(cfg, after=10**9, torque=0.4)
+    res, frames, _, _ = _run_virtual(cfg, controller, 4.0, board=Blip, fault_timeout_s=1.0)
     assert res.reason == "duration reached", res.reason
     assert res.faults_seen == 1 and np.count_nonzero(frames["fault_flags"]) == off - on
 
@@ -403,15 +364,8 @@ def test_an_infinite_or_nan_torque_from_a_plug_in_is_not_sent(where):
 
     cfg = Config()
     controller = Bad() if where == "controller" else FailingController(cfg, 10**9, 0.2)
-    emu, shm, loop = _virtual(cfg, controller, 1.5)
-    loop.limiter = PassThroughLimiter() if where == "controller" else NanLimiter()
-    try:
-        loop.run()
-        frames = shm.frames.read()
-    finally:
-        shm.close()
-        shm.unlink()
-        emu.stop()
+    limiter = PassThroughLimiter() if where == "controller" else NanLimiter()
+    _, frames, _, _ = _run_virtual(cfg, controller, 1.5, limiter=limiter)
     tau, flags, ticks = frames["joint_torque_cmd"], frames["safety_flags"], frames["tick"]
     assert np.all(np.isfinite(tau))
     hit = (ticks % 50 == 0) & (ticks >= round(0.2 * cfg.control.rate_hz))
@@ -538,14 +492,10 @@ def test_the_first_wall_clock_tick_waits_for_the_boards_first_state():
     emu = emulator_for(cfg, transport="pty", time_mode="wall")
     real = BoardDriver(emu.start(), cfg)
 
-    class Late:
+    class Late(_BoardWrapper):
         """The real driver, as if it had no state yet until someone waits for one."""
 
-        def __init__(self, board):
-            self.__dict__.update(board=board, waited=False)
-
-        def __getattr__(self, name):
-            return getattr(self.board, name)
+        waited = False
 
         def latest(self, read=True):
             return self.board.latest(read) if self.waited else None

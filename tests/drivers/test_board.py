@@ -285,23 +285,28 @@ def test_a_state_that_comes_late_is_no_board_reset() -> None:
     assert b.stats_dict()["late_states"] == b.late_states
 
 
-def test_zeroing_asks_again_when_its_request_is_lost() -> None:
-    """A zeroing request (or its reply) lost on the way is sent again within the timeout
-    (link-test with half the frames dropped ended in a traceback: no zeroing reply in 1 s)."""
-    from rehabdata.drivers import protocol as proto
-
-    emu, b = make()
-    b.open()
-    lost = []
+def _lose_first(b: BoardDriver, kind: type) -> list:
+    """Make the driver's first message of ``kind`` vanish on the wire; the list it returns
+    holds the lost message once that happened."""
+    lost: list = []
     real_send = b.link.send
 
     def send(msg):
-        if isinstance(msg, proto.ZeroRequest) and not lost:
+        if isinstance(msg, kind) and not lost:
             lost.append(msg)
             return True  # (gone on the wire)
         return real_send(msg)
 
     b.link.send = send
+    return lost
+
+
+def test_zeroing_asks_again_when_its_request_is_lost() -> None:
+    """A zeroing request (or its reply) lost on the way is sent again within the timeout
+    (link-test with half the frames dropped ended in a traceback: no zeroing reply in 1 s)."""
+    emu, b = make()
+    b.open()
+    lost = _lose_first(b, P.ZeroRequest)
     offsets = b.zero(timeout_s=1.0)
     assert lost and offsets == b.offsets and b.faults == 0
     s = b.step((0.0, 0.0))
@@ -349,21 +354,10 @@ def test_another_board_after_a_reconnect_is_refused_for_good() -> None:
 def test_hello_is_sent_again_after_a_reconnect_until_the_board_answers() -> None:
     """The board streams only after a HELLO: one lost on the way after a reconnect is sent
     again (every 50 ms), so the link does not stay stale for good."""
-    from rehabdata.drivers import protocol as proto
-
     emu, b = make(faults="disconnect@0.2:0.1")
     b.open()
     b.zero()
-    lost = []
-    real_send = b.link.send
-
-    def send(msg):
-        if isinstance(msg, proto.Hello) and not lost:
-            lost.append(msg)
-            return True  # (gone on the wire)
-        return real_send(msg)
-
-    b.link.send = send
+    lost = _lose_first(b, P.Hello)
     for _ in range(300):
         b.step((0.0, 0.0), timeout_s=0.02)
     streaming, faults = emu.streaming, b.faults
@@ -375,15 +369,14 @@ def test_hello_is_sent_again_after_a_reconnect_until_the_board_answers() -> None
 def test_the_emulator_does_not_talk_across_protocol_versions() -> None:
     """A host of another protocol gets the board's HELLO_REPLY (so it learns the version) and
     nothing more: no stream, and its torque commands are not applied."""
-    from rehabdata.drivers import protocol as proto
     from rehabdata.drivers.link import SerialLink
 
     emu = FirmwareEmulator(RobotSim(Config(), seed=1), Config(), transport="direct")
     link = SerialLink(emu.start())
     link.open()
-    link.send(proto.Hello(proto.PROTOCOL_VERSION + 1))
+    link.send(P.Hello(P.PROTOCOL_VERSION + 1))
     msgs = link.poll()
-    link.send(proto.TorqueCommand(1, True, 0.5, 0.5))
+    link.send(P.TorqueCommand(1, True, 0.5, 0.5))
     assert [type(m).__name__ for m in msgs] == ["HelloReply"] and not emu.streaming
     assert emu.commands == 0 and not emu.enable
     link.close()

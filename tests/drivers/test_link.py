@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import threading
@@ -62,59 +63,63 @@ def test_crc_errors_are_counted_and_link_resumes() -> None:
     assert link.stats.bad_frames == 2
 
 
-def test_socket_url() -> None:
+@contextlib.contextmanager
+def _socket_peer(serve):
+    """A ``socket://`` URL on 127.0.0.1 whose one connection ``serve(conn)`` handles in a
+    thread (closed after it returns)."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
-    port = srv.getsockname()[1]
 
-    def echo() -> None:
+    def run() -> None:
         c, _ = srv.accept()
-        data = c.recv(4096)
-        c.sendall(data)
-        time.sleep(0.2)
-        c.close()
+        try:
+            serve(c)
+        finally:
+            c.close()
 
-    th = threading.Thread(target=echo, daemon=True)
+    th = threading.Thread(target=run, daemon=True)
     th.start()
-    link = SerialLink(f"socket://127.0.0.1:{port}")
-    link.open()
-    link.send(P.Hello())
-    assert _poll_until(link, 1) == [P.Hello()]
-    link.close()
-    th.join(1)
-    srv.close()
+    try:
+        yield f"socket://127.0.0.1:{srv.getsockname()[1]}"
+    finally:
+        th.join(1)
+        srv.close()
+
+
+def test_socket_url() -> None:
+    def echo(c) -> None:
+        c.sendall(c.recv(4096))
+        time.sleep(0.2)
+
+    with _socket_peer(echo) as url:
+        link = SerialLink(url)
+        link.open()
+        link.send(P.Hello())
+        assert _poll_until(link, 1) == [P.Hello()]
+        link.close()
 
 
 def test_a_socket_poll_takes_in_everything_that_came() -> None:
     """Over socket:// pyserial's in_waiting says 1 for "readable", not a byte count: one poll
     still takes in every frame that has come (it read one byte a poll, and a 250 Hz stream fell
     behind: 5 of 500 states received)."""
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(1)
-    port = srv.getsockname()[1]
     frames = b"".join(P.encode(P.State(seq=k, board_time_us=4000 * k)) for k in range(20))
     sent = threading.Event()
 
-    def send() -> None:
-        c, _ = srv.accept()
+    def send(c) -> None:
         c.sendall(frames)
         sent.set()
         time.sleep(0.5)
-        c.close()
 
-    th = threading.Thread(target=send, daemon=True)
-    th.start()
-    link = SerialLink(f"socket://127.0.0.1:{port}")
-    link.open()
-    assert sent.wait(5)
-    time.sleep(0.05)  # (all on the local socket by now)
-    msgs = link.poll()
-    assert [m.seq for m in msgs] == list(range(20))
-    link.close()
-    th.join(1)
-    srv.close()
+    with _socket_peer(send) as url:
+        link = SerialLink(url)
+        link.open()
+        assert sent.wait(5)
+        time.sleep(0.05)  # (all on the local socket by now)
+        msgs = link.poll()
+        assert [m.seq for m in msgs] == list(range(20))
+        link.close()
 
 
 def test_no_device_names_the_port(tmp_path) -> None:
