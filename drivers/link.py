@@ -138,6 +138,7 @@ class SerialLink:
         self._last_seq: int | None = None
         self._hb_seq = 0
         self._ever_open = False
+        self._torn = False  # a frame went out in part: the next starts with a delimiter
 
     # -- port handling -------------------------------------------------------------------
     @property
@@ -302,7 +303,16 @@ class SerialLink:
 
     # -- writing -------------------------------------------------------------------------
     def send_frame(self, data: bytes) -> bool:
-        """Write one encoded frame; False if the link is down or the write would block."""
+        """Write one encoded frame; False if the link is down or the write would block.
+
+        A frame only partly written is not sent (False, counted in ``write_drops``): its
+        start is on the wire without its delimiter, so the next frame goes out behind a lone
+        delimiter, which ends the torn one as a bad frame for the board to drop instead of
+        joining it to the next and losing both.
+        """
+        lead = 1 if self._torn else 0
+        if lead:
+            data = P.DELIMITER + data
         fd = self._fd
         if fd is not None:
             try:
@@ -313,20 +323,24 @@ class SerialLink:
             except OSError as e:
                 self._lost(f"write failed: {e}")
                 return False
-            if n != len(data):  # partial write: the rest would corrupt the next frame anyway
+            if n != len(data):  # torn unless nothing of this frame went out
+                self._torn = n != lead
                 self.stats.write_drops += 1
+                return False
         else:
             port = self._port
             if port is None:
                 return False
             try:
                 port.write(data)
-            except serial.SerialTimeoutException:
+            except serial.SerialTimeoutException:  # some of it may be out: end it next time
+                self._torn = True
                 self.stats.write_drops += 1
                 return False
             except (serial.SerialException, OSError) as e:
                 self._lost(f"write failed: {e}")
                 return False
+        self._torn = False
         self.stats.bytes_out += len(data)
         self.stats.frames_out += 1
         return True

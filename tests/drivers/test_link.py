@@ -294,3 +294,37 @@ def test_pty_write_sends_frames_whole_when_the_buffer_is_nearly_full(tmp_path) -
     seqs = [m.seq for m in dec.feed(bytes(got)) if m.TYPE == P.MsgType.STATE]
     assert seqs == sent and dec.n_bad == 0, (dec.n_bad, len(seqs), len(sent))
     assert len(sent) > 250, len(sent)  # the reader keeps up on average: nearly all go out
+
+
+def test_a_frame_written_in_part_is_not_sent_and_does_not_spoil_the_next(monkeypatch) -> None:
+    """A full output buffer can take only the start of a frame: that send reports failure, and
+    the next frame goes out behind a delimiter, so the board drops the torn one and decodes the
+    next (without it the two would join into one bad frame)."""
+    m, s = os.openpty()
+    tty.setraw(m)
+    link = SerialLink(os.ttyname(s))
+    link.open()
+    real_write = os.write
+    cut = {"n": 1}
+
+    def write(fd: int, data: bytes) -> int:  # the first frame finds room for 5 bytes
+        if fd == link._fd and cut["n"]:
+            cut["n"] -= 1
+            return real_write(fd, data[:5])
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    try:
+        cmds = [P.TorqueCommand(i, 1, 0.1 * i, -0.2) for i in (1, 2, 3)]
+        sent = [link.send(c) for c in cmds]
+        time.sleep(0.05)
+        got = os.read(m, 4096)
+    finally:
+        link.close()
+        os.close(m)
+        os.close(s)
+    assert sent == [False, True, True]
+    assert link.stats.write_drops == 1 and link.stats.frames_out == 2
+    dec = P.FrameDecoder()
+    assert [c.seq for c in dec.feed(got)] == [2, 3]
+    assert dec.n_bad == 1  # the torn start, ended by the delimiter
