@@ -505,6 +505,7 @@ class FirmwareEmulator:
         self.stuck_counts: tuple[int, int] | None = None
         self._stuck_until = -1.0
         self._sat_until = -1.0
+        self._faults_last = 0  # the fault bits of the last state (a new one gets a FAULT_REPORT)
         self.sim.command(np.zeros(2), False)
 
     @property
@@ -796,6 +797,11 @@ class FirmwareEmulator:
         )
         self.states_sent += 1
         self._out(P.wrap_body(buf))
+        if faults != self._faults_last:
+            new = faults & ~self._faults_last
+            self._faults_last = faults
+            if new:  # (sent once, as a fault sets: code 2, a fault bit of the states)
+                self._out(P.encode(P.FaultReport(seq, us if us > 0 else 0, new, 2)))
 
     def _out(self, frame: bytes) -> None:
         f = self.faults

@@ -130,6 +130,9 @@ def test_stuck_encoder_and_imu_saturation() -> None:
     assert np.ptp(counts[80:100, 0]) > 0  # and it moves again afterwards
     sat = np.array(sat)
     assert sat[102:123].all() and not sat[:95].any() and not sat[130:].any()
+    # one FAULT_REPORT as the saturation sets (code 2, its bit), none while it lasts
+    reports = [(f, why) for _, f, why in b.fault_log if why.startswith("board fault report")]
+    assert reports == [(int(Fault.IMU_SATURATED), "board fault report code 2")]
     emu.stop()
 
 
