@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import os
 import select
 import socket
@@ -542,6 +543,15 @@ class FirmwareEmulator:
             bad0 = dec.n_bad
             msgs = dec.feed(data)
             ticks = dec.n_bad - bad0
+            if (
+                self._delayed
+                and self.time_mode == "lockstep"
+                and any(m.TYPE != _T_TORQUE for m in msgs)
+            ):
+                # in lock-step the board's time stands still between the host's ticks: a
+                # host that asks again (HELLO, ZERO, a heartbeat) has waited, and what was
+                # held back for delay comes out first (else a delayed reply never would)
+                self._release_delayed(everything=True)
             for m in msgs:
                 if faults.drop and self.rng.random() < faults.drop:
                     self.frames_dropped_in += 1
@@ -826,10 +836,10 @@ class FirmwareEmulator:
         else:
             self.write_failures += 1
 
-    def _release_delayed(self) -> None:
+    def _release_delayed(self, everything: bool = False) -> None:
         if not self._delayed:
             return
-        t = float(self.sim.t)
+        t = math.inf if everything else float(self.sim.t)
         keep = []
         for due, fr in self._delayed:
             if due <= t:

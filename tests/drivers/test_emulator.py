@@ -156,6 +156,19 @@ def test_delay_reorders_nothing_silently() -> None:
     emu.stop()
 
 
+def test_a_reply_held_back_in_lock_step_comes_when_the_host_asks_again() -> None:
+    """In lock-step the board's time moves only with the host's ticks: a HELLO_REPLY or a
+    ZERO_REPLY held back for delay came out only once torques flowed, which they never did
+    (the host waits for those replies first). Nine replies in ten held back: the handshake
+    and the zeroing still succeed, with the host's retries."""
+    emu, b = make(faults="delay=0.9,delay_ms=8", seed=0)
+    assert b.offsets is not None and emu.zeroed
+    for _ in range(50):
+        b.step((0.0, 0.0), timeout_s=0.01)
+    assert emu.frames_delayed > 30 and b.stats.states >= 45
+    emu.stop()
+
+
 @pytest.mark.slow
 def test_wall_clock_mode_streams_at_the_control_rate() -> None:
     emu = FirmwareEmulator(RobotSim(CFG), CFG, transport="pty", time_mode="wall")
