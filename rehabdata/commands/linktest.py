@@ -177,8 +177,7 @@ def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -
             if (t - t0 >= 0.1 and t - t_last >= 0.05) or t - t0 >= 2.0:
                 break
             time.sleep(0.002)
-        board.latest()
-        st = board.stats_dict()
+        st = board.stats_dict()  # (no latest(): the quiet board would count as a fault)
     finally:
         board.close()
         if emu is not None:

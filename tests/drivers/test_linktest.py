@@ -28,13 +28,15 @@ def run(capsys, *args: str) -> dict:
 
 
 def test_short_clean_run(capsys) -> None:
-    for _ in range(2):  # (a host stall can leave a state in flight: see the 10 s test below)
-        d = run(capsys, "--seconds", "1")
-        if d["lost_frames"] == 0 and d["sequence_gaps"] == 0:
+    for _ in range(3):  # (a host stall can leave a state in flight: see the 10 s test below,
+        d = run(capsys, "--seconds", "1")  # or hold up the states for over 20 ms)
+        if d["lost_frames"] == 0 and d["sequence_gaps"] == 0 and d["fault_events"] == 0:
             break
     for k in KEYS:
         assert k in d
     assert d["frames_sent"] > 200 and d["lost_frames"] == 0
+    # (the drain after the run, with the board quiet, was counted as a stale-state fault)
+    assert d["fault_events"] == 0 and d["fault_reasons"] == [], d["fault_reasons"]
     assert d["crc_errors"] == 0 and d["sequence_gaps"] == 0 and d["reconnects"] == 0
     assert d["max_torque_after_link_loss_ms"] <= 20.0
 
