@@ -43,6 +43,16 @@ def register_url(url: str, opener: Callable[[], Any] | None) -> None:
         _REGISTRY[url] = opener
 
 
+def _check_socket_url(url: str) -> None:
+    """A ``socket://HOST:PORT`` address pyserial can open (its own message for a bad port is
+    a fragment of its format string)."""
+    host, sep, port = url[len("socket://") :].split("?", 1)[0].rpartition(":")
+    if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+        raise UserError(
+            f"bad address {url}: expected socket://HOST:PORT, PORT a number from 1 to 65535"
+        )
+
+
 def open_port(url: str, baudrate: int = 1_000_000, exclusive: bool = True) -> Any:
     """Open ``url`` non-blocking; errors name the port and say what is wrong."""
     if url in _REGISTRY:
@@ -50,6 +60,8 @@ def open_port(url: str, baudrate: int = 1_000_000, exclusive: bool = True) -> An
             return _REGISTRY[url]()
         except OSError as e:
             raise NoDeviceError(f"no device at {url}: {e}", url) from None
+    if url.startswith("socket://"):
+        _check_socket_url(url)
     kw: dict[str, Any] = {"baudrate": baudrate, "timeout": 0}
     if "://" not in url:  # a device path: written with os.write, non-blocking
         kw["exclusive"] = exclusive
@@ -67,6 +79,7 @@ def open_port(url: str, baudrate: int = 1_000_000, exclusive: bool = True) -> An
             raise PortPermissionError(
                 f"permission denied opening {url} (add your user to the dialout group)", url
             ) from None
+        text = text.removeprefix(f"Could not open port {url}: ")  # (pyserial's prefix)
         raise NoDeviceError(
             f"no device at {url}: {text.split(': ', 1)[-1] if code else text}", url
         ) from None

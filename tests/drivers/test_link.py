@@ -107,7 +107,8 @@ def test_a_socket_poll_takes_in_everything_that_came() -> None:
     frames = b"".join(P.encode(P.State(seq=k, board_time_us=4000 * k)) for k in range(20))
     sent = threading.Event()
 
-    def send(c) -> None:
+    def send(c) -> None:  # (once the link is open: opening a socket:// port flushes its
+        c.recv(64)  # input, and what came before that is gone, as on a serial port)
         c.sendall(frames)
         sent.set()
         time.sleep(0.5)
@@ -115,6 +116,7 @@ def test_a_socket_poll_takes_in_everything_that_came() -> None:
     with _socket_peer(send) as url:
         link = SerialLink(url)
         link.open()
+        link.send(P.Hello())
         assert sent.wait(5)
         time.sleep(0.05)  # (all on the local socket by now)
         msgs = link.poll()
@@ -131,8 +133,16 @@ def test_no_device_names_the_port(tmp_path) -> None:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()  # nothing listens there now
-    with pytest.raises(NoDeviceError, match=f"127.0.0.1:{port}"):
+    with pytest.raises(NoDeviceError, match=f"127.0.0.1:{port}") as e:
         SerialLink(f"socket://127.0.0.1:{port}").open()
+    assert str(e.value).count(f"127.0.0.1:{port}") == 1, e.value  # (said once, not twice)
+
+
+@pytest.mark.parametrize("addr", ["127.0.0.1:99999", "127.0.0.1:x", ":5", "127.0.0.1", "h:0"])
+def test_a_bad_socket_address_says_what_is_wrong(addr: str) -> None:
+    """(pyserial's own message for these was a piece of its format string)"""
+    with pytest.raises(UserError, match=r"expected socket://HOST:PORT, PORT a number from 1"):
+        SerialLink(f"socket://{addr}").open()
 
 
 def test_busy_port_names_the_port() -> None:
