@@ -93,7 +93,10 @@ EXCLUDED_PHASES = (int(Phase.RETURN), int(Phase.REST))
 #: z-scores against it would be ~50 for a mildly curved reach and swamp every other metric;
 #: 0.02 is the spread of the healthy ratio before it was made curvature-only (endpoint scatter
 #: of 2-4 mm on 0.14 m), keeping the task score on its previous scale.
-MIN_SD: dict[str, float] = {"path_length_ratio": 0.02}
+#: Every reach of the healthy cohort has one speed peak (SD 0: no z-score at all, and a
+#: fragmented reach scored as well as a smooth one); 0.5 puts one extra peak at z = 2, the
+#: edge of the healthy range.
+MIN_SD: dict[str, float] = {"path_length_ratio": 0.02, "n_speed_peaks": 0.5}
 
 #: Handle force above which the robot counts as "taking over" for the active movement index.
 ROBOT_ACTIVE_FORCE_N = 1.0
@@ -255,9 +258,11 @@ class ReferenceCohort:
     def z(self, name: str, value: float) -> float:
         """Signed z-score, positive = worse than the cohort mean."""
         st = self.stats.get(name)
-        if st is None or not math.isfinite(value) or st["sd"] <= 0:
+        if st is None or not math.isfinite(value):
             return float("nan")
-        sd = max(st["sd"], MIN_SD.get(name, 0.0))
+        sd = max(st["sd"], MIN_SD.get(name, 0.0))  # (the floor before the test: see MIN_SD)
+        if not sd > 0:
+            return float("nan")
         return SCORED[name][1] * (value - st["mean"]) / sd
 
 

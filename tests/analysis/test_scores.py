@@ -21,6 +21,21 @@ def test_one_sided_task_score():
     assert coh.z("sparc", 0.5) == pytest.approx(1.0)  # lower SPARC is worse
 
 
+def test_a_fragmented_reach_scores_worse_against_the_shipped_cohort():
+    """Every healthy reach of the shipped cohort has one speed peak (SD 0): the z-score of the
+    peak count was nan, and a reach in six pieces scored as well as a smooth one."""
+    from rehabdata.analysis.scores import MIN_SD, default_cohort
+
+    coh = default_cohort()
+    assert coh.stats["n_speed_peaks"]["sd"] == 0.0  # (what made it nan)
+    floor = MIN_SD["n_speed_peaks"]
+    assert coh.z("n_speed_peaks", 1.0) == 0.0
+    assert coh.z("n_speed_peaks", 2.0) == pytest.approx(1.0 / floor)
+    base = {k: v["mean"] for k, v in coh.stats.items()}
+    scores = [score_trial(dict(base, n_speed_peaks=n), coh)[1] for n in (1, 2, 6)]
+    assert scores[0] == 0.0 < scores[1] < scores[2]
+
+
 def test_healthy_cohort_scores_near_zero_and_split_by_assistance():
     fr, _ = reach_sim.session_frames(16, impairment=0.0, seed=999)
     healthy = analyze_trials(fr, 250.0)
