@@ -16,14 +16,17 @@
   estimate when 3 sessions precede it. With few sessions the SEM is itself uncertain, so z is
   the two-sided 95 % Student t quantile with the MSSD's equivalent degrees of freedom
   nu = 2 (n - 1)^2 / (3 n - 4) (Hopkins, Sports Med 30(1) 2000: t, not 1.96, for small
-  samples); z = 1.96 when fewer than 3 sessions give no day-to-day estimate. A change between
-  two sessions is "significant" only when it exceeds MDC95.
+  samples). Fewer than 3 sessions with a value give no day-to-day estimate: no MDC95 then (nan),
+  and no change is called significant. A change between two sessions is "significant" only
+  when it exceeds MDC95.
 - Alerts: ``missed_days`` (fewer sessions than prescribed since the first session),
   ``decline_beyond_mdc`` (the last session worse than the mean of the previous three by more than
   the MDC), ``rising_assistance`` (the help trending up: the sessions' mean
   ``scores.ASSISTANCE_GRADE`` of their trials, 0 none to 2 the robot moves the hand, with
-  Spearman rho > 0.5, p < 0.05, and a positive Theil-Sen slope), ``safety_events`` (safety,
-  e-stop, fault or spasm events).
+  Spearman rho > 0.5, p < 0.05, and a positive Theil-Sen slope), ``no_movement`` (a session
+  in which the hand made no reach in half or more of its unassisted point-to-point trials:
+  those have no score, so the session's score alone would not show it), ``safety_events``
+  (safety, e-stop, fault or spasm events).
 """
 
 from __future__ import annotations
@@ -41,18 +44,46 @@ from rehabdata.config import PatientConfig
 from rehabdata.recorders.manifest import as_utc, parse_utc
 
 MDC_Z = 1.96
+#: a session in which the hand made a reach in fewer of its unassisted point-to-point trials
+#: than this gets a ``no_movement`` alert (such trials have no score: the session's score is
+#: the median of the others, or none, and would hide that the patient could not reach)
+NO_MOVEMENT_FRACTION = 0.5
 TREND_METRICS = (*SCORED, "score")
 #: +1 if a larger value is worse
 WORSE = {**{k: s for k, (_, s) in SCORED.items()}, "score": +1}
 
 
+#: up to this many points the p-value of Spearman's rho is exact (all n! orderings)
+EXACT_SPEARMAN_N = 7
+
+
 def _spearman(x, y) -> tuple[float, float]:
-    """Spearman's rho and its p-value; NaN for a constant series (no trend to rank), without
-    scipy's ConstantInputWarning on stderr (the figures say it: NaN, no trend)."""
+    """Spearman's rho and its two-sided p-value; NaN for a constant series (no trend to rank),
+    without scipy's ConstantInputWarning on stderr (the figures say it: NaN, no trend).
+
+    Up to :data:`EXACT_SPEARMAN_N` points the p-value is exact: the share of the n!
+    orderings of ``y``'s ranks whose |rho| is at least the one seen. scipy's is the
+    t approximation, which for a perfect ranking of 3 or 4 sessions says p = 0, where the
+    exact p is 1/3 and 1/12 (2 of the 3! and of the 4! orderings rank perfectly)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", stats.ConstantInputWarning)
         r = stats.spearmanr(x, y)
-    return float(r[0]), float(r[1])
+    rho, p = float(r[0]), float(r[1])
+    n = len(x)
+    if math.isfinite(rho) and n <= EXACT_SPEARMAN_N:
+        rx = stats.rankdata(x) - (n + 1) / 2
+        ry = stats.rankdata(y) - (n + 1) / 2
+        den = math.sqrt(float(rx @ rx) * float(ry @ ry))
+
+        def rho_of(r, axis=-1):  # (ranks in, Pearson's r of the ranks out)
+            return np.moveaxis(r, axis, -1) @ rx / den
+
+        res = stats.permutation_test(
+            (ry,), rho_of, permutation_type="pairings", vectorized=True,
+            n_resamples=math.factorial(n),  # (as many as there are orderings: exact)
+        )  # fmt: skip
+        p = float(res.pvalue)
+    return rho, p
 
 
 def theil_sen(y) -> tuple[float, float]:
@@ -162,7 +193,10 @@ def session_mdc(values, within_se=None, halves=None) -> tuple[float, float]:
         if halves is not None and all(len(h) == keep.size for h in halves):
             halves = tuple(np.asarray(h, float)[keep] for h in halves)
     sem = sem_test_retest(y, se, halves)
-    return sem, mdc95(sem, successive_df(int(np.isfinite(y).sum())))
+    n = int(np.isfinite(y).sum())
+    if n < 3:  # no day-to-day estimate yet: the within-session error alone called 15-21 %
+        return sem, float("nan")  # of a stable patient's changes real
+    return sem, mdc95(sem, successive_df(n))
 
 
 def significant_pairs(values, mdc: float) -> tuple[int, int]:
@@ -173,6 +207,14 @@ def significant_pairs(values, mdc: float) -> tuple[int, int]:
         return 0, 0
     d = np.abs(v[:, None] - v[None, :])[np.triu_indices(v.size, 1)]
     return int(np.sum(d > mdc)), int(d.size)
+
+
+def _float(v: Any) -> float:
+    """A catalog value as a float (None, a missing one: nan)."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
 
 
 def _parse(ts: str | None) -> _dt.datetime | None:
@@ -292,6 +334,17 @@ def progress_from_tables(
                 }
             )
     for s in sessions:
+        mf = s.get("moved_fraction")
+        if mf is not None and math.isfinite(mf) and mf < NO_MOVEMENT_FRACTION:
+            alerts.append(
+                {
+                    "kind": "no_movement",
+                    "severity": "warning",
+                    "message": f"the hand made no reach in {1 - mf:.0%} of the unassisted "
+                    "point-to-point trials",
+                    "session_id": s["session_id"],
+                }
+            )
         if s.get("n_safety_events"):
             alerts.append(
                 {
@@ -328,6 +381,9 @@ def patient_progress(
     values: dict[str, list[float]] = {}
     halves: dict[str, tuple[list[float], list[float]]] = {}
     ses: dict[str, list[float]] = {}
+    moved = df[(df["name"] == "moved_fraction") & (df["trial_index"] == -1)]
+    moved_of = {sid: v for sid, v in zip(moved["session_id"], moved["value"], strict=True)}
+    sessions = [dict(s, moved_fraction=_float(moved_of.get(s["session_id"]))) for s in sessions]
     for k in TREND_METRICS:
         sub = df[df["name"] == k]
         v = np.full(n, np.nan)
@@ -360,6 +416,7 @@ def patient_progress(
                 "score_unassisted",
                 "mean_assist_level",
                 "mean_assistance",
+                "moved_fraction",
             )
         }  # fmt: skip
         for s in sessions

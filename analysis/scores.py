@@ -287,6 +287,16 @@ def score_trial(metrics: dict[str, float], cohort: ReferenceCohort) -> tuple[dic
 # --------------------------------------------------------------------------- whole sessions
 
 
+#: trial values that are 0 or 1, whose session value is their mean (a rate), not a median
+RATES = ("success",)
+
+
+def _nanmean(x: list[float]) -> float:
+    a = np.asarray(x, float)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else float("nan")
+
+
 def _nanmedian(x: list[float]) -> float:
     a = np.asarray(x, float)
     a = a[np.isfinite(a)]
@@ -296,22 +306,36 @@ def _nanmedian(x: list[float]) -> float:
 def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
     """Median of each metric and of the task score over a set of trials; ``n_scored``: the
     trials with a score (not those without movement or with a gap too long to bridge);
-    ``n_no_movement``: the point-to-point trials in which the hand made no reach."""
+    ``n_no_movement``: the point-to-point trials in which the hand made no reach;
+    ``n_interrupted``: the trials a pause or a fault interrupted (not scored);
+    ``moved_fraction``: of the point-to-point trials in which it can be told, the share in
+    which the hand made a reach (nan if none). ``success`` is a rate (the mean of the trials'
+    0 or 1: the median of 9 successes in 16 said 1.0, of 7 in 16, 0.0)."""
     if not trials:
         return {
             "n_trials": 0,
             "n_scored": 0,
             "n_no_movement": 0,
+            "n_interrupted": 0,
+            "moved_fraction": float("nan"),
             "score": float("nan"),
             "metrics": {},
         }
     names = sorted({k for t in trials for k in t["metrics"]})
+    told = [t["moved"] for t in trials if t.get("moved") is not None]
     return {
         "n_trials": len(trials),
         "n_scored": sum(1 for t in trials if math.isfinite(t.get("score", math.nan))),
-        "n_no_movement": sum(1 for t in trials if t.get("moved") is False),
+        "n_no_movement": told.count(False),
+        "n_interrupted": sum(1 for t in trials if t.get("interrupted")),
+        "moved_fraction": told.count(True) / len(told) if told else float("nan"),
         "score": _nanmedian([t["score"] for t in trials]),
-        "metrics": {k: _nanmedian([t["metrics"].get(k, np.nan) for t in trials]) for k in names},
+        "metrics": {
+            k: (_nanmean if k in RATES else _nanmedian)(
+                [t["metrics"].get(k, np.nan) for t in trials]
+            )
+            for k in names
+        },
     }
 
 
@@ -425,8 +449,16 @@ def analyze_trials(
     successes: set[int] | None = None,
     cohort: ReferenceCohort | None = None,
     force_measured: bool = True,
+    held: list[tuple[float, float]] | None = None,
 ) -> list[dict[str, Any]]:
     """Metrics and scores of every trial of a session's frames.
+
+    ``held``: the spans ``(t0_ns, t1_ns)`` in which the session was paused (PAUSE to RESUME);
+    the frames with a fault (``fault_flags``) are held too. The robot's torque is off and the
+    plan's clock stands still there, so the frames describe the interruption, not the
+    patient: a trial with a held stretch longer than :data:`MAX_BRIDGED_GAP_S` in its
+    analysis window is ``interrupted`` (no metrics, no score, as after a gap), and held
+    frames never count in ``duration_s`` (the dose).
 
     ``force_measured`` False (a robot without a handle force sensor: its frames hold 0 for
     the patient's force): the metrics of the patient's force (``interaction_force_*``,
@@ -463,6 +495,7 @@ def analyze_trials(
         tc, filled, gap_s = _uniform_trial(cols, a, b, fs)
         nb = len(tc["t_ns"])
         phase = tc["phase"]
+        hold = _held_frames(tc, held)
         if kind in ("reach", "game"):
             s0, e = 0, max(_trial_window(phase), 2)
             pos = tc["hand_pos"][:e]
@@ -498,7 +531,8 @@ def analyze_trials(
                 w = m.robot_work(tc["handle_force_cmd"][s0:e], vel, fs)
                 met["robot_work_assisting"] = w["assisting"]
                 met["robot_work_resisting"] = w["resisting"]
-        if gap_s > MAX_BRIDGED_GAP_S:
+        interrupted = _longest_run(hold[s0:e]) / fs > MAX_BRIDGED_GAP_S
+        if gap_s > MAX_BRIDGED_GAP_S or interrupted:
             met = dict.fromkeys(met, float("nan"))
             moved = None
         met["assist_level"] = float(level)
@@ -513,7 +547,7 @@ def analyze_trials(
                 "exercise": name,
                 "kind": kind,
                 "t_start_s": float((cols["t_ns"][a] - cols["t_ns"][0]) / 1e9),
-                "duration_s": float(nb / fs),
+                "duration_s": float((nb - int(hold.sum())) / fs),  # (held: not active)
                 "analysed_s": float((e - s0) / fs),
                 "frames_filled": filled,
                 "longest_gap_s": gap_s,
@@ -523,9 +557,29 @@ def analyze_trials(
                 "z": z,
                 "score": score,
                 "moved": moved,
+                "interrupted": interrupted,
             }
         )
     return out
+
+
+def _held_frames(tc: dict[str, np.ndarray], held: list[tuple[float, float]] | None) -> np.ndarray:
+    """Which of a trial's frames are held: paused (inside a span of ``held``) or faulted."""
+    ff = tc.get("fault_flags")
+    hold = np.zeros(len(tc["t_ns"]), bool) if ff is None else np.asarray(ff) != 0
+    if held:
+        t = tc["t_ns"].astype(np.int64)
+        for t0, t1 in held:
+            hold |= (t >= t0) & (t < t1)
+    return hold
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    """The length of the longest run of True in ``mask``."""
+    if not mask.any():
+        return 0
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return int((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max())
 
 
 #: the longest gap [s] in a trial's frames that :func:`analyze_trials` bridges (the loop skips a
@@ -573,13 +627,16 @@ def _uniform_trial(
 def _columns(frames) -> dict[str, np.ndarray]:
     """Structured frames or a flat DataFrame -> arrays per field used here."""
     if isinstance(frames, np.ndarray) and frames.dtype.names:
-        return {n: np.asarray(frames[n]) for n in _FIELDS}
+        names = frames.dtype.names
+        return {n: np.asarray(frames[n]) for n in (*_FIELDS, *_OPTIONAL) if n in names}
     from rehabdata.schema import FIELD_BY_NAME, _unit_token
 
     out = {}
-    for n in _FIELDS:
+    for n in (*_FIELDS, *_OPTIONAL):
         f = FIELD_BY_NAME[n]
         unit = f"_{_unit_token(f.unit)}" if f.unit else ""
+        if n in _OPTIONAL and f"{n}{unit}" not in frames:
+            continue
         if f.shape == (1,):
             out[n] = frames[f"{n}{unit}"].to_numpy()
         else:
@@ -598,6 +655,8 @@ _FIELDS = (
     "handle_force_cmd",
     "interaction_force",
 )
+#: fields used where a recording has them (frames made by hand may not)
+_OPTIONAL = ("fault_flags",)
 
 
 def patient_force_measured(meta: Mapping[str, Any]) -> bool:
@@ -617,6 +676,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
     events = session.events
     fs = float(meta.get("fs") or meta.get("rate_hz") or 0) or _fs_from(frames)
     targets, starts, succ = {}, {}, set()
+    pauses: list[tuple[int, bool]] = []
     rows = events.to_dict("records") if hasattr(events, "to_dict") else list(events or [])
     for e in rows:
         data = e.get("data") or {}
@@ -633,12 +693,23 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
                 starts[int(e["trial_index"])] = data["start"]
         elif e.get("kind") == "SUCCESS":
             succ.add(int(e["trial_index"]))
+        elif e.get("kind") in ("PAUSE", "RESUME") and e.get("t_ns") is not None:
+            pauses.append((int(e["t_ns"]), e["kind"] == "PAUSE"))
+    held, since = [], None  # the paused spans, PAUSE to RESUME (to the end if none came)
+    for t, on in sorted(pauses):
+        if on and since is None:
+            since = t
+        elif not on and since is not None:
+            held.append((since, t))
+            since = None
+    if since is not None:
+        held.append((since, math.inf))
     # a session loaded from its LeRobot dataset alone has the trials' boundaries (derived
     # events) but not their results: success unknown (NaN), not every trial failed
     known = meta.get("source") != "lerobot"
     trials = analyze_trials(
         frames, fs, targets=targets, starts=starts, successes=succ if known else None,
-        cohort=cohort, force_measured=patient_force_measured(meta),
+        cohort=cohort, force_measured=patient_force_measured(meta), held=held,
     )  # fmt: skip
     reach = [t for t in trials if t.get("kind", "reach") == "reach"]
     un = [t for t in reach if not t["assisted"]]

@@ -383,16 +383,17 @@ class Catalog:
                         "unit": UNITS.get(k, ""),
                     }
                 )
-            metrics.append(
-                {
-                    "session_id": sid,
-                    "trial_index": -1,
-                    "assisted": assisted,
-                    "name": "score",
-                    "value": _num(part["score"]),
-                    "unit": "",
-                }
-            )
+            for name in ("score", "moved_fraction"):
+                metrics.append(
+                    {
+                        "session_id": sid,
+                        "trial_index": -1,
+                        "assisted": assisted,
+                        "name": name,
+                        "value": _num(part.get(name)),
+                        "unit": "",
+                    }
+                )
         for k, v in (summ.get("split_half") or {}).items():
             for half, val in (("a", v[0]), ("b", v[1])):
                 metrics.append(

@@ -138,9 +138,10 @@ def test_a_time_without_a_zone_is_taken_as_utc():
 
 def test_rising_assistance_follows_the_help_not_the_level_number(tmp_path):
     """Through the catalog: P001 moves on from level 1 (the robot moves the hand) to level 3
-    (free movement), so the level number rises while the help falls: no alert. P002 goes from
-    level 3 to 1: the help rises, the alert fires. Each session starts with 4 unassisted
-    trials at level 0 (no help)."""
+    (free movement), so the level number rises while the help falls. P002 goes from level 3
+    to 1: the help rises. Each session starts with 4 unassisted trials at level 0 (no help).
+    The sessions' mean help is what the alert follows (it fires on 5 such sessions, below);
+    three sessions are too few for it (the exact p of a perfect ranking of 3 is 1/3)."""
     from rehabdata.analysis.demo_data import write_demo_dataset
     from rehabdata.datasets.catalog import Catalog
 
@@ -159,11 +160,76 @@ def test_rising_assistance_follows_the_help_not_the_level_number(tmp_path):
             assert n > 4 and [t["assist_level"] for t in trials[:4]] == [0] * 4
             assert {t["assist_level"] for t in trials[4:]} == {lv}
             assert s["mean_assistance"] == pytest.approx(grade * (n - 4) / n)
-        kinds = {a["kind"] for a in pg.patient_progress(cat, pid, today=today)["alerts"]}
+        prog = pg.patient_progress(cat, pid, today=today)
+        kinds = {a["kind"] for a in prog["alerts"]}
+        assert "rising_assistance" not in kinds, (pid, kinds)
+        # (the share of reaches made, stored per session: every demo trial has one)
+        assert [s["moved_fraction"] for s in prog["sessions"]] == [1.0] * 3
+        # five sessions going on as these did: the alert fires for the help that rises
+        help_ = [s["mean_assistance"] for s in sessions]
+        step = help_[-1] - help_[-2]
+        more = [dict(sessions[-1], session_id=f"X{i}") for i in range(2)]
+        for i, s in enumerate(more):
+            s["mean_assistance"] = help_[-1] + (i + 1) * step
+        out = pg.progress_from_tables(sessions + more, {}, {}, today=today)
+        kinds = {a["kind"] for a in out["alerts"]}
         assert ("rising_assistance" in kinds) is alert, (pid, kinds)
         # the level number moves the other way
         lvl = [s["mean_assist_level"] for s in sessions]
         assert (lvl[0] < lvl[-1]) is not alert
+
+
+def test_few_sessions_claim_no_significance():
+    """Spearman's p from the t approximation is 0 for a perfect ranking of 3 or 4 sessions:
+    the exact p is 1/3 and 1/12, so help rising over 3 or 4 sessions is no alert, over 5 it
+    is (p = 1/60). Two sessions give no day-to-day variability: no MDC, nothing significant
+    (the within-session error alone called 15-21 % of a stable patient's changes real)."""
+    from itertools import permutations
+
+    for n, p_exact in ((3, 1 / 3), (4, 1 / 12), (5, 1 / 60)):
+        x = np.arange(n)
+        assert pg._spearman(x, x) == pytest.approx((1.0, p_exact))
+        assert pg._spearman(x, -x) == pytest.approx((-1.0, p_exact))
+    # with ties: against a count over every ordering, by hand
+    x, y = np.arange(6), np.array([1.0, 2.0, 3.0, 3.0, 5.0, 4.0])
+    rho = pg.stats.spearmanr(x, y)[0]
+    hits = [
+        abs(pg.stats.spearmanr(x, y[list(o)])[0]) >= abs(rho) - 1e-12
+        for o in permutations(range(6))
+    ]
+    assert pg._spearman(x, y) == pytest.approx((rho, np.mean(hits)))
+    day = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    for n, fires in ((3, False), (4, False), (5, True)):
+        sessions = [
+            {"session_id": f"S{i}", "started_at": (day + dt.timedelta(days=i)).isoformat(),
+             "mean_assistance": 0.2 * i}
+            for i in range(n)
+        ]  # fmt: skip
+        out = pg.progress_from_tables(sessions, {}, {}, today=day + dt.timedelta(days=n))
+        assert ("rising_assistance" in {a["kind"] for a in out["alerts"]}) is fires, n
+    out = pg.progress_from_tables(
+        sessions[:2], {"score": [1.0, 3.0]}, {}, within_se={"score": [0.1, 0.1]},
+        today=day + dt.timedelta(days=2),
+    )  # fmt: skip
+    tr = out["trends"]["score"]
+    assert math.isnan(tr["mdc95"]) and not tr["significant"] and out["significant_changes"] == []
+    assert not [a for a in out["alerts"] if a["kind"] == "decline_beyond_mdc"]
+
+
+def test_a_session_without_reaches_raises_an_alert():
+    """No-movement trials have no score, so the session score is the median of the others (or
+    none) and showed nothing when a patient went from 16 reaches in 16 to 0."""
+    day = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    frac = [1.0, 1.0, 0.5, 0.25, math.nan, 0.0]
+    sessions = [
+        {"session_id": f"S{i}", "started_at": (day + dt.timedelta(days=i)).isoformat(),
+         "moved_fraction": f}
+        for i, f in enumerate(frac)
+    ]  # fmt: skip
+    out = pg.progress_from_tables(sessions, {}, {}, today=day + dt.timedelta(days=6))
+    got = [(a["session_id"], a["message"]) for a in out["alerts"] if a["kind"] == "no_movement"]
+    assert [g[0] for g in got] == ["S3", "S5"]
+    assert "75%" in got[0][1] and "100%" in got[1][1]
 
 
 def test_a_constant_measure_is_no_trend_and_no_warning_on_stderr():

@@ -36,6 +36,50 @@ def test_a_fragmented_reach_scores_worse_against_the_shipped_cohort():
     assert scores[0] == 0.0 < scores[1] < scores[2]
 
 
+def test_a_trial_interrupted_by_a_pause_or_a_fault_is_not_scored():
+    """A pause (PAUSE to RESUME) or a fault in a trial holds the plan's clock with the torque
+    off: a 5 s pause mid-reach read as a 5.8 s movement and a score of 175. Such a trial gets no
+    metrics and no score, and its held frames are not active time; a fault of one frame (a
+    blip, under MAX_BRIDGED_GAP_S) interrupts nothing."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from rehabdata.analysis.scores import analyze_session
+
+    fs = 250.0
+    fr, ev = reach_sim.session_frames(4, impairment=0.3, seed=12)
+
+    def run(frames, events):
+        s = SimpleNamespace(frames=frames, events=events, meta={"rate_hz": fs})
+        return analyze_session(s)
+
+    clean = run(fr, ev)["trials"]
+    held = fr.copy()
+    t1 = np.flatnonzero(held["trial_index"] == 1)
+    held["fault_flags"][t1[100:130]] = 1  # a 120 ms fault mid-reach
+    t3 = np.flatnonzero(held["trial_index"] == 3)
+    held["fault_flags"][t3[100]] = 2  # a blip
+    t2 = np.flatnonzero(held["trial_index"] == 2)
+    pause = [
+        {"t_ns": int(held["t_ns"][t2[90]]), "kind": "PAUSE", "trial_index": -1, "data": {}},
+        {"t_ns": int(held["t_ns"][t2[190]]), "kind": "RESUME", "trial_index": -1, "data": {}},
+    ]
+    got = run(held, ev + pause)
+    trials = got["trials"]
+    assert [t["interrupted"] for t in trials] == [False, True, True, False]
+    for k in (1, 2):
+        assert math.isnan(trials[k]["score"]) and trials[k]["moved"] is None
+        assert all(math.isnan(trials[k]["metrics"][n]) for n in SCORED)
+    assert trials[1]["duration_s"] == pytest.approx(clean[1]["duration_s"] - 30 / fs)
+    assert trials[2]["duration_s"] == pytest.approx(clean[2]["duration_s"] - 100 / fs)
+    for k in (0, 3):
+        assert trials[k]["score"] == pytest.approx(clean[k]["score"])
+    assert trials[3]["duration_s"] == pytest.approx(clean[3]["duration_s"] - 1 / fs)
+    un = got["summary"]["unassisted"]
+    assert un["n_interrupted"] == 2 and un["n_scored"] == 2
+
+
 def test_healthy_cohort_scores_near_zero_and_split_by_assistance():
     fr, _ = reach_sim.session_frames(16, impairment=0.0, seed=999)
     healthy = analyze_trials(fr, 250.0)
