@@ -186,6 +186,9 @@ class SessionWriter:
         self.trials += 1
         width = self._widths.pop(int(trial["trial_index"][0]), math.nan)
         if self.lerobot is not None:
+            # the archive first: what the dataset holds (fsynced at its commit) the MCAP must
+            # hold too, so its chunk with the trial's last frames and TRIAL_END is closed
+            self.mcap.flush()
             self.lerobot.add_episode(
                 trial, self.task_for(trial), width,
                 session_id=self.session_id, patient_id=self.patient_id,

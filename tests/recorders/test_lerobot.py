@@ -188,3 +188,27 @@ def test_a_crash_before_the_commit_point_leaves_the_committed_stats_and_tasks(
     # and a writer that resumes it numbers the next new task as the two-episode one would
     w = LeRobotFastWriter(crashed, fps=FPS, robot_type="fivebar", fsync=False)
     assert w.add_episode(trials[2], tasks[2]) == 2 and w.tasks[tasks[2]] == 2
+
+
+def test_a_trial_committed_to_the_dataset_is_already_whole_in_the_mcap(tmp_path):
+    """A trial goes into the LeRobot dataset (fsynced) as soon as the next one begins; its last
+    frames were still in the MCAP's open chunk (up to 0.75 s), so a crash then left the
+    dataset with more of the trial than the archive. The MCAP is flushed first now: whatever
+    the dataset holds, the MCAP holds, read here as a killed recorder leaves it (unclosed)."""
+    from rehabdata.config import Config
+    from rehabdata.recorders.mcap_reader import read_mcap
+    from rehabdata.recorders.session_writer import SessionWriter
+
+    fr, _ = synthetic_frames(n_trials=3, trial_s=1.0, rest_s=0.2)
+    w = SessionWriter(
+        tmp_path / "s1", session_id="s1", patient_id="P001", cfg=Config(), fsync=False,
+        flush_period_s=60.0,  # (no timed flush: only what the commit itself forces)
+    )  # fmt: skip
+    second = int(np.flatnonzero(fr["trial_index"] == 1)[0])
+    w.write_frames(fr[: second + 1])  # the first frame of trial 1 commits trial 0
+    assert w.lerobot.total_episodes == 1
+    got = read_mcap(tmp_path / "s1" / "session.mcap")
+    assert not got.complete
+    t0 = fr["tick"][fr["trial_index"] == 0]
+    assert np.isin(t0, got.frames["tick"]).all(), (len(t0), len(got.frames))
+    w.close()
