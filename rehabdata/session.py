@@ -44,6 +44,13 @@ def session_folder(data_dir: str | Path, patient_id: str, session_id: str) -> Pa
         raise SessionExistsError(
             f"{folder}: session exists already; recordings are never overwritten"
         )
+    # a session id names one session in the whole data folder: the catalog and an export
+    # know a session by it (another patient's session of the same id was refused there)
+    for other in sorted(Path(data_dir).glob(f"*/{session_id}")):
+        if other.is_dir():
+            raise SessionExistsError(
+                f"session id {session_id!r} is taken already, by {other}: give another"
+            )
     return folder
 
 

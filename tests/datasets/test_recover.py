@@ -358,6 +358,12 @@ def test_existing_session_refused(tmp_path):
 
     with pytest.raises(SessionExistsError):
         session_folder(tmp_path, "P001", "a")
+    # nor another patient's session of the same id: the catalog and exports know a session
+    # by its id (P002's "a" was refused as corrupt by the catalog, and by an export of both)
+    with pytest.raises(SessionExistsError, match=r"'a' is taken already, by .*P001"):
+        session_folder(tmp_path, "P002", "a")
+    assert not (tmp_path / "P002").exists()
+    assert session_folder(tmp_path, "P002", "b") == tmp_path / "P002" / "b"
 
 
 def _recorder_crash_run(tmp_path, seed, delay):
