@@ -129,7 +129,9 @@ class SensorConfig:
 class ControlConfig:
     """Control loop settings."""
 
-    rate_hz: float = spec(250.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate")
+    rate_hz: float = spec(
+        250.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate (a whole number of Hz)"
+    )
     spin_us: float = spec(
         3600.0,
         lo=0.0,
@@ -178,6 +180,9 @@ class ControlConfig:
         "7-16 % off the tick's p99 in A/B runs)",
     )
     ring_frames: int = spec(8192, lo=64, hi=1 << 22, doc="frames in the shared-memory ring")
+
+    def validate(self, where: str = "") -> None:
+        check_rate(self.rate_hz, f"{where}.rate_hz" if where else "rate_hz")
 
 
 @dataclass(frozen=True)
@@ -580,6 +585,13 @@ def build(cls: type, data: dict[str, Any], where: str = "") -> Any:
     if check is not None:
         check(where)
     return obj
+
+
+def check_rate(rate_hz: float, what: str) -> None:
+    """A control rate must be a whole number of Hz: the LeRobot dataset's fps is an integer,
+    and a rate of 333.3 Hz recorded as 333 fps put its timestamps 3.9 ms off in 4.3 s."""
+    if rate_hz != int(rate_hz):
+        raise ConfigError(f"{what} = {rate_hz:g}: must be a whole number of Hz")
 
 
 def _cross_check(cfg: Config) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from rehabdata import rt
 from rehabdata.cli import add_json, seed_arg
-from rehabdata.config import Config, load_config
+from rehabdata.config import Config, check_rate, load_config
 from rehabdata.errors import UserError
 from rehabdata.loop import (
     DEFAULT_CONTROLLER,
@@ -120,6 +120,7 @@ def with_rate(cfg: Config, rate_hz: float | None) -> Config:
         return cfg
     if not 50.0 <= rate_hz <= 2000.0:
         raise UserError(f"--rate {rate_hz:g} is out of range [50, 2000] Hz")
+    check_rate(rate_hz, "--rate")
     return dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=rate_hz))
 
 

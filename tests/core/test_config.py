@@ -118,6 +118,8 @@ def test_config_check_cli_bad_value_exits_2_with_one_line(tmp_path):
         ("[safety]\nbogus = 1\n", "safety.bogus"),
         ('[robot]\nl1 = "x"\n', "robot.l1"),
         ("[control]\nrate_hz = 1e9\n", "control.rate_hz"),
+        # (a LeRobot dataset's fps is whole: 333.3 Hz became 333 fps, timestamps drifting)
+        ("[control]\nrate_hz = 333.3\n", "control.rate_hz = 333.3: must be a whole number"),
     ],
 )
 def test_config_check_cli_unknown_key_and_wrong_type(tmp_path, body, key):
