@@ -98,8 +98,10 @@ EXCLUDED_PHASES = (int(Phase.RETURN), int(Phase.REST))
 #: edge of the healthy range.
 MIN_SD: dict[str, float] = {"path_length_ratio": 0.02, "n_speed_peaks": 0.5}
 
-#: Handle force above which the robot counts as "taking over" for the active movement index.
-ROBOT_ACTIVE_FORCE_N = 1.0
+#: Power the robot's handle force puts into the hand's motion (F . v) above which the robot
+#: counts as "taking over" for the active movement index: 0.05 N along a hand moving at
+#: 0.2 m/s, above the noise of a commanded force that holds still.
+ROBOT_ACTIVE_POWER_W = 0.01
 #: the shortest movement (onset to final offset) whose SPARC and LDLJ are given [s]
 MIN_SMOOTHNESS_S = 0.1
 #: assist levels whose trials count as unassisted: 0 (no controller) and 3 (transparent: the
@@ -179,7 +181,13 @@ def trial_metrics(
         w = m.robot_work(robot_force, vel, fs)
         out["robot_work_assisting"] = w["assisting"]
         out["robot_work_resisting"] = w["resisting"]
-        active = np.linalg.norm(robot_force, axis=1) > ROBOT_ACTIVE_FORCE_N
+        # the robot takes over where it drives the hand: where it does work on it at more
+        # than ROBOT_ACTIVE_POWER_W (F . v); a force that resists the hand (a wall, a patient
+        # ahead of the reference) is not moving it. Any force over 1 N counted as taking over
+        # read a healthy patient at level 1 as 0.09 active and a passive one as 0.42 (a light
+        # hand is moved with less than 1 N)
+        power = np.einsum("ij,ij->i", np.asarray(robot_force, float), vel)
+        active = power > ROBOT_ACTIVE_POWER_W
         out["active_movement_index"] = m.active_movement_index(pos, active)
         if patient_force is not None:
             out["assistance_fraction"] = m.assistance_fraction(robot_force, patient_force, vel, fs)

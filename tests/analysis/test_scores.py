@@ -323,3 +323,34 @@ def test_without_a_force_sensor_the_patients_force_is_unknown_not_zero(tmp_path)
     D.build(tmp_path / "data", tmp_path / "site2")
     page = next((tmp_path / "site2" / "sessions").glob("*.html")).read_text()
     assert "Patient force (N)" not in page and "no force sensor" in page
+
+
+def test_a_robot_that_resists_the_hand_is_not_taking_over():
+    """Active movement index (Colombo 2005): the share of the path covered without the robot
+    taking over. A robot pushing the hand along its path drives it; one pushing against it (a
+    patient ahead of the reference, a wall) does not: counting any force over 1 N as taking
+    over read a healthy patient at level 1 as 0.09 active and a passive one as 0.42."""
+    import numpy as np
+
+    from rehabdata.analysis.scores import trial_metrics
+
+    fs = 250.0
+    t = np.arange(int(1.5 * fs)) / fs
+    tau = np.clip((t - 0.2) / 1.0, 0.0, 1.0)
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5  # a minimum-jerk reach of 0.14 m along x
+    start, target = np.array([0.0, 0.35]), np.array([0.14, 0.35])
+    pos = start + s[:, None] * (target - start)
+    along = np.tile([3.0, 0.0], (t.size, 1))  # 3 N towards the target throughout
+    half = along.copy()
+    x = pos[:, 0] - start[0]
+    half[x > 0.07] *= -1  # resisting over the second half of the path
+
+    def ami(force):
+        out = trial_metrics(t, pos, target, start=start, fs=fs, robot_force=force)
+        return out["active_movement_index"]
+
+    assert ami(along) == pytest.approx(0.0, abs=0.01)
+    assert ami(-along) == pytest.approx(1.0, abs=0.01)
+    # by the path: the share of it covered beyond x = 0.07 m, where the robot resisted
+    assert ami(half) == pytest.approx(0.5, abs=0.02)
+    assert ami(np.zeros_like(along)) == 1.0
