@@ -20,6 +20,7 @@ Tests and the docs can feed :func:`write_site` any model of the same shape.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as dt
 import html
 import io
@@ -34,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rehabdata.config import Config, PatientConfig
+from rehabdata.config import PatientConfig
 from rehabdata.errors import UserError
 
 ASSETS = Path(__file__).with_name("dashboard_assets")
@@ -114,11 +115,28 @@ def _prescription(cat, sessions: Sequence[Mapping[str, Any]]) -> dict[str, float
     return pres
 
 
-def session_detail(session: Mapping[str, Any], cat, robot_boundary: list) -> dict[str, Any]:
+def _workspace_of(meta: Mapping[str, Any]) -> list:
+    """The outline of the workspace of the robot a session was recorded with (its manifest's
+    config: a serial arm's session got the five-bar's outline)."""
+    from rehabdata.analysis.replay import session_config, workspace_boundary
+    from rehabdata.kinematics import robot_from_config
+
+    robot = session_config(meta).robot
+    key = json.dumps(dataclasses.asdict(robot), sort_keys=True, default=str)
+    if key not in _WORKSPACES:
+        _WORKSPACES[key] = workspace_boundary(robot_from_config(robot)).round(4).tolist()
+    return _WORKSPACES[key]
+
+
+_WORKSPACES: dict[str, list] = {}  # robot config (JSON) -> its outline
+
+
+def session_detail(session: Mapping[str, Any], cat) -> dict[str, Any]:
     """The session page's data: trials, decimated hand paths and speed profiles, forces, events."""
     from rehabdata.datasets.loaders import load_session
 
     s = load_session(session["path"])
+    robot_boundary = _workspace_of(s.meta)
     fr = s.frames
     fs = _num(s.meta.get("fs")) or 250.0  # nan for a session cut off before two frames
     t_ns = fr["t_ns_ns"].to_numpy()
@@ -283,9 +301,7 @@ def collect(
     for adherence and missed-day alerts (default: now).
     """
     from rehabdata.analysis.progress import patient_progress
-    from rehabdata.analysis.replay import workspace_boundary
     from rehabdata.datasets.catalog import Catalog
-    from rehabdata.kinematics import robot_from_config
 
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
@@ -294,7 +310,6 @@ def collect(
     cat = Catalog(catalog or data_dir)
     report = cat.index(data_dir, progress=progress)
     patients_out, details = [], []
-    boundary = workspace_boundary(robot_from_config(Config().robot)).round(4).tolist()
     for p in cat.patients():
         pid = p["patient_id"]
         sessions = [s for s in cat.sessions(pid) if s["status"] != "corrupt"]
@@ -326,7 +341,7 @@ def collect(
                 }
             )
             if s["status"] in ("complete", "recovered", "interrupted"):
-                details.append(session_detail(s, cat, boundary))
+                details.append(session_detail(s, cat))
         by_id = {d["session_id"]: d for d in details}
         for row in sess_rows:
             d = by_id.get(row["session_id"], {})

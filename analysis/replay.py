@@ -539,7 +539,7 @@ class LiveView:
 # --- input adapter ------------------------------------------------------------------------------
 
 
-def _config_of(meta: Mapping[str, Any]) -> Config:
+def session_config(meta: Mapping[str, Any]) -> Config:
     """The session's config from its manifest/meta (``config`` or at least ``robot``)."""
     data = meta.get("config")
     if not isinstance(data, Mapping) and isinstance(meta.get("robot"), Mapping):
@@ -623,7 +623,7 @@ def load_replay_input(session: str | Path, source: str = "mcap") -> ReplayInput:
         c: np.ascontiguousarray(np.asarray(frames[c])) if c in frames else np.zeros(n)
         for c in schema.column_names()
     }
-    cfg = _config_of(meta)
+    cfg = session_config(meta)
     return ReplayInput(
         columns=columns,
         events=events,

@@ -349,3 +349,30 @@ def test_a_site_written_before_the_mark_is_built_again(data, tmp_path, capsys):
     res = _built(data, site, capsys)
     assert "csv/mine.csv" not in res["csv"] and (site / "csv" / "mine.csv").read_text() == "a,b\n"
     assert json.loads((site / "model.json").read_text())["format"] == D.SITE_FORMAT
+
+
+def test_each_session_shows_the_workspace_of_its_own_robot(tmp_path):
+    """A serial arm's session was drawn inside the five-bar's workspace (the default robot's),
+    whatever robot recorded it."""
+    import numpy as np
+
+    from rehabdata.analysis.replay import workspace_boundary
+    from rehabdata.config import Config, serial2r_config
+    from rehabdata.kinematics import robot_from_config
+    from rehabdata.recorders.synthetic import synthetic_frames
+    from rehabdata.session import write_session_from_frames
+
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.5, rest_s=0.2)
+    for pid, cfg in (("P001", Config()), ("P002", serial2r_config())):
+        write_session_from_frames(
+            tmp_path, pid, fr, ev, cfg, session_id=f"s{pid}", lerobot=False,
+            started_utc="2026-03-02T09:00:00Z",
+        )  # fmt: skip
+    model = D.collect(tmp_path, catalog=tmp_path / "cat.sqlite", today=None)
+    drawn = {s["session_id"]: np.array(s["workspace"]) for s in model["sessions"]}
+    for sid, cfg in (("sP001", Config()), ("sP002", serial2r_config())):
+        want = workspace_boundary(robot_from_config(cfg.robot)).round(4)
+        assert drawn[sid].shape == want.shape and np.allclose(drawn[sid], want), sid
+    assert drawn["sP001"].shape != drawn["sP002"].shape or not np.allclose(
+        drawn["sP001"], drawn["sP002"]
+    )
