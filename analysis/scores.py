@@ -701,8 +701,10 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
                 starts[int(e["trial_index"])] = data["start"]
         elif e.get("kind") == "SUCCESS":
             succ.add(int(e["trial_index"]))
-        elif e.get("kind") in ("PAUSE", "RESUME") and e.get("t_ns") is not None:
-            pauses.append((int(e["t_ns"]), e["kind"] == "PAUSE"))
+        elif e.get("kind") in ("PAUSE", "RESUME"):
+            t = _num_or_none(e.get("t_ns"))
+            if t is not None:
+                pauses.append((int(t), e["kind"] == "PAUSE"))
     held, since = [], None  # the paused spans, PAUSE to RESUME (to the end if none came)
     for t, on in sorted(pauses):
         if on and since is None:
@@ -776,6 +778,15 @@ def bootstrap_se(
         idx = rng.integers(0, x.size, (n_boot, x.size))
         out[k] = float(np.std(np.median(x[idx], axis=1), ddof=1))
     return out
+
+
+def _num_or_none(v: Any) -> float | None:
+    """A finite number from an event's field, or None (missing, NaN from a table, not one)."""
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
 
 
 def _fs_from(frames) -> float:
