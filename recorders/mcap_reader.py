@@ -172,7 +172,8 @@ def read_mcap(
     if source not in ("blocks", "json"):
         raise ValueError("source must be 'blocks' or 'json'")
     if not path.is_file():
-        raise McapFileError(f"{path}: no such MCAP file")
+        what = "not a regular file" if path.exists() else "no such MCAP file"
+        raise McapFileError(f"{path}: {what}")  # (a pipe or a device: never read, no hang)
     st = _State(source, keep_records)
     st.path = str(path)
     raw: list[tuple[str, Any]] | None = [] if keep_records else None

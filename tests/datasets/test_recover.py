@@ -498,7 +498,7 @@ def test_a_backup_copy_that_fails_leaves_no_partial_backup(tmp_path, monkeypatch
     assert (tmp_path / "session.mcap.damaged").read_bytes() == f.read_bytes()
 
 
-@pytest.mark.parametrize("what", ["manifest.json", "lerobot/meta/info.json"])
+@pytest.mark.parametrize("what", ["manifest.json", "lerobot/meta/info.json", "session.mcap"])
 @pytest.mark.parametrize("command", ["info", "recover"])
 def test_a_named_pipe_or_bad_json_in_a_session_is_one_line_not_a_hang(
     tmp_path, capsys, what, command
@@ -521,6 +521,8 @@ def test_a_named_pipe_or_bad_json_in_a_session_is_one_line_not_a_hang(
         assert "damaged" in out and "info.json" in out, out
     else:
         assert err.count("\n") == 1 and what.rsplit("/", 1)[-1] in err, err
+    if what == "session.mcap":  # (not "no such MCAP file": it is there, and is no file)
+        assert "not a regular file" in err, err
     if what.endswith("info.json") and command == "info":
         for bad in (b"{not json", b"\xff\xfe", b"[1, 2]", b"{}"):
             target.unlink()
