@@ -390,13 +390,22 @@ class BoardDriver:
     def send_torque(self, tau: Any, enable: bool = True) -> int:
         """Send joint torques [N m]; sends zero with enable off while a fault is active.
 
-        Returns the active :class:`schema.Fault` flags (0 when sent as asked).
+        Returns the active :class:`schema.Fault` flags (0 when sent as asked). Torque goes
+        out only once :meth:`zero` has succeeded: before, zero is sent with enable off and
+        BOARD_FAULT returned (the angles, so every limit, are not known yet).
         """
         f = self._update_faults(self.clock.now_ns())
         if f:
             enable = False
             t1 = t2 = 0.0
             self.blocked_commands += 1
+        elif enable and self.offsets is None:
+            # never zeroed: the angles, so every joint and workspace limit, are not known
+            # (after a reset the latched BOARD_FAULT says so; before the first zero() this)
+            enable = False
+            t1 = t2 = 0.0
+            self.blocked_commands += 1
+            f = _BOARD_FAULT
         elif enable:
             t1 = float(tau[0])
             t2 = float(tau[1])

@@ -96,6 +96,21 @@ def test_no_answer_no_device_busy() -> None:
     emu.stop()
 
 
+def test_no_torque_goes_out_before_the_board_is_zeroed() -> None:
+    """Before zero() the angles are the encoders' counts since power-on, so every joint and
+    workspace limit computed from them is wrong: a caller's torque went out as it was."""
+    emu, b = make()
+    b.open()
+    b.latest()
+    assert b.send_torque((0.4, 0.4)) == Fault.BOARD_FAULT
+    assert not emu.enable and not emu.tau.any() and b.blocked_commands == 1
+    assert b.send_torque((0.0, 0.0), enable=False) == 0  # (zero torque asks nothing)
+    b.zero()
+    assert b.send_torque((0.4, 0.4)) == 0
+    assert emu.enable and emu.tau[0] == pytest.approx(0.4)
+    emu.stop()
+
+
 def test_stale_state_commands_zero_torque() -> None:
     cfg = Config()
     emu = FirmwareEmulator(RobotSim(cfg), cfg, transport="direct")
@@ -183,11 +198,13 @@ def test_latest_returns_each_new_state_and_send_torque_reaches_the_board() -> No
     emu, b = make(transport="pty")
     b = BoardDriver(emu.url, Config())
     b.open()
+    b.zero()  # (no torque goes out before)
     emu.pause()
     master = emu.transport.master
+    zeroed = int(P.Status.ZEROED)  # (the states of a board that was zeroed)
     # States the emulator sent before it paused may still be on the wire: take them in, then
     # a state numbered just below the test's, so that "the one before" exists from i = 0.
-    os.write(master, P.encode(P.State(seq=99, board_time_us=0)))
+    os.write(master, P.encode(P.State(seq=99, board_time_us=0, status=zeroed)))
     t_end = time.monotonic() + 2.0
     while (s := b.latest()) is None or s.seq != 99:
         assert time.monotonic() < t_end, "the drained state never arrived"
@@ -196,7 +213,7 @@ def test_latest_returns_each_new_state_and_send_torque_reaches_the_board() -> No
     got = []
     sent = bytearray()
     for i in range(n):
-        os.write(master, P.encode(P.State(seq=i + 100, board_time_us=10 * i)))
+        os.write(master, P.encode(P.State(seq=i + 100, board_time_us=10 * i, status=zeroed)))
         got.append(b.latest().seq - 100)
         b.send_torque((0.1, -0.2 + i * 1e-4))
         if i % 100 == 0:  # keep the pty's buffer towards the emulator from filling
