@@ -55,8 +55,11 @@ from rehabdata.config import Config
 #: fraction of the steady-state gain (a few steps after one missed sample at 250 Hz; the slow
 #: bias row of the gain would take thousands of steps to reach 0.1 %, for no visible benefit)
 GAIN_RTOL = 1e-2
-#: after this many consecutive rejections of one measurement the filter trusts it again
-MAX_REJECTED_RUN = 5
+#: after this many consecutive rejections of one measurement (encoder, IMU) the filter trusts
+#: it again. The encoder's is 2: a glitch is one sample, while a motion the model missed (an
+#: impact, a spasm's onset) goes on, and each sample rejected is one the filter runs blind
+#: (with 5, 230 counts past a hard stop)
+MAX_REJECTED_RUN = (2, 5)
 SQRT2 = math.sqrt(2.0)
 
 
@@ -289,7 +292,11 @@ class JointKalman:
             P0 = self.ss.P_post + np.diag([(4 * n.encoder_step) ** 2, 10.0, 1000.0, 0.0])
         self.P0 = np.array(P0, dtype=float)
         self._p0 = _sym10(self.P0)
+        # the same widening without the bias' terms (indices 3, 6, 8, 9 of _sym10), for the
+        # recovery from a run of rejections: a wider bias takes minutes to narrow again
+        self._p0_motion = [0.0 if n in (3, 6, 8, 9) else v for n, v in enumerate(self._p0)]
         self._rejected_run = [0, 0]
+        self._rejected_angle = math.nan  # the last encoder angle the gate rejected
         self.theta, self.omega, self.alpha, self.bias = float(theta0), 0.0, 0.0, float(bias0)
         self._p = list(self._p0)
         self.fast = False
@@ -434,6 +441,12 @@ class JointKalman:
                         use0 = False
                     else:
                         use1 = False
+                elif not (use0 or use1):
+                    # both far from the prediction: the motion left the model (an impact at a
+                    # hard stop, a spasm's onset), not both sensors at once. The encoder, which
+                    # neither drifts nor saturates, is taken: dropping both left the filter to
+                    # extrapolate blind, 0.03 rad past a stop
+                    use0 = True
         elif have0 or have1:
             nis = y0 * y0 / s00 if have0 else y1 * y1 / s11
             if nis > self.gate1:
@@ -448,15 +461,25 @@ class JointKalman:
                 else:
                     st.rejected_accel += 1
                 self._rejected_run[i] += 1
-                if self._rejected_run[i] >= MAX_REJECTED_RUN:
-                    # the model, not the sensor, is wrong: widen the covariance and take it
+                if self._rejected_run[i] >= MAX_REJECTED_RUN[i]:
+                    # the model, not the sensor, is wrong: widen the covariance of the motion
+                    # (not the bias') and take the sensor
                     st.recoveries += 1
-                    p = [a + b for a, b in zip(p, self._p0, strict=True)]
+                    p = [a + b for a, b in zip(p, self._p0_motion, strict=True)]
                     if i == 0:
-                        x0 = angle
+                        # start the motion again from the encoder: the angle it reads, the
+                        # velocity of its last two readings, no acceleration. Only the angle
+                        # taken left the velocity as wrong as it was (the innovation then
+                        # zero), and a velocity 86 rad/s off stayed so for good
+                        prev = self._rejected_angle
+                        if prev - prev == 0.0 and dt > 0.0:
+                            x1 = (angle - prev) / dt
+                        x0, x2 = angle, 0.0
                     use[i] = True
                     recovered = True
                     self._rejected_run[i] = 0
+                elif i == 0:
+                    self._rejected_angle = angle
             else:
                 self._rejected_run[i] = 0
         use0, use1 = use
@@ -464,8 +487,9 @@ class JointKalman:
         # ---- update
         k = None  # the 4 x 2 gain of a joint update (row by row), for the return to the fast path
         if kf is None:
-            if recovered:  # the innovation again, from the widened prior
+            if recovered:  # the innovation again, from the widened (and restarted) prior
                 y0 = angle - x0
+                y1 = accel - (r * x2 + x3)
                 s00 = p[0] + self._r00
                 s01 = r * p[2] + p[3]
                 s11 = r * r * p[7] + 2.0 * r * p[8] + p[9] + self._r11
@@ -516,6 +540,21 @@ class JointKalman:
             ss_k, tol = self._ss_k, self._ss_k_tol
             if all(abs(k[i] - ss_k[i]) <= tol[i] for i in range(8)):
                 self._full = False
+
+
+#: the most the joint angles may change over the rest window, in encoder counts, for the
+#: robot to count as still (quantisation and a little tremor)
+REST_STILL_COUNTS = 4
+
+
+def rest_still(angles: np.ndarray, encoder_step: float) -> bool:
+    """Whether the joint angles of the rest window (rows of samples) stood still: each
+    joint's range within :data:`REST_STILL_COUNTS` encoder counts (NaN samples ignored)."""
+    a = np.asarray(angles, dtype=float)
+    a = a[np.all(np.isfinite(a), axis=1)]
+    if not len(a):
+        return True
+    return bool(np.all(np.ptp(a, axis=0) <= REST_STILL_COUNTS * encoder_step))
 
 
 def rest_bias(tangential_accel: np.ndarray) -> float:
@@ -603,14 +642,17 @@ class JointEstimator:
         self.joints[1].reset(b1, bias[1])
         self._publish()
 
-    def settle(self, bias: tuple[float, float]) -> None:
-        """End of the rest window: the robot stood still, so velocity and acceleration are
-        zero, and the accelerometer biases are ``bias`` (:func:`rest_bias`). The angles and
-        the covariances are kept: the filters converged during the window, and a
-        :meth:`reset` would widen them again and run the full filter for another 20 steps."""
-        for j, b in zip(self.joints, bias, strict=True):
-            j.omega = j.alpha = 0.0
-            j.bias = float(b)
+    def settle(self, bias: tuple[float, float], still: bool = True) -> None:
+        """End of the rest window. If the robot stood still (``still``, :func:`rest_still`),
+        velocity and acceleration are zero and the accelerometer biases are ``bias``
+        (:func:`rest_bias`); if it moved (a patient's hand, an arm falling at zero torque),
+        neither holds, and the filters keep their own estimates. The angles and the
+        covariances are kept: the filters converged during the window, and a :meth:`reset`
+        would widen them again and run the full filter for another 20 steps."""
+        if still:
+            for j, b in zip(self.joints, bias, strict=True):
+                j.omega = j.alpha = 0.0
+                j.bias = float(b)
         self._publish()
 
     def step(self, dt: float, angle1: float, angle2: float, tan1: float, tan2: float) -> None:

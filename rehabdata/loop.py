@@ -67,7 +67,7 @@ import numpy as np
 from rehabdata import rt
 from rehabdata.config import Config
 from rehabdata.errors import RehabError
-from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias
+from rehabdata.estimation import HandleKinematics, JointEstimator, rest_bias, rest_still
 from rehabdata.phaselock import PhaseLock
 from rehabdata.ring import (
     ESTOP,
@@ -604,7 +604,9 @@ class ControlLoop:
         self.rt_report: rt.RtReport | None = None
         self._stop_reason = ""
         self.axis = cfg.estimator.imu_axis
-        self.accel_range = cfg.sensors.accel_range
+        # a saturated reading is the full scale as float32 on the wire, which may round below
+        # the configured float (156.9 arrives as 156.89999): 1 ppm under it is saturated too
+        self.accel_range = float(np.float32(cfg.sensors.accel_range)) * (1.0 - 1e-6)
         self.max_tau = cfg.robot.motor_torque_max * cfg.robot.gear_ratio
         self.phase_lock = cfg.control.phase_lock
         #: run the warming pass (TickWarmer) in wall-clock time; a ``warm`` command sets it
@@ -811,7 +813,9 @@ class ControlLoop:
         fr[f_tp] = fr[f_tp + 1] = math.nan  # no target yet
         fr[f_trial] = -1
         push_values = ring.push_values
-        rest = np.full((rest_ticks, 2), np.nan)
+        # the rest window's tangential readings, as the filters take them (gravity off on
+        # the vertical mount), and the joint angles, which tell whether the robot stood still
+        rest = np.full((rest_ticks, 4), np.nan)
         tau = np.zeros(2)
         q1 = q2 = w1 = w2 = al1 = al2 = 0.0  # the joint estimate of the tick, as floats
         publish = state.publish
@@ -1042,7 +1046,8 @@ class ControlLoop:
                     if warmer is not None:
                         warmer.take(dt, a1, a2, tan1, tan2)
                 if tick < rest_ticks:
-                    rest[tick, 0], rest[tick, 1] = tan1, tan2
+                    _, _, c1, c2 = est.compensate(a1, a2, tan1, tan2)
+                    rest[tick] = c1, c2, a1, a2
                 last_seq, last_btime = s.seq, bt
                 last_sample_ns = t_ns  # (the tick's time: virtual in virtual time)
                 if lock is not None and timed:  # (read at the tick: decoded after the wake-up)
@@ -1093,11 +1098,15 @@ class ControlLoop:
                 if tick == rest_ticks:
                     b1 = rest_bias(rest[:, 0])
                     b2 = rest_bias(rest[:, 1])
-                    est.settle((b1, b2))
+                    still = rest_still(rest[:, 2:], est.noise.encoder_step)
+                    est.settle((b1, b2), still)
                     self._phase(LoopPhase.RAMP)
-                    self._event(EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2])
+                    self._event(
+                        EventKind.NOTE, "zeroed; torque ramps in", accel_bias=[b1, b2],
+                        still=still,
+                    )  # fmt: skip
                     if warmer is not None:
-                        warmer.follow("settle", (b1, b2))
+                        warmer.follow("settle", (b1, b2), still)
                 try:
                     out = controller.step(state, state.dt)
                 except Exception as e:

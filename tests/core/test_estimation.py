@@ -416,3 +416,62 @@ def test_the_float_engine_equals_filterpy_on_a_rough_sequence():
 def test_an_unknown_engine_is_refused():
     with pytest.raises(ValueError, match="unknown Kalman engine 'numba'"):
         JointKalman(_noise(), DT, engine="numba")
+
+
+@each_engine
+def test_a_velocity_gone_wrong_is_put_right_by_the_recovery(engine):
+    """A run of rejected encoder samples means the model is wrong: the recovery restarts the
+    motion from the encoder. It took only the angle, so the innovation was zero and the
+    velocity stayed as wrong as it was: 86 rad/s off on a still joint, for good (the gate then
+    rejected every sample but each fifth)."""
+    n = _noise()
+    rng = np.random.default_rng(3)
+    for off in (0.5, 10.0, 86.0):
+        k = JointKalman(n, DT, engine=engine)
+        k.start_steady([0.0, off, 0.0, 0.0])  # the joint stands still at 0
+        w = []
+        for _ in range(250):
+            k.step(DT, 0.0, rng.normal(0.0, n.accel_noise))
+            w.append(k.omega)
+        assert max(abs(v) for v in w[25:]) < 0.01, (off, w[:8])
+        assert k.stats.recoveries == 1 and k.stats.rejected_angle == 2
+
+
+def test_a_recovery_widens_the_motion_not_the_bias():
+    """The recovery widened the bias' variance too (doubled it): the slow bias row of the gain
+    then took about two minutes to come back to the fixed gain, all of it on the full filter."""
+    n = _noise()
+    _, _, _, _, enc, acc = _trajectory(6000, DT, 0.01, n, seed=9)
+    k = JointKalman(n, DT, theta0=enc[0])
+    for i in range(1, 1500):
+        k.step(DT, enc[i], acc[i])
+    assert k.fast
+    bias_var = k.P[3, 3]
+    for i in range(1500, 1505):  # five outliers in a row: the recovery
+        k.step(DT, enc[i] + 300 * n.encoder_step, acc[i])
+    assert k.stats.recoveries >= 1
+    assert k.P[3, 3] == pytest.approx(bias_var, rel=0.05)
+    back = next(i for i in range(1505, 6000) if (k.step(DT, enc[i], acc[i]), k.fast)[1])
+    assert back - 1505 < 100, back
+
+
+def test_an_impact_that_both_sensors_see_is_taken_from_the_encoder():
+    """A joint at 1 rad/s stopped dead between two samples (a hard stop): the encoder and the
+    IMU (a deceleration far outside the model) both failed the gate, both were dropped, and the
+    filter ran on blind past the stop (230 counts). The encoder, which cannot drift, is taken
+    when both fail, and trusted again after two rejections in a row, not five."""
+    n = _noise()
+    q = n.encoder_step
+    k = JointKalman(n, DT)
+    k.start_steady([0.0, 1.0, 0.0, 0.0])
+    th, err = 0.0, []
+    for i in range(1, 60):
+        stop = i == 30
+        th = th if i > 30 else th + DT  # 1 rad/s, then at rest from sample 30 on
+        acc = n.imu_radius * (-1.0 / DT if stop else 0.0)  # what the IMU sees of the stop
+        k.step(DT, round(th / q) * q, acc)
+        if i >= 30:
+            err.append(abs(k.theta - th) / q)
+    assert k.stats.gated >= 1
+    assert max(err) < 60, [round(e, 1) for e in err[:8]]  # counts past the stop: one sample
+    assert max(err[2:]) < 2 and abs(k.omega) < 0.05, [round(e, 1) for e in err[:8]]

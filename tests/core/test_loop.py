@@ -818,3 +818,41 @@ def test_a_fault_in_a_trial_is_an_event_of_that_trial():
         (at,) = np.flatnonzero(frames["tick"] == e["tick"])
         assert frames["trial_index"][at] >= 0  # (4 s in: inside a trial)
         assert e["trial_index"] == frames["trial_index"][at], e
+
+
+def test_a_saturated_imu_is_no_reading_whatever_the_full_scale():
+    """The loop takes a reading at the accelerometer's full scale for none (NaN). The wire
+    carries float32: a full scale of 156.9 m/s^2 arrives as 156.89999, which the compare with
+    the float 156.9 let through as a reading; the gate then took it after a run of rejections
+    and the joint velocity of a robot at rest read 86 rad/s."""
+    import dataclasses
+
+    from rehabdata.commands.run import run_sim
+
+    base = Config()
+    for full_scale in (16 * 9.80665, 156.9):
+        cfg = dataclasses.replace(
+            base, sensors=dataclasses.replace(base.sensors, accel_range=full_scale)
+        )
+        frames, _, _ = run_sim(cfg, 2.0, virtual=True, faults="imu_saturation@1.0:0.2")
+        qd = frames["joint_velocity"]
+        assert np.abs(qd[50:]).max() < 0.05, (full_scale, np.abs(qd[50:]).max())
+
+
+def test_the_rest_window_on_the_vertical_arm_takes_gravity_out_and_sees_it_move():
+    """The serial arm mounted vertically sags at zero torque during the rest window. Its
+    readings were stored with gravity in them (a bias 5-8 m/s^2 off) and the end of the window
+    set the velocity to zero while the arm fell: at rest afterwards the joint velocity still
+    read -0.14 rad/s. Now the readings are stored as the filters take them, and a window in
+    which the joints moved keeps the filters' own estimates (said in the NOTE event)."""
+    from rehabdata.commands.run import run_sim
+    from rehabdata.config import serial2r_config
+
+    frames, events, _ = run_sim(serial2r_config("vertical"), 3.0, virtual=True)
+    (note,) = [e for e in events if e["message"].startswith("zeroed; torque ramps in")]
+    assert note["data"]["still"] is False
+    assert np.abs(frames["accel_bias"][-1]).max() < 0.5, frames["accel_bias"][-1]
+    assert np.abs(frames["joint_velocity"][-100:]).max() < 0.02
+    frames, events, _ = run_sim(Config(), 1.0, virtual=True)  # the five-bar rests still
+    (note,) = [e for e in events if e["message"].startswith("zeroed; torque ramps in")]
+    assert note["data"]["still"] is True
