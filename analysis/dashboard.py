@@ -20,12 +20,10 @@ Tests and the docs can feed :func:`write_site` any model of the same shape.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import datetime as dt
 import html
 import io
 import json
-import math
 import os
 import re
 import shutil
@@ -35,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from rehabdata.analysis.metrics import finite_or_none
 from rehabdata.config import PatientConfig
 from rehabdata.errors import UserError
 
@@ -79,12 +78,7 @@ class DashboardError(UserError):
 # --- input side: catalog, progress, loaders -> model ---------------------------------------------
 
 
-def _num(x: Any) -> float | None:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
+_num = finite_or_none  # (a stored value: a finite float or None)
 
 
 def _date(ts: str | None) -> str:
@@ -121,14 +115,20 @@ def _workspace_of(meta: Mapping[str, Any]) -> list:
     from rehabdata.analysis.replay import session_config, workspace_boundary
     from rehabdata.kinematics import robot_from_config
 
-    robot = session_config(meta).robot
-    key = json.dumps(dataclasses.asdict(robot), sort_keys=True, default=str)
+    cfg = meta.get("config")
+    # (the manifest's robot table as the key: parsing a whole config costs 5 ms a session)
+    key = json.dumps(
+        [cfg.get("robot") if isinstance(cfg, Mapping) else None, meta.get("robot"),
+         meta.get("robot_type")],
+        sort_keys=True, default=str,
+    )  # fmt: skip
     if key not in _WORKSPACES:
-        _WORKSPACES[key] = workspace_boundary(robot_from_config(robot)).round(4).tolist()
+        robot = robot_from_config(session_config(meta).robot)
+        _WORKSPACES[key] = workspace_boundary(robot).round(4).tolist()
     return _WORKSPACES[key]
 
 
-_WORKSPACES: dict[str, list] = {}  # robot config (JSON) -> its outline
+_WORKSPACES: dict[str, list] = {}  # what a session says of its robot (JSON) -> the outline
 
 
 def session_detail(session: Mapping[str, Any], cat) -> dict[str, Any]:

@@ -34,6 +34,16 @@ class MetricError(UserError, ValueError):
     """A metric was asked of an input it cannot be computed from (empty, too short, bad fs)."""
 
 
+def finite_or_none(x) -> float | None:
+    """``x`` as a float if it is a finite number, else None (missing, NaN, not a number): how
+    a stored or loaded value enters a table or a JSON model."""
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
 def filter_description(fc: float = FILTER_FC, order: int = FILTER_ORDER) -> str:
     """Plain description of the position filter, recorded with every analysis."""
     return f"Butterworth low-pass order {order}, fc {fc:g} Hz, zero-phase (scipy filtfilt)"

@@ -39,13 +39,14 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from rehabdata.analysis.metrics import finite_or_none
 from rehabdata.analysis.scores import SCORED
 from rehabdata.config import PatientConfig
 from rehabdata.recorders.manifest import as_utc, parse_utc
 
 MDC_Z = 1.96
-#: a session in which the hand made a reach in fewer of its unassisted point-to-point trials
-#: than this gets a ``no_movement`` alert (such trials have no score: the session's score is
+#: a session in which the hand made a reach in this share of its unassisted point-to-point
+#: trials or fewer gets a ``no_movement`` alert (such trials have no score: the session's score is
 #: the median of the others, or none, and would hide that the patient could not reach)
 NO_MOVEMENT_FRACTION = 0.5
 TREND_METRICS = (*SCORED, "score")
@@ -57,7 +58,7 @@ WORSE = {**{k: s for k, (_, s) in SCORED.items()}, "score": +1}
 EXACT_SPEARMAN_N = 7
 
 
-def _spearman(x, y) -> tuple[float, float]:
+def _spearman(x, y, p_value: bool = True) -> tuple[float, float]:
     """Spearman's rho and its two-sided p-value; NaN for a constant series (no trend to rank),
     without scipy's ConstantInputWarning on stderr (the figures say it: NaN, no trend).
 
@@ -70,7 +71,7 @@ def _spearman(x, y) -> tuple[float, float]:
         r = stats.spearmanr(x, y)
     rho, p = float(r[0]), float(r[1])
     n = len(x)
-    if math.isfinite(rho) and n <= EXACT_SPEARMAN_N:
+    if p_value and math.isfinite(rho) and n <= EXACT_SPEARMAN_N:  # (else scipy's, or unused)
         rx = stats.rankdata(x) - (n + 1) / 2
         ry = stats.rankdata(y) - (n + 1) / 2
         den = math.sqrt(float(rx @ rx) * float(ry @ ry))
@@ -94,7 +95,7 @@ def theil_sen(y) -> tuple[float, float]:
     if ok.sum() < 3:
         return float("nan"), float("nan")
     slope = stats.theilslopes(y[ok], x[ok])[0]
-    return float(slope), _spearman(x[ok], y[ok])[0]
+    return float(slope), _spearman(x[ok], y[ok], p_value=False)[0]
 
 
 def sem_split_half(a, b) -> float:
@@ -161,7 +162,8 @@ def sem_test_retest(values, within_se=None, halves=None, method: str = "mssd") -
 def successive_df(n_sessions: int) -> float:
     """Equivalent chi-square degrees of freedom of the MSSD variance estimate from n sessions:
     nu = 2 (n - 1)^2 / (3 n - 4) (from Var(sum d^2) = (12 n - 16) sigma^4 for independent
-    normal session values); inf below 3 sessions (no day-to-day estimate: z = 1.96)."""
+    normal session values); inf below 3 sessions (no day-to-day estimate: there
+    :func:`session_mdc` gives no MDC)."""
     n = int(n_sessions)
     return 2.0 * (n - 1) ** 2 / (3 * n - 4) if n >= 3 else math.inf
 
@@ -207,14 +209,6 @@ def significant_pairs(values, mdc: float) -> tuple[int, int]:
         return 0, 0
     d = np.abs(v[:, None] - v[None, :])[np.triu_indices(v.size, 1)]
     return int(np.sum(d > mdc)), int(d.size)
-
-
-def _float(v: Any) -> float:
-    """A catalog value as a float (None, a missing one: nan)."""
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return float("nan")
 
 
 def _parse(ts: str | None) -> _dt.datetime | None:
@@ -335,7 +329,7 @@ def progress_from_tables(
             )
     for s in sessions:
         mf = s.get("moved_fraction")
-        if mf is not None and math.isfinite(mf) and mf < NO_MOVEMENT_FRACTION:
+        if mf is not None and math.isfinite(mf) and mf <= NO_MOVEMENT_FRACTION:
             alerts.append(
                 {
                     "kind": "no_movement",
@@ -383,7 +377,9 @@ def patient_progress(
     ses: dict[str, list[float]] = {}
     moved = df[(df["name"] == "moved_fraction") & (df["trial_index"] == -1)]
     moved_of = {sid: v for sid, v in zip(moved["session_id"], moved["value"], strict=True)}
-    sessions = [dict(s, moved_fraction=_float(moved_of.get(s["session_id"]))) for s in sessions]
+    sessions = [
+        dict(s, moved_fraction=finite_or_none(moved_of.get(s["session_id"]))) for s in sessions
+    ]
     for k in TREND_METRICS:
         sub = df[df["name"] == k]
         v = np.full(n, np.nan)

@@ -547,8 +547,13 @@ def session_config(meta: Mapping[str, Any]) -> Config:
     if isinstance(data, Mapping):
         try:
             return config_from_dict(dict(data))
-        except UserError:
-            pass
+        except UserError:  # (one a newer version refuses: a rate of 333.3 Hz, say)
+            robot = data.get("robot")
+            if isinstance(robot, Mapping):
+                try:
+                    return config_from_dict({"robot": dict(robot)})
+                except UserError:
+                    pass
     if meta.get("robot_type") == "serial2r":  # (a dataset without its session folder)
         from rehabdata.config import serial2r_config
 

@@ -349,7 +349,8 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
 
 def summarise_exercises(trials: list[dict[str, Any]]) -> dict[str, Any]:
     """Per exercise and assistance class (``"<exercise> unassisted"`` / ``"... assisted"``):
-    number of trials, kind and the median of each metric (all trials, scored or not)."""
+    number of trials, kind and the session value of each metric, as :func:`summarise` (all
+    trials, scored or not)."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for t in trials:
         key = f"{t.get('exercise', 'none')} {'assisted' if t['assisted'] else 'unassisted'}"
@@ -584,10 +585,10 @@ def _held_frames(tc: dict[str, np.ndarray], held: list[tuple[float, float]] | No
 
 def _longest_run(mask: np.ndarray) -> int:
     """The length of the longest run of True in ``mask``."""
-    if not mask.any():
-        return 0
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return int((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max())
+    from rehabdata.analysis.segmentation import _runs_below
+
+    starts, ends = _runs_below(mask)
+    return int((ends - starts).max()) if starts.size else 0
 
 
 #: the longest gap [s] in a trial's frames that :func:`analyze_trials` bridges (the loop skips a
@@ -702,7 +703,7 @@ def analyze_session(session, *, cohort=None, prescription: PatientConfig | None 
         elif e.get("kind") == "SUCCESS":
             succ.add(int(e["trial_index"]))
         elif e.get("kind") in ("PAUSE", "RESUME"):
-            t = _num_or_none(e.get("t_ns"))
+            t = m.finite_or_none(e.get("t_ns"))  # (None: missing, NaN from a table)
             if t is not None:
                 pauses.append((int(t), e["kind"] == "PAUSE"))
     held, since = [], None  # the paused spans, PAUSE to RESUME (to the end if none came)
@@ -778,15 +779,6 @@ def bootstrap_se(
         idx = rng.integers(0, x.size, (n_boot, x.size))
         out[k] = float(np.std(np.median(x[idx], axis=1), ddof=1))
     return out
-
-
-def _num_or_none(v: Any) -> float | None:
-    """A finite number from an event's field, or None (missing, NaN from a table, not one)."""
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
 
 
 def _fs_from(frames) -> float:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from sqlalchemy import (
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 
+from rehabdata.analysis.metrics import finite_or_none
 from rehabdata.errors import UserError
 
 CATALOG_FILE = "catalog.sqlite"
@@ -134,16 +134,19 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
-def _num(x: Any) -> float | None:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
+_num = finite_or_none  # (a stored value: a finite float or None)
+
+
+#: the version of what the analysis computes and stores (rehabdata.analysis.scores): part of
+#: every session's fingerprint, so a catalog made by an older analysis analyses its sessions
+#: again at the next index instead of keeping old scores beside new ones. Raise it whenever a
+#: stored figure changes meaning (2: the speed-peak count scored, interrupted trials, the
+#: success rate, moved_fraction)
+ANALYSIS_VERSION = 2
 
 
 def _fingerprint(folder: Path) -> str:
-    parts = []
+    parts = [f"analysis:{ANALYSIS_VERSION}"]
     for name in ("manifest.json", "session.mcap", "lerobot/meta/info.json"):
         p = folder / name
         if p.exists():

@@ -15,6 +15,7 @@ import os
 import select
 import socket
 import time
+import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
@@ -45,9 +46,13 @@ def register_url(url: str, opener: Callable[[], Any] | None) -> None:
 
 def _check_socket_url(url: str) -> None:
     """A ``socket://HOST:PORT`` address pyserial can open (its own message for a bad port is
-    a fragment of its format string)."""
-    host, sep, port = url[len("socket://") :].split("?", 1)[0].rpartition(":")
-    if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+    a fragment of its format string); read as pyserial reads it, with ``urlsplit``."""
+    parts = urllib.parse.urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:  # (not a number, or out of range)
+        port = None
+    if not (parts.hostname and port):
         raise UserError(
             f"bad address {url}: expected socket://HOST:PORT, PORT a number from 1 to 65535"
         )
@@ -321,11 +326,13 @@ class SerialLink:
         A frame only partly written is not sent (False, counted in ``write_drops``): its
         start is on the wire without its delimiter, so the next frame goes out behind a lone
         delimiter, which ends the torn one as a bad frame for the board to drop instead of
-        joining it to the next and losing both.
+        joining it to the next and losing both. A frame that lacks only its delimiter is sent
+        (that leading delimiter completes it).
         """
         lead = 1 if self._torn else 0
         if lead:
             data = P.DELIMITER + data
+        torn = False  # (after this write)
         fd = self._fd
         if fd is not None:
             try:
@@ -336,7 +343,11 @@ class SerialLink:
             except OSError as e:
                 self._lost(f"write failed: {e}")
                 return False
-            if n != len(data):  # torn unless nothing of this frame went out
+            if n == len(data) - 1:
+                # all but the delimiter: the next frame's leading one ends it, and the board
+                # takes it then (one frame late, but whole)
+                torn = True
+            elif n != len(data):  # torn unless nothing of this frame went out
                 self._torn = n != lead
                 self.stats.write_drops += 1
                 return False
@@ -353,7 +364,7 @@ class SerialLink:
             except (serial.SerialException, OSError) as e:
                 self._lost(f"write failed: {e}")
                 return False
-        self._torn = False
+        self._torn = torn
         self.stats.bytes_out += len(data)
         self.stats.frames_out += 1
         return True

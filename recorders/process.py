@@ -48,6 +48,15 @@ def drain_once(
     for ev in events:
         writer.write_event(ev)
     frames = shm.frames.read(DRAIN_MAX)
+    if len(frames):
+        # the loop puts a tick's events into their ring before its frame: those of the frames
+        # just read that came after the first look go in before the frames too (a TRIAL_END
+        # would otherwise miss the flush that precedes its trial's commit to the dataset)
+        late = shm.events.pop_json()
+        for ev in late:
+            writer.write_event(ev)
+        if late:
+            events = events + late
     if tap is not None:
         tap(events, frames)
     if len(frames):

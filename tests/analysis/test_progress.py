@@ -220,7 +220,7 @@ def test_a_session_without_reaches_raises_an_alert():
     """No-movement trials have no score, so the session score is the median of the others (or
     none) and showed nothing when a patient went from 16 reaches in 16 to 0."""
     day = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
-    frac = [1.0, 1.0, 0.5, 0.25, math.nan, 0.0]
+    frac = [1.0, 1.0, 0.75, 0.5, math.nan, 0.0]
     sessions = [
         {"session_id": f"S{i}", "started_at": (day + dt.timedelta(days=i)).isoformat(),
          "moved_fraction": f}
@@ -228,8 +228,8 @@ def test_a_session_without_reaches_raises_an_alert():
     ]  # fmt: skip
     out = pg.progress_from_tables(sessions, {}, {}, today=day + dt.timedelta(days=6))
     got = [(a["session_id"], a["message"]) for a in out["alerts"] if a["kind"] == "no_movement"]
-    assert [g[0] for g in got] == ["S3", "S5"]
-    assert "75%" in got[0][1] and "100%" in got[1][1]
+    assert [g[0] for g in got] == ["S3", "S5"]  # (half the reaches or fewer)
+    assert "50%" in got[0][1] and "100%" in got[1][1]
 
 
 def test_a_constant_measure_is_no_trend_and_no_warning_on_stderr():

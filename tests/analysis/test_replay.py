@@ -345,3 +345,15 @@ def test_a_serial_arms_dataset_without_its_session_folder_replays_as_the_serial_
     pts = np.array([s[0] for s in strips])
     assert pts.shape[1] == 3  # base, elbow, hand
     np.testing.assert_allclose(np.linalg.norm(pts[:, 1] - pts[:, 0], axis=1), 0.2, atol=1e-6)
+
+
+def test_a_session_whose_config_a_newer_version_refuses_keeps_its_robot():
+    """A serial arm recorded at 333.3 Hz (allowed then, refused now: a LeRobot fps is whole)
+    was replayed and drawn as the default five-bar: its config no longer parsed."""
+    from rehabdata.analysis.replay import session_config
+    from rehabdata.config import serial2r_config
+
+    cfg = serial2r_config().to_dict()
+    cfg["control"]["rate_hz"] = 333.3
+    assert session_config({"config": cfg}).robot.model == "serial2r"
+    assert session_config({"config": {"control": {"rate_hz": 333.3}}}).robot.model == "fivebar"

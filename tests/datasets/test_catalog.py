@@ -53,6 +53,23 @@ def test_index_is_incremental_idempotent_and_survives_corrupt(tmp_path):
     assert [t["trial_index"] for t in trials] == list(range(8))
 
 
+def test_a_newer_analysis_analyses_every_session_again(tmp_path, monkeypatch):
+    """A catalog indexed by an older analysis kept its sessions' old figures for good (only
+    a changed file made a session be analysed again): old scores stood beside new ones in a
+    patient's trend, and what the new analysis adds (moved_fraction) never came."""
+    from rehabdata.datasets import catalog as C
+
+    for i in range(2):
+        _write(tmp_path, "P001", i)
+    cat = Catalog(tmp_path)
+    assert len(cat.index(tmp_path)["indexed"]) == 2
+    assert cat.index(tmp_path)["unchanged"] == 2
+    monkeypatch.setattr(C, "ANALYSIS_VERSION", C.ANALYSIS_VERSION + 1)
+    r = cat.index(tmp_path)
+    assert len(r["indexed"]) == 2 and r["unchanged"] == 0
+    assert cat.index(tmp_path)["unchanged"] == 2
+
+
 def test_queries_and_notes(tmp_path):
     _write(tmp_path, "P001", 0)
     _write(tmp_path, "P003", 1)

@@ -138,11 +138,21 @@ def test_no_device_names_the_port(tmp_path) -> None:
     assert str(e.value).count(f"127.0.0.1:{port}") == 1, e.value  # (said once, not twice)
 
 
-@pytest.mark.parametrize("addr", ["127.0.0.1:99999", "127.0.0.1:x", ":5", "127.0.0.1", "h:0"])
+@pytest.mark.parametrize(
+    "addr", ["127.0.0.1:99999", "127.0.0.1:x", ":5", "127.0.0.1", "h:0", "h:-1"]
+)
 def test_a_bad_socket_address_says_what_is_wrong(addr: str) -> None:
     """(pyserial's own message for these was a piece of its format string)"""
     with pytest.raises(UserError, match=r"expected socket://HOST:PORT, PORT a number from 1"):
         SerialLink(f"socket://{addr}").open()
+
+
+def test_a_socket_address_with_a_slash_or_options_is_taken() -> None:
+    """(as pyserial takes it: socket://HOST:PORT/ and ?logging=... are good addresses)"""
+    from rehabdata.drivers.link import _check_socket_url
+
+    for url in ("socket://127.0.0.1:5/", "socket://localhost:5?logging=debug", "socket://[::1]:5"):
+        _check_socket_url(url)
 
 
 def test_busy_port_names_the_port() -> None:
@@ -338,3 +348,32 @@ def test_a_frame_written_in_part_is_not_sent_and_does_not_spoil_the_next(monkeyp
     dec = P.FrameDecoder()
     assert [c.seq for c in dec.feed(got)] == [2, 3]
     assert dec.n_bad == 1  # the torn start, ended by the delimiter
+
+
+def test_a_frame_that_lacks_only_its_delimiter_is_sent(monkeypatch) -> None:
+    """The next frame's leading delimiter completes it: the board takes it, so it was sent."""
+    m, s = os.openpty()
+    tty.setraw(m)
+    link = SerialLink(os.ttyname(s))
+    link.open()
+    real_write = os.write
+    cut = {"n": 1}
+
+    def write(fd: int, data: bytes) -> int:
+        if fd == link._fd and cut["n"]:
+            cut["n"] -= 1
+            return real_write(fd, data[:-1])
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    try:
+        sent = [link.send(P.TorqueCommand(i, 1, 0.1, -0.2)) for i in (1, 2)]
+        time.sleep(0.05)
+        got = os.read(m, 4096)
+    finally:
+        link.close()
+        os.close(m)
+        os.close(s)
+    dec = P.FrameDecoder()
+    assert sent == [True, True] and link.stats.write_drops == 0
+    assert [c.seq for c in dec.feed(got)] == [1, 2] and dec.n_bad == 0

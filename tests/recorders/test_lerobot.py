@@ -212,3 +212,27 @@ def test_a_trial_committed_to_the_dataset_is_already_whole_in_the_mcap(tmp_path)
     t0 = fr["tick"][fr["trial_index"] == 0]
     assert np.isin(t0, got.frames["tick"]).all(), (len(t0), len(got.frames))
     w.close()
+
+
+def test_events_that_come_while_frames_are_read_go_in_before_those_frames():
+    """The loop pushes a tick's events, then its frame; the recorder reads events, then
+    frames. A tick that fell between the two reads had its frame written (and its trial
+    committed to the dataset, after a flush of the MCAP) before its TRIAL_END event."""
+    from types import SimpleNamespace
+
+    from rehabdata.recorders.process import drain_once
+
+    fr, _ = synthetic_frames(n_trials=1, trial_s=0.1, rest_s=0.0)
+    order = []
+    pending = [[], [{"kind": "TRIAL_END"}]]  # the event arrives during the frames' read
+    shm = SimpleNamespace(
+        events=SimpleNamespace(pop_json=lambda: pending.pop(0) if pending else []),
+        frames=SimpleNamespace(read=lambda n: fr),
+    )
+    writer = SimpleNamespace(
+        write_event=lambda e: order.append(e["kind"]),
+        write_frames=lambda f: order.append("frames"),
+        mcap=SimpleNamespace(maybe_flush=lambda: None),
+    )
+    assert drain_once(shm, writer) == len(fr)
+    assert order == ["TRIAL_END", "frames"]
