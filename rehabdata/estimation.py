@@ -542,19 +542,21 @@ class JointKalman:
                 self._full = False
 
 
-#: the most the joint angles may change over the rest window, in encoder counts, for the
-#: robot to count as still (quantisation and a little tremor)
-REST_STILL_COUNTS = 4
+#: the most a joint angle may change over the rest window for the robot to count as still
+#: [rad]: about 3 mm at the handle of a 0.3 m link, above a patient's tremor (a few tenths of
+#: a millimetre, whose accelerations average out over the window), far below an arm that
+#: sags at zero torque
+REST_STILL_RAD = 0.01
 
 
-def rest_still(angles: np.ndarray, encoder_step: float) -> bool:
+def rest_still(angles: np.ndarray) -> bool:
     """Whether the joint angles of the rest window (rows of samples) stood still: each
-    joint's range within :data:`REST_STILL_COUNTS` encoder counts (NaN samples ignored)."""
+    joint's range within :data:`REST_STILL_RAD` (NaN samples ignored)."""
     a = np.asarray(angles, dtype=float)
     a = a[np.all(np.isfinite(a), axis=1)]
     if not len(a):
         return True
-    return bool(np.all(np.ptp(a, axis=0) <= REST_STILL_COUNTS * encoder_step))
+    return bool(np.all(np.ptp(a, axis=0) <= REST_STILL_RAD))
 
 
 def rest_bias(tangential_accel: np.ndarray) -> float:

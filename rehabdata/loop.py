@@ -1098,7 +1098,7 @@ class ControlLoop:
                 if tick == rest_ticks:
                     b1 = rest_bias(rest[:, 0])
                     b2 = rest_bias(rest[:, 1])
-                    still = rest_still(rest[:, 2:], est.noise.encoder_step)
+                    still = rest_still(rest[:, 2:])
                     est.settle((b1, b2), still)
                     self._phase(LoopPhase.RAMP)
                     self._event(

@@ -475,3 +475,15 @@ def test_an_impact_that_both_sensors_see_is_taken_from_the_encoder():
     assert k.stats.gated >= 1
     assert max(err) < 60, [round(e, 1) for e in err[:8]]  # counts past the stop: one sample
     assert max(err[2:]) < 2 and abs(k.omega) < 0.05, [round(e, 1) for e in err[:8]]
+
+
+def test_a_tremor_in_the_rest_window_is_still_an_arm_that_sags_is_not():
+    """The rest window's still test: a 0.5 mm tremor at the handle (10 Hz, on a 0.3 m link)
+    averages out and counts as still; an arm that sags 0.1 rad does not."""
+    from rehabdata.estimation import rest_still
+
+    t = np.arange(50) / 250.0
+    tremor = 0.0005 / 0.3 * np.sin(2 * np.pi * 10 * t)
+    assert rest_still(np.column_stack([1.0 + tremor, 2.0 - tremor]))
+    assert not rest_still(np.column_stack([1.0 - 0.1 * t / t[-1], np.full(50, 2.0)]))
+    assert rest_still(np.full((50, 2), np.nan))  # (no angles: nothing says it moved)
