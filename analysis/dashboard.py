@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from rehabdata.analysis.metrics import finite_or_none
+from rehabdata.analysis.metrics import finite_or_none as _num  # (a stored value)
 from rehabdata.config import PatientConfig
 from rehabdata.errors import UserError
 
@@ -76,9 +76,6 @@ class DashboardError(UserError):
 
 
 # --- input side: catalog, progress, loaders -> model ---------------------------------------------
-
-
-_num = finite_or_none  # (a stored value: a finite float or None)
 
 
 def _date(ts: str | None) -> str:

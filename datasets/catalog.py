@@ -35,7 +35,7 @@ from sqlalchemy import (
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 
-from rehabdata.analysis.metrics import finite_or_none
+from rehabdata.analysis.metrics import finite_or_none as _num  # (a stored value)
 from rehabdata.errors import UserError
 
 CATALOG_FILE = "catalog.sqlite"
@@ -132,9 +132,6 @@ class NoteRow(Base):
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
-
-
-_num = finite_or_none  # (a stored value: a finite float or None)
 
 
 #: the version of what the analysis computes and stores (rehabdata.analysis.scores): part of

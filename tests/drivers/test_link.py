@@ -316,42 +316,9 @@ def test_pty_write_sends_frames_whole_when_the_buffer_is_nearly_full(tmp_path) -
     assert len(sent) > 250, len(sent)  # the reader keeps up on average: nearly all go out
 
 
-def test_a_frame_written_in_part_is_not_sent_and_does_not_spoil_the_next(monkeypatch) -> None:
-    """A full output buffer can take only the start of a frame: that send reports failure, and
-    the next frame goes out behind a delimiter, so the board drops the torn one and decodes the
-    next (without it the two would join into one bad frame)."""
-    m, s = os.openpty()
-    tty.setraw(m)
-    link = SerialLink(os.ttyname(s))
-    link.open()
-    real_write = os.write
-    cut = {"n": 1}
-
-    def write(fd: int, data: bytes) -> int:  # the first frame finds room for 5 bytes
-        if fd == link._fd and cut["n"]:
-            cut["n"] -= 1
-            return real_write(fd, data[:5])
-        return real_write(fd, data)
-
-    monkeypatch.setattr(os, "write", write)
-    try:
-        cmds = [P.TorqueCommand(i, 1, 0.1 * i, -0.2) for i in (1, 2, 3)]
-        sent = [link.send(c) for c in cmds]
-        time.sleep(0.05)
-        got = os.read(m, 4096)
-    finally:
-        link.close()
-        os.close(m)
-        os.close(s)
-    assert sent == [False, True, True]
-    assert link.stats.write_drops == 1 and link.stats.frames_out == 2
-    dec = P.FrameDecoder()
-    assert [c.seq for c in dec.feed(got)] == [2, 3]
-    assert dec.n_bad == 1  # the torn start, ended by the delimiter
-
-
-def test_a_frame_that_lacks_only_its_delimiter_is_sent(monkeypatch) -> None:
-    """The next frame's leading delimiter completes it: the board takes it, so it was sent."""
+def _send_with_first_write_cut(monkeypatch, keep, msgs) -> tuple[SerialLink, list, bytes]:
+    """Send ``msgs`` over a pty whose first write takes only ``keep(data)`` of its bytes (a
+    full output buffer); returns the link, what each send returned and the bytes that came."""
     m, s = os.openpty()
     tty.setraw(m)
     link = SerialLink(os.ttyname(s))
@@ -362,18 +329,38 @@ def test_a_frame_that_lacks_only_its_delimiter_is_sent(monkeypatch) -> None:
     def write(fd: int, data: bytes) -> int:
         if fd == link._fd and cut["n"]:
             cut["n"] -= 1
-            return real_write(fd, data[:-1])
+            return real_write(fd, keep(data))
         return real_write(fd, data)
 
     monkeypatch.setattr(os, "write", write)
     try:
-        sent = [link.send(P.TorqueCommand(i, 1, 0.1, -0.2)) for i in (1, 2)]
+        sent = [link.send(x) for x in msgs]
         time.sleep(0.05)
         got = os.read(m, 4096)
     finally:
         link.close()
         os.close(m)
         os.close(s)
+    return link, sent, got
+
+
+def test_a_frame_written_in_part_is_not_sent_and_does_not_spoil_the_next(monkeypatch) -> None:
+    """A full output buffer can take only the start of a frame: that send reports failure, and
+    the next frame goes out behind a delimiter, so the board drops the torn one and decodes the
+    next (without it the two would join into one bad frame)."""
+    cmds = [P.TorqueCommand(i, 1, 0.1 * i, -0.2) for i in (1, 2, 3)]
+    link, sent, got = _send_with_first_write_cut(monkeypatch, lambda d: d[:5], cmds)
+    assert sent == [False, True, True]
+    assert link.stats.write_drops == 1 and link.stats.frames_out == 2
+    dec = P.FrameDecoder()
+    assert [c.seq for c in dec.feed(got)] == [2, 3]
+    assert dec.n_bad == 1  # the torn start, ended by the delimiter
+
+
+def test_a_frame_that_lacks_only_its_delimiter_is_sent(monkeypatch) -> None:
+    """The next frame's leading delimiter completes it: the board takes it, so it was sent."""
+    cmds = [P.TorqueCommand(i, 1, 0.1, -0.2) for i in (1, 2)]
+    link, sent, got = _send_with_first_write_cut(monkeypatch, lambda d: d[:-1], cmds)
     dec = P.FrameDecoder()
     assert sent == [True, True] and link.stats.write_drops == 0
     assert [c.seq for c in dec.feed(got)] == [1, 2] and dec.n_bad == 0
