@@ -40,6 +40,7 @@ import tempfile
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -467,6 +468,11 @@ class FirmwareEmulator:
         self.lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._running = False
+        #: lock-step: called before each tick of the board, what the screen shows (an (x, y)
+        #: or None), shown to the patient then (the screen's own clock is the loop's ticks:
+        #: a host polling it in wall time would show a dot in virtual time out of step)
+        self.screen_source: Callable[[], Any] | None = None
+        self._screen_last: Any = None
         self._boot()
         self._t0 = float(sim.t)
         # counters
@@ -559,6 +565,17 @@ class FirmwareEmulator:
                     continue
                 ticks += self._handle(m)
             if self.time_mode == "lockstep":
+                src = self.screen_source
+                if ticks and src is not None:
+                    xy = src()
+                    last = self._screen_last
+                    if xy is not last and (
+                        xy is None or last is None or xy[0] != last[0] or xy[1] != last[1]
+                    ):
+                        self._screen_last = xy
+                        patient = getattr(self.sim, "patient", None)
+                        if patient is not None:
+                            show_to_patient(patient, xy, self.sim.t, self)
                 for _ in range(ticks):
                     self._advance(self.period_s)
                     self._release_delayed()

@@ -15,6 +15,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
+def aan_error(trial: dict, level: int) -> float:
+    """The error a trial's result (:meth:`rehabdata.exercises.TrialScore.result`) gives the
+    ``error`` rule: the RMS distance to the reference at level 1 (the attractor imposes the
+    motion), the mean deviation from the path at level 2 (the patient makes it), unless the
+    trial failed: then the RMS distance to the reference if larger. A hand that stayed where
+    it was deviates from no path, and must not read as the most accurate of patients."""
+    rms = float(trial["rms_error_m"])
+    if level == 1:
+        return rms
+    dev = float(trial["mean_deviation_m"])
+    return dev if trial.get("success") else max(dev, rms)
+
+
 def error_based_update(
     k: float,
     mean_error: float,

@@ -249,6 +249,13 @@ class SpasmDamper:
         self._jerk = 0.0
         self._acc_lp = np.zeros(2)
 
+    def restart(self) -> None:
+        """Forget the filtered motion (after a pause: the hand moved while nothing was
+        watched), keeping whether damping is on."""
+        self._acc = self._vel = None
+        self._jerk = 0.0
+        self._acc_lp = np.zeros(2)
+
     def update(
         self,
         t: float,

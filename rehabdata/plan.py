@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from rehabdata.aan import AssistAsNeeded
+from rehabdata.aan import AssistAsNeeded, aan_error
 from rehabdata.config import Config
 from rehabdata.control import (
     ControlOutput,
@@ -506,8 +506,7 @@ class PlanRunner:
     def _end_block(self, state: ControlState) -> None:
         b = self.block
         sc = self.block_scores
-        key = "rms_error_m" if b.level == 1 else "mean_deviation_m"
-        err = float(np.mean([s[key] for s in sc])) if sc else 0.0
+        err = float(np.mean([aan_error(s, b.level) for s in sc])) if sc else 0.0
         rate = float(np.mean([s["success"] for s in sc])) if sc else 0.0
         data = {"block": self.block_i, "mean_error_m": err, "success_rate": rate,
                 "trials": len(sc), "stiffness": self.lp.stiffness}  # fmt: skip
@@ -524,7 +523,19 @@ class PlanRunner:
                        f"assist-as-needed ({mode}): stiffness {self.lp.stiffness:.0f} -> "
                        f"{k_next:.0f} N/m", rule=mode, **data)
             )  # fmt: skip
+        self._end_spasm(state, "block ended")
         self.pending.append(_event(state, EventKind.BLOCK_END, -1, "block ended", **data))
+
+    def _end_spasm(self, state: ControlState, why: str) -> None:
+        """A spasm's damping still on at the end of its block: its SPASM event of the end (each
+        spasm has two), as the block's damper goes with the block."""
+        sp = self.spasm
+        if sp is not None and sp.active:
+            sp.active = False
+            self.pending.append(
+                _event(state, EventKind.SPASM, -1, f"spasm damping off: {why}",
+                       peak_speed=sp.peak_speed, duration_s=self.t - sp.started_at)
+            )  # fmt: skip
 
     # --- the controller interface --------------------------------------------------------------
     def step(self, state: ControlState, dt: float) -> ControlOutput:
@@ -573,19 +584,21 @@ class PlanRunner:
         # the impedance law in plain floats: no per-tick NumPy (docs/realtime.md)
         xd0, xd1 = rows.pos[i]
         vd0, vd1 = rows.vel[i]
-        path = rows.path
+        path = rows.path_at(i)
         if held:
             self._was_held = True
         elif self._was_held:  # torque comes back: from where the hand went meanwhile
             self._was_held = False
             self._lead_back(x0, x1, xd0, xd1)
+            if self.spasm is not None:
+                self.spasm.restart()  # (its filters from before the pause tell nothing now)
         ret = self._ret
         if ret is not None:  # the reference leads the hand back to where the trial stopped
             pos, vel, path, n = ret
             xd0, xd1 = pos[n]
             vd0, vd1 = vel[n]
             self._ret = None if n + 1 >= len(pos) else (pos, vel, path, n + 1)
-        elif seg.score is not None and not faulted:
+        elif seg.score is not None and not held:  # (a pause scores nothing, as a fault)
             seg.score.update(i, x)
         f0, f1, k, bd = self.controller.handle_force_xy(
             lp, x0, x1, v0, v1, xd0, xd1, vd0, vd1, path
@@ -600,9 +613,9 @@ class PlanRunner:
             if c is None or c[0] is not lp or c[1] != k:
                 c = self._clamped = (lp, k, replace(lp, stiffness=k))
             f0, f1, k, bd = self.controller.handle_force_xy(
-                c[2], x0, x1, v0, v1, xd0, xd1, vd0, vd1, rows.path
+                c[2], x0, x1, v0, v1, xd0, xd1, vd0, vd1, path
             )
-        if self.spasm is not None and not faulted:
+        if self.spasm is not None and not held:  # (no torque, and the plan's clock stands)
             v = np.array([v0, v1])
             what = self.spasm.update(
                 self.t, v, state.hand_acc, dt, rows.peak_speed, self._peak_acc(tr)
@@ -630,7 +643,7 @@ class PlanRunner:
                                      "spasm subsided: damping off",
                                      peak_speed=self.spasm.peak_speed,
                                      duration_s=self.t - self.spasm.started_at))  # fmt: skip
-        if b.level == 4 and seg.kind == "trial":
+        if b.level == 4 and seg.kind == "trial" and not held:
             # the pulses' clock runs in the block's trials only: a transition neither holds a
             # pulse back nor makes the next trial catch up with the onsets it passed
             self.pert_t += dt
@@ -677,7 +690,7 @@ class PlanRunner:
         xd0, xd1 = rows.pos[i]
         vd0, vd1 = rows.vel[i]
         f0, f1, _, bd = self.controller.handle_force_xy(
-            self.lp, kin.x, kin.y, kin.vx, kin.vy, xd0, xd1, vd0, vd1, rows.path
+            self.lp, kin.x, kin.y, kin.vx, kin.vy, xd0, xd1, vd0, vd1, rows.path_at(i)
         )
         self._stiffness_limit(bd)
         self.controller.joint_torques_xy(state, f0, f1)

@@ -173,9 +173,13 @@ def run_sim(
             virtual_time=virtual,
             sections=sections,
         )
+        st = shm.status
+        if virtual:  # the screen in the loop's time: read as the board ticks, not polled here
+            emu.screen_source = lambda: (
+                (float(st["screen"][0]), float(st["screen"][1])) if st["screen_on"] else None
+            )
         proc = start_control_process(spec, shm)
         steal.sample()
-        st = shm.status
         screen_on = False
         t_report = t_second = time.monotonic() + 1.0
         t_steal = time.monotonic() + STEAL_EVERY_S
@@ -189,7 +193,7 @@ def run_sim(
                 chunks.append(shm.frames.read())
                 events += shm.events.pop_json()
                 on = bool(st["screen_on"])
-                if on or screen_on:
+                if not virtual and (on or screen_on):
                     emu.show_target(np.array(st["screen"]) if on else None)
                     screen_on = on
                 if each_second is not None and time.monotonic() > t_second:

@@ -21,6 +21,7 @@ import numpy as np
 from rehabdata.errors import UserError
 from rehabdata.exercises.trajectory import (
     SCALAR_PATH_POINTS,
+    PolylineIndex,
     minimum_jerk,
     minimum_jerk_scalar,
     nearest_on_polyline,
@@ -153,8 +154,15 @@ class Trial:
             duration=self.duration,
             goal=None if g is None else (float(g[0]), float(g[1])),
             peak_speed=self.peak_speed,
-            # short paths as plain points for nearest_on_polyline, long ones stay NumPy
-            path=self.path.tolist() if len(self.path) <= SCALAR_PATH_POINTS else self.path,
+            # short paths as plain points for nearest_on_polyline, long ones and shapes indexed
+            # (a shape's tells how far along it the hand is); a moving target's path is the
+            # stretch of it about the row of the tick (TrialRows.path_at)
+            path=(
+                self.path.tolist()
+                if len(self.path) <= SCALAR_PATH_POINTS and self.kind != "path"
+                else PolylineIndex(self.path)
+            ),
+            window=_track_window(self.dt) if self.kind == "track" else 0,
         )
 
     @property
@@ -174,10 +182,49 @@ class TrialRows:
     duration: float
     goal: tuple[float, float] | None
     peak_speed: float
-    path: Any  # list of [x, y], or the (m, 2) array when longer than SCALAR_PATH_POINTS
+    path: Any  # list of [x, y], or a PolylineIndex when longer than SCALAR_PATH_POINTS
+    window: int = 0  # a track's: the rows between the points of the stretch (path_at)
+    _at: list = field(default_factory=lambda: [-1, None])  # path_at's last (row, stretch)
+
+    def path_at(self, i: int) -> Any:
+        """The path the channel follows and the deviation is measured to at row ``i``: the
+        trial's, or, for a moving target (``track``), the stretch of its path from
+        :data:`TRACK_WINDOW_S` before the row to as long after, as at most 15 points (the
+        same list for the same row). The whole 20 s curve would guide the hand to whatever
+        part of it is nearest, not to the target, and cost a pass over 5000 segments a tick."""
+        w = self.window
+        if not w:
+            return self.path
+        at = self._at
+        if at[0] == i:
+            return at[1]
+        pos, n = self.pos, self.n
+        lo = i - TRACK_WINDOW_POINTS * w
+        while lo < 0:
+            lo += w
+        hi = min(i + TRACK_WINDOW_POINTS * w, n - 1)
+        pts = pos[lo : hi + 1 : w]
+        if len(pts) < 2:
+            pts = [pos[max(i - 1, 0)], pos[min(i + 1, n - 1)]]
+        at[0], at[1] = i, pts
+        return pts
+
+
+#: a moving target's path about its row (TrialRows.path_at): this long before and after it [s],
+#: in this many points on each side
+TRACK_WINDOW_S, TRACK_WINDOW_POINTS = 0.25, 7
+
+
+def _track_window(dt: float) -> int:
+    """The rows between two points of a track's stretch of path at sampling period ``dt``."""
+    return max(1, math.ceil(TRACK_WINDOW_S / dt / TRACK_WINDOW_POINTS))
 
 
 _MOVEMENT = int(Phase.MOVEMENT)
+_TRACING = frozenset(int(p) for p in (Phase.MOVEMENT, Phase.HOLD))
+#: a shape's success: traced along this fraction of its length at least, in stretches of
+#: 1 / PATH_BINS of it (TrialScore.coverage)
+PATH_BINS, PATH_COVERAGE_MIN = 20, 0.9
 _NEAR_GOAL = frozenset(int(p) for p in (Phase.MOVEMENT, Phase.HOLD, Phase.CORRECTION))
 
 
@@ -192,6 +239,9 @@ class TrialScore:
         self.path_dev_max = 0.0
         self.min_goal = math.inf
         self.hand: list[Array] = []
+        # a shape's: the stretches of it (of PATH_BINS) the hand was traced along
+        self.traced = [False] * PATH_BINS
+        self._near = 2.0 * trial.tolerance
 
     def update(self, i: int, hand: Array) -> None:
         tr = self.trial
@@ -202,15 +252,20 @@ class TrialScore:
                 self.hand.append(np.array(hand, float))
             return
         h0, h1 = float(hand[0]), float(hand[1])
-        if ph == _MOVEMENT or tr.kind == "track":
+        kind = tr.kind
+        if ph == _MOVEMENT or kind == "track":
             p0, p1 = rows.pos[i]
             e0, e1 = h0 - p0, h1 - p1
             self.sq_err += e0 * e0 + e1 * e1
-            dev = nearest_on_polyline(h0, h1, rows.path)[0]
+            dev = nearest_on_polyline(h0, h1, rows.path_at(i))[0]
             self.path_dev_sum += dev
             if dev > self.path_dev_max:
                 self.path_dev_max = dev
             self.n += 1
+        if kind == "path" and ph in _TRACING:
+            (d, *_), frac = rows.path.nearest(h0, h1)
+            if d <= self._near:  # (the hand near the shape there, not cutting across)
+                self.traced[min(int(frac * PATH_BINS), PATH_BINS - 1)] = True
         g = rows.goal
         if g is not None and ph in _NEAR_GOAL:
             d0, d1 = h0 - g[0], h1 - g[1]
@@ -225,6 +280,13 @@ class TrialScore:
     @property
     def mean_deviation(self) -> float:
         return self.path_dev_sum / self.n if self.n else 0.0
+
+    @property
+    def coverage(self) -> float:
+        """The fraction of a shape the hand traced (:data:`PATH_BINS` stretches of equal
+        length; one counts once the nearest point of the hand, within twice the tolerance of
+        it, fell in it during the movement or the hold)."""
+        return sum(self.traced) / PATH_BINS
 
     def area(self) -> float:
         if len(self.hand) < 3:
@@ -253,7 +315,10 @@ class TrialScore:
         elif tr.kind == "track":
             ok = self.rms_error <= tr.tolerance
         else:
-            ok = self.mean_deviation <= tr.tolerance
+            # on the shape, and around it: a hand that stayed on the start point deviates from
+            # no path
+            out["path_coverage"] = c = self.coverage
+            ok = self.mean_deviation <= tr.tolerance and c >= PATH_COVERAGE_MIN
         out["success"] = bool(ok)
         return out
 
@@ -328,6 +393,21 @@ def _curve(f, seconds: float, dt: float) -> tuple[Array, ...]:
     return p, vel, acc, np.full(n, int(Phase.MOVEMENT), np.int8)
 
 
+#: the points of a traced curve's path (circle, figure eight): evenly spaced along it, so that
+#: no stretch is denser than another (a 0.08 m circle: 1.3 mm apart, 2.5 um off the curve)
+PATH_POINTS = 401
+
+
+def _even_along(points: Array, n: int) -> Array:
+    """``n`` points evenly spaced along the polyline ``points``, its ends kept."""
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    keep = np.concatenate([[True], seg > 0])  # (repeated points: the reference at rest)
+    s, pts = s[keep], points[keep]
+    u = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(u, s, pts[:, 0]), np.interp(u, s, pts[:, 1])], -1)
+
+
 def _trial(name, index, kind, dt, parts, screen, path, goal, p) -> Trial:
     pos, vel, acc, phase = parts
     return Trial(
@@ -394,10 +474,10 @@ def generate(
             move,
             _pad(Phase.HOLD, p["hold"], start, dt),
         )
-        path = np.vstack([start[None], move[0]])
-        if len(path) > 400:
-            path = path[:: max(1, len(path) // 400)]
-        path = np.vstack([path, start[None]])
+        if name == "square":
+            path = corners  # (the exact shape: 4 segments)
+        else:  # the closed curve, in PATH_POINTS points evenly spaced along it
+            path = _even_along(np.vstack([start[None], move[0], start[None]]), PATH_POINTS)
         while True:
             yield _trial(name, index, "path", dt, parts, parts[0].copy(), path, None, p)
             index += 1

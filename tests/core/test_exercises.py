@@ -49,6 +49,53 @@ def test_polyline_distance_analytic():
     assert np.allclose(tan[1], [0, 1])
 
 
+def _shapes() -> dict[str, np.ndarray]:
+    t = np.linspace(0, 2 * np.pi, 401)
+    rng = np.random.default_rng(3)
+    return {
+        "circle": np.c_[0.08 * np.cos(t), 0.35 + 0.08 * np.sin(t)],
+        "figure eight": np.c_[0.1 * np.sin(t), 0.35 + 0.05 * np.sin(2 * t)],  # (it crosses)
+        "random walk": np.cumsum(rng.normal(0, 0.01, (300, 2)), axis=0),
+        "with repeats": np.repeat(np.c_[np.cos(t[:40]), np.sin(t[:40])], 2, axis=0),
+        "square": np.array([[0, 0], [0.1, 0], [0.1, 0.1], [0, 0.1], [0, 0]], float),
+    }
+
+
+@pytest.mark.parametrize("shape", list(_shapes()))
+def test_the_polyline_index_finds_the_nearest_point_as_the_full_pass_does(shape):
+    """The control tick's search of a long path (runs of segments in bounding circles, the
+    nearer runs first; one pass over all when many are about as near, as at a circle's
+    centre) against polyline_distance over every segment: the same distance, point and
+    tangent (the first nearest segment), for points on, near and far from the path, the
+    centre and a path traced tick by tick; and how far along it the point is."""
+    from rehabdata.exercises.trajectory import PolylineIndex, nearest_on_polyline
+
+    path = _shapes()[shape]
+    ix = PolylineIndex(path)
+    assert len(ix) == len(path)
+    rng = np.random.default_rng(0)
+    mid = (path[:-1] + path[1:]) / 2
+    pts = np.concatenate([
+        path, mid + rng.normal(0, 1e-3, mid.shape), rng.normal(path.mean(0), 0.1, (300, 2)),
+        path.mean(0)[None], path[rng.integers(0, len(path), 50)] + rng.normal(0, 0.02, (50, 2)),
+    ])  # fmt: skip
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    for x, y in pts.tolist():
+        (d, nx, ny, tx, ty), frac = ix.nearest(x, y)
+        D, N, T = polyline_distance((x, y), path)
+        assert (d, nx, ny) == pytest.approx((D[0], N[0, 0], N[0, 1]), abs=1e-15)
+        assert (tx, ty) == pytest.approx((T[0, 0], T[0, 1]), abs=1e-12)
+        assert nearest_on_polyline(x, y, ix) == (d, nx, ny, tx, ty)
+        # how far along: the arc length to the nearest point of the first nearest segment
+        ab = np.diff(path, axis=0)
+        u = np.clip((((x, y) - path[:-1]) * ab).sum(1) / np.where(seg > 0, seg**2, 1.0), 0, 1)
+        k = int(np.argmin(np.hypot(*((x, y) - (path[:-1] + u[:, None] * ab)).T)))
+        assert frac == pytest.approx((cum[k] + u[k] * seg[k]) / cum[-1], abs=1e-12)
+    (d, *_), frac = ix.nearest(math.nan, 0.0)
+    assert math.isnan(d) and math.isnan(frac)
+
+
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_workspace_reachable_and_dexterous(name):
     robot = robot_from_config(CONFIGS[name].robot)

@@ -470,3 +470,161 @@ def test_after_a_fault_or_a_pause_the_reference_leads_the_hand_back(why):
     assert np.max(np.hypot(*np.diff(led[1:], axis=0).T)) < 2e-3  # back, smoothly
     ends = [e for o in outs[held_to:] for e in o.events if e["kind"] == "TRIAL_END"]
     assert ends  # (the trial goes on to its end)
+
+
+def _run_plan(plan, seconds, hand, paused=lambda t: False, cfg=None, dt=0.004):
+    """Step a runner of ``plan`` for ``seconds`` with ``hand(t, runner, out) -> (pos, vel)``
+    and ``paused(t)``: the outputs and the events, each with its time ``t``."""
+    runner = PlanRunner(cfg or Config(), plan_from_dict(plan), seed=0)
+    outs, events, out = [], [], None
+    for tick in range(int(round(seconds / dt))):
+        t = tick * dt
+        pos, vel = hand(t, runner, out)
+        s = ControlState(t=t, q=runner.robot.inverse_kinematics(pos), qd=np.zeros(2),
+                         hand_pos=np.asarray(pos, float), hand_vel=np.asarray(vel, float),
+                         tick=tick)  # fmt: skip
+        s.paused = bool(paused(t))
+        out = runner.step(s, dt)
+        outs.append((t, out))
+        events += [{**e, "t": t} for e in out.events]
+        if out.done:
+            break
+    return runner, outs, events
+
+
+def _follow(t, runner, out):
+    """A hand on the reference (at the workspace centre before the first tick)."""
+    if out is None:
+        return runner.ws.c.copy(), np.zeros(2)
+    return np.array(out.target_pos), np.array(out.target_vel)
+
+
+@pytest.mark.parametrize("exercise", ["circle", "square", "figure_eight"])
+def test_a_shape_succeeds_only_when_traced_around(exercise):
+    """A shape's success was its mean distance to the nearest point of the whole shape: a hand
+    that stayed on the start point scored 0 mm and succeeded every trial (and at level 2 the
+    assistance came down). Now the hand must also have gone around it: traced, within twice the
+    tolerance, along 90 % of its length. A hand on the reference succeeds; one parked on the
+    start or tracing only the first half fails; and at level 2 the parked hand's error for
+    assist-as-needed is its distance to the moving dot, which raises the stiffness."""
+    plan = {"aan": "error", "block": [{"exercise": exercise, "level": 2, "repetitions": 2}]}
+
+    def parked(t, runner, out):
+        tr = runner.seg.trial if runner.seg is not None else None
+        return (np.array(tr.start) if tr is not None else runner.ws.c.copy()), np.zeros(2)
+
+    def half(t, runner, out):
+        pos, vel = _follow(t, runner, out)
+        seg = runner.seg
+        if seg is not None and seg.kind == "trial" and runner.seg_t > seg.trial.duration / 2:
+            return np.array(seg.trial.start), np.zeros(2)  # (gave up half way: back to start)
+        return pos, vel
+
+    for hand, success in ((_follow, True), (parked, False), (half, False)):
+        _, _, ev = _run_plan(plan, 60, hand)
+        ends = [e["data"] for e in ev if e["kind"] == "TRIAL_END"]
+        assert len(ends) == 2 and all(d["success"] is success for d in ends), (hand, ends)
+        cov = [d["path_coverage"] for d in ends]
+        assert all(c == 1.0 for c in cov) if success else all(c < 0.9 for c in cov), cov
+        if hand is parked:
+            assert all(d["mean_deviation_m"] < 1e-9 for d in ends)  # (no path deviated from)
+            ch = [e["data"] for e in ev if e["kind"] == "PARAMETER_CHANGE"]
+            assert ch and ch[0]["stiffness_next"] >= ch[0]["stiffness"], ch
+            assert ch[0]["mean_error_m"] == pytest.approx(np.mean([d["rms_error_m"] for d in ends]))
+
+
+def test_a_pause_scores_nothing_of_the_trial():
+    """While paused the hand is free: a hand moved onto the goal during a pause, and still at
+    the centre otherwise, did not reach it (the pause's ticks were scored at the frozen row,
+    a success)."""
+    plan = {"block": [{"exercise": "centre_out", "level": 3, "repetitions": 1}]}
+    pause = (1.0, 3.0)  # (reaction 0.5 s, then the movement)
+
+    def hand(t, runner, out):
+        seg = runner.seg
+        if pause[0] <= t < pause[1] and seg is not None and seg.trial.goal is not None:
+            return np.array(seg.trial.goal), np.zeros(2)
+        return runner.ws.c.copy(), np.zeros(2)
+
+    _, _, ev = _run_plan(plan, 12, hand, paused=lambda t: pause[0] <= t < pause[1])
+    (end,) = [e["data"] for e in ev if e["kind"] == "TRIAL_END"]
+    assert end["success"] is False and end["min_goal_distance_m"] > 0.1, end
+    # (the same hand on the goal at the same times, not paused: a success)
+    _, _, ev = _run_plan(plan, 12, hand)
+    assert [e["data"]["success"] for e in ev if e["kind"] == "TRIAL_END"] == [True]
+
+
+def test_tracking_at_level_2_guides_to_the_target_s_stretch_of_its_path():
+    """A moving target's channel was the whole 20 s curve: a still hand near any part of it
+    felt no force while the target was far (85 % of the ticks, in the hunt), and each tick
+    searched 5000 segments (about 0.4 ms). Now the channel is the stretch of the path a
+    quarter of a second either side of the target, at most 15 points."""
+    from rehabdata.exercises.library import TRACK_WINDOW_S
+
+    plan = {"block": [{"exercise": "tracking", "level": 2, "seconds": 20}]}
+    runner, outs, _ = _run_plan(plan, 22, lambda t, r, o: (r.ws.c.copy(), np.zeros(2)))
+    far = [
+        (np.hypot(*o.force), o)
+        for _, o in outs
+        if o.trial_index >= 0 and np.hypot(*(np.array(o.target_pos) - runner.ws.c)) > 0.05
+    ]
+    assert len(far) > 1000
+    pulled = [f > 0 for f, _ in far]
+    assert np.mean(pulled) > 0.95
+    rows = runner.seg.trial.rows if runner.seg is not None else None
+    if rows is not None and rows.window:
+        for i in (0, 1, rows.n // 2, rows.n - 1):
+            pts = rows.path_at(i)
+            assert 2 <= len(pts) <= 15 and rows.pos[i] in pts
+            span = max(abs(rows.pos.index(p) - i) for p in pts) * runner.seg.trial.dt
+            assert span <= TRACK_WINDOW_S + 1e-9
+
+
+def test_a_spasm_at_a_block_s_end_ends_with_it_and_a_pause_damps_nothing():
+    """Each spasm logs two SPASM events: one whose damping was still on when its block ended
+    had no second (the next block's damper is a new one). And while paused (no torque, the
+    plan's clock standing) a free hand's burst switched damping on for the whole pause."""
+    plan = {"spasm_damping": True, "block": [
+        {"exercise": "centre_out", "level": 3, "repetitions": 1},
+        {"exercise": "free", "level": 3, "seconds": 3, "params": {"duration": 3}}]}  # fmt: skip
+    _, _, ev = _run_plan(plan, 1.0, _follow)  # (to find the block's end)
+    runner0, outs0, ev0 = _run_plan(plan, 10, lambda t, r, o: (r.ws.c.copy(), np.zeros(2)))
+    t_end = next(e["t"] for e in ev0 if e["kind"] == "BLOCK_END")
+
+    def burst(t, runner, out):  # a 50 ms burst at 0.8 m/s just before the block's end
+        v = [0.8, 0.0] if t_end - 0.1 <= t < t_end - 0.05 else [0.0, 0.0]
+        return runner.ws.c.copy(), np.array(v)
+
+    _, _, ev = _run_plan(plan, 10, burst)
+    sp = [e for e in ev if e["kind"] == "SPASM"]
+    assert len(sp) == 2 and sp[1]["t"] == pytest.approx(t_end, abs=0.01), sp
+    assert "block ended" in sp[1]["message"] and sp[1]["data"]["duration_s"] > 0
+    pause = (1.0, 4.0)
+
+    def burst_paused(t, runner, out):
+        v = [0.8, 0.0] if 1.5 <= t < 1.55 else [0.0, 0.0]
+        return runner.ws.c.copy(), np.array(v)
+
+    _, outs, ev = _run_plan(plan, 6, burst_paused, paused=lambda t: pause[0] <= t < pause[1])
+    assert not [e for e in ev if e["kind"] == "SPASM"]
+    assert not any(o.flags & int(Safety.SPASM_DAMPING) for _, o in outs)
+
+
+def test_a_perturbation_pulse_is_no_force_while_paused():
+    """A level-4 pulse under way when a pause begins was kept in the commanded force (and the
+    frames' handle_force_cmd) for the whole pause; the pulse clock stands still in a pause,
+    and so does the pulse."""
+    cfg = config_from_dict({"impedance": {"perturbation_amplitude": 4.0,
+                                          "perturbation_duration": 0.15,
+                                          "perturbation_rate": 2.0}})  # fmt: skip
+    plan = {"block": [{"exercise": "centre_out", "level": 4, "repetitions": 3}]}
+    _, outs, _ = _run_plan(plan, 8, _follow, cfg=cfg)
+    on = [t for t, o in outs if np.hypot(*o.force) > 2.0]
+    assert on, "no pulse to pause in"
+    t0 = on[0] + 0.02
+    pause = (t0, t0 + 2.0)
+    _, outs, _ = _run_plan(plan, 8, _follow, cfg=cfg, paused=lambda t: pause[0] <= t < pause[1])
+    during = [np.hypot(*o.force) for t, o in outs if pause[0] <= t < pause[1]]
+    assert len(during) > 400 and max(during) < 2.0
+    after = [np.hypot(*o.force) for t, o in outs if pause[1] <= t < pause[1] + 0.2]
+    assert max(after) > 2.0  # (the rest of the pulse, after the pause)

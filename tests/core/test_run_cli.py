@@ -87,3 +87,16 @@ def test_run_sections_times_each_part_of_the_tick():
     plain = json.loads(subprocess.run(base, capture_output=True, text=True, timeout=120,
                                       check=True).stdout)  # fmt: skip
     assert "sections" not in plain
+
+
+def test_in_virtual_time_the_patient_sees_the_dot_in_the_loop_s_time():
+    """``--virtual`` runs the loop as fast as it goes; the screen was handed to the virtual
+    patient by the parent, polling in wall time, so the dot jumped by whole stretches and the
+    patient never traced the circle (86 mm from the dot). The emulator now reads the screen
+    as the board ticks: the patient follows it as in wall time."""
+    cmd = [sys.executable, "-m", "rehabdata", "run", "--sim", "--virtual", "--seconds", "16",
+           "--exercise", "circle", "--level", "3", "--json"]  # fmt: skip
+    d = json.loads(subprocess.run(cmd, capture_output=True, text=True, timeout=120,
+                                  check=True).stdout)  # fmt: skip
+    assert d["ok"] and d["trials"] >= 2
+    assert d["tracking_rms_mm"] < 20.0 and d["successes"] == d["trials"], d
