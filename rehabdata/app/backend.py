@@ -38,7 +38,7 @@ from rehabdata.app import patient as pfiles
 from rehabdata.app.controller import check_preset
 from rehabdata.config import Config
 from rehabdata.control import level_params
-from rehabdata.errors import UserError
+from rehabdata.errors import MAX_TEXT_FILE_BYTES, UserError
 from rehabdata.exercises import LEVELS, TASKS, generate, user_workspace
 from rehabdata.kinematics import robot_from_config
 from rehabdata.plan import PlanRunner, plan_from_dict, read_plan_file
@@ -286,6 +286,8 @@ class SessionBackend:
         #: that came before even that: the loop then starts stopped and never sends torque
         self._launching: _Session | None = None
         self._stop_pending = False
+        self._stops = 0  # STOPs pressed so far (a Start that began before one is not run)
+        self._params_pending: list[dict[str, Any]] = []  # presets saved while starting
         self.messages: collections.deque = collections.deque(maxlen=500)
         self.trial: dict[str, Any] | None = None
         self.last: dict[str, Any] | None = None  # the last finished session
@@ -335,11 +337,18 @@ class SessionBackend:
         return out
 
     # --- commands ----------------------------------------------------------------------------
-    def start(self, plan: dict[str, Any] | None = None) -> tuple[bool, str]:
-        """Start a session with ``plan`` (default: today's plan) in the background."""
+    def start(
+        self, plan: dict[str, Any] | None = None, stops: int | None = None
+    ) -> tuple[bool, str]:
+        """Start a session with ``plan`` (default: today's plan) in the background; not if a
+        STOP came since ``stops`` (:attr:`_stops` when the caller began: a Start prepared
+        while STOP was pressed is not run after it)."""
         with self.lock:
+            if stops is not None and self._stops != stops:
+                return False, "Not started: STOP was pressed."
             if self.session is not None or self.starting:
                 return False, "A session is already running."
+            self._params_pending.clear()
             self.starting = True
             self._stop_pending = False
             self._start_error = ""
@@ -407,12 +416,27 @@ class SessionBackend:
         except BaseException:
             with self.lock:
                 self._launching = None
+            s.rec_stop.set()  # (the recorder closes what it has, as at a session's end)
             self._teardown(s)
+            if (folder / "manifest.json").exists():  # never left "recording"
+                from rehabdata.session import close_abandoned
+
+                try:
+                    close_abandoned(
+                        folder,
+                        s.recorder.exitcode if s.recorder is not None else None,
+                        s.control.exitcode if s.control is not None else None,
+                    )
+                except Exception:  # noqa: BLE001 - the start's own error is the one to tell
+                    pass
             raise
         s.started_ns = time.monotonic_ns()
         with self.lock:
             self.session, self.starting, self.trial = s, False, None
             self._launching = None
+            pending, self._params_pending = self._params_pending, []
+            for m in pending:  # (saved while it started, after its config was read)
+                s.shm.send_command(m)
         self.messages.append({"type": "trial", "path": [], "targets": [], "channel_width": 0})
         threading.Thread(target=self._monitor, args=(s,), name="rehab-app-monitor",
                          daemon=True).start()  # fmt: skip
@@ -421,6 +445,7 @@ class SessionBackend:
         """Emergency stop: the e-stop flag (zero torque at the loop's next tick).
         ``sent_at_ms``: the page's clock (epoch ms) when STOP was pressed, to measure the delay."""
         with self.lock:
+            self._stops += 1
             s = self.session
             if s is None and self.starting:  # STOP while starting: it starts stopped
                 self._stop_pending = True
@@ -474,6 +499,7 @@ class SessionBackend:
             return False, "Duration must be between 5 and 1800 seconds."
         if self.session is not None or self.starting:
             return False, "A session is running: press STOP first."
+        stops = self._stops  # (the plan's check takes a while: a STOP meanwhile wins)
         plan = {
             "name": f"{exercise} level {level}",
             "block": [{"exercise": exercise, "level": level, "seconds": float(seconds)}],
@@ -482,7 +508,7 @@ class SessionBackend:
             PlanRunner(self.cfg, plan_from_dict(plan, "selection"))
         except UserError as e:
             return False, str(e)
-        ok, msg = self.start(plan)
+        ok, msg = self.start(plan, stops)
         return ok, (f"Starting {EXERCISE_LABELS[exercise]}, level {level}, for {seconds:g} s."
                     if ok else msg)  # fmt: skip
 
@@ -501,20 +527,25 @@ class SessionBackend:
         who = (who or "specialist").strip() or "specialist"
         try:
             with pfiles.FILES_LOCK:  # (presets from two pages: one after the other)
+                # (and today's plan must still run with it: a lower damping lowers the bound
+                # its assist-as-needed blocks may reach, and Start would be refused)
                 rec = pfiles.save_preset(self.data_dir, self.patient, exercise, level,
-                                         stiffness, damping, who, self.base_cfg)  # fmt: skip
+                                         stiffness, damping, who, self.base_cfg,
+                                         check=self._plan_runs)  # fmt: skip
                 self.cfg = pfiles.patient_config(self.base_cfg, self.data_dir, self.patient)
         except UserError as e:  # (save_preset checks everything before it writes)
             return False, f"Refused: {e}. Nothing was changed."
-        s = self.session
+        params = {"exercise": exercise, "level": level, "stiffness": stiffness,
+                  "damping": damping}  # fmt: skip
+        msg = {"cmd": "params", "params": params, "who": who, "at": rec["at"]}
         where = f"saved to {self.patient}'s settings"
+        with self.lock:
+            s = self.session
+            if s is None and self.starting:  # (sent once it runs: its config is read already)
+                self._params_pending.append(msg)
         if s is not None and not s.ended:
-            params = {"exercise": exercise, "level": level, "stiffness": stiffness,
-                      "damping": damping}  # fmt: skip
             with self.lock:
-                sent = not s.shm_closed and s.shm.send_command(
-                    {"cmd": "params", "params": params, "who": who, "at": rec["at"]}
-                )
+                sent = not s.shm_closed and s.shm.send_command(msg)
             if not sent:
                 return False, f"{where.capitalize()}, but the robot did not take it (busy)."
             now = s.exercise == exercise and s.level == level
@@ -522,7 +553,17 @@ class SessionBackend:
         return True, (f"{EXERCISE_LABELS[exercise]}, level {level}: stiffness {stiffness:g} N/m, "
                       f"damping {damping:g} N·s/m {where} (by {who}).")  # fmt: skip
 
+    def _plan_runs(self, cfg: Config) -> None:
+        """Refuse (PlanError) a config with which today's plan would not run."""
+        try:
+            PlanRunner(cfg, plan_from_dict(self.plan, "today's plan"))
+        except UserError as e:
+            raise UserError(f"{e} (with this preset, today's plan could not start)") from None
+
     def set_plan(self, text: str) -> tuple[bool, str]:
+        size = len(text.encode("utf-8", "surrogatepass"))
+        if size > MAX_TEXT_FILE_BYTES:  # (the app would not read it back at its next start)
+            return False, f"Not saved: the plan is {size} bytes, at most {MAX_TEXT_FILE_BYTES}."
         try:
             plan = parse_plan_text(text, self.cfg, "plan")
         except UserError as e:

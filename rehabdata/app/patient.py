@@ -18,6 +18,7 @@ import re
 import tempfile
 import threading
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -112,11 +113,12 @@ def save_preset(
     damping: float,
     who: str,
     base: Config | None = None,
+    check: Callable[[Config], Any] | None = None,
 ) -> dict[str, Any]:
     """Write one preset into the patient's ``config.toml`` (with who and when) and the history;
     returns the history record. The whole new file is parsed and validated before anything is
-    written (:class:`ConfigError` otherwise, nothing changed); ``who`` must pass
-    :func:`check_who`."""
+    written (:class:`ConfigError` otherwise, nothing changed), and ``check`` called with the
+    config it makes (its UserError: nothing changed); ``who`` must pass :func:`check_who`."""
     why = check_who(who)
     if why:
         raise ConfigError(why)
@@ -145,7 +147,9 @@ def save_preset(
                  for k, h in sorted(last.items())]  # fmt: skip
         text = "\n".join(head) + "\n\n" + tomli_w.dumps(data)
         # refuse a file we could not load: what is written is what was checked
-        config_from_dict(_merge((base or Config()).to_dict(), tomllib.loads(text)))
+        cand = config_from_dict(_merge((base or Config()).to_dict(), tomllib.loads(text)))
+        if check is not None:
+            check(cand)
         with open(folder / HISTORY_NAME, "a", encoding="utf-8") as f:
             f.write(json.dumps(rec) + "\n")
         _atomic_write(folder / CONFIG_NAME, text)

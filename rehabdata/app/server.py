@@ -27,7 +27,7 @@ from importlib import resources
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from websockets.asyncio.server import ServerConnection, serve
+from websockets.asyncio.server import ServerConnection, broadcast, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, SecurityError
 from websockets.frames import OP_TEXT, CloseCode, Frame
@@ -55,6 +55,10 @@ MAX_MESSAGE_BYTES = 2 * MAX_TEXT_FILE_BYTES + 2**16
 MAX_FRAME_BYTES = 4 * MAX_MESSAGE_BYTES
 #: commands of one page waiting for their turn (they run in order); one more is refused at once
 MAX_WAITING = 16
+#: a page that stops reading (a tablet asleep with its connection open) is sent nothing while
+#: this much waits unsent for it, and is closed when that lasted STALLED_CLOSE_S: the live view
+#: is sent without waiting on any page (one waited on froze every other page's)
+STALLED_BYTES, STALLED_CLOSE_S = 256 * 1024, 10.0
 #: the real-time priority of the server's thread, where the OS allows it: STOP comes in there,
 #: and must not wait behind the browser's drawing or the recorder. Below the simulated board's
 #: (40) and the control loop's (50); what the thread starts gets the normal policy.
@@ -108,6 +112,14 @@ def _bad_request(e: BaseException) -> dict[str, Any]:
     return {"type": "result", "ok": False, "message": f"bad request: {why}"}
 
 
+def _unsent(ws: Any) -> int:
+    """The bytes written to ``ws`` that its peer has not taken yet (in the transport's buffer)."""
+    try:
+        return int(ws.transport.get_write_buffer_size())
+    except Exception:  # noqa: BLE001 - (a transport gone: nothing waits)
+        return 0
+
+
 def _too_big(raw: str | bytes) -> int:
     """The size in bytes of a message over :data:`MAX_MESSAGE_BYTES`; 0 for one within it."""
     n = len(raw)
@@ -129,6 +141,7 @@ def _too_big_reply(size: str, target: str | None = None) -> dict[str, Any]:
 
 
 #: what the page sends first in a plan message (its answer then goes under the plan)
+_STOP = re.compile(r'"cmd"\s*:\s*"stop"')
 _SET_PLAN = re.compile(r'\s*\{\s*"cmd"\s*:\s*"set_plan"')
 
 
@@ -230,6 +243,7 @@ class AppServer:
             token if token is not None else ("" if self.local else secrets.token_urlsafe(16))
         )
         self._clients: dict[ServerConnection, dict[str, Any]] = {}
+        self._stalled: dict[ServerConnection, float] = {}  # (pages not reading: since when)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
@@ -373,7 +387,12 @@ class AppServer:
             if msg.get("cmd") == "stop":  # first, and whatever else the message holds
                 self._emergency_stop(msg)
                 return None
+            if not isinstance(msg.get("cmd"), str):
+                raise ValueError(f"cmd is {type(msg.get('cmd')).__name__}, not a command name")
         except (ValueError, TypeError, RecursionError) as e:  # (deep nesting: RecursionError)
+            if _STOP.search(raw if isinstance(raw, str) else raw.decode("utf-8", "replace")):
+                self.backend.stop()  # (a STOP is taken, whatever else is wrong with it)
+                return None
             return "reply", _bad_request(e)
         except Exception as e:  # noqa: BLE001 - one bad command never ends the page
             return "reply", self._failed(e)
@@ -389,7 +408,8 @@ class AppServer:
             keep = []
             while not q.empty():
                 item = q.get_nowait()
-                if item is not None and item[0] == "cmd" and item[1].get("cmd") in VOIDED_BY_STOP:
+                cmd = item[1].get("cmd") if item is not None and item[0] == "cmd" else None
+                if isinstance(cmd, str) and cmd in VOIDED_BY_STOP:
                     text = "Not done: STOP was pressed after it."
                     note = {"type": "result", "target": "feedback", "ok": False, "message": text}
                     keep.append(("reply", note))
@@ -437,8 +457,10 @@ class AppServer:
     def _emergency_stop(self, msg: dict[str, Any]) -> None:
         """STOP, whatever ``sent_at`` holds (the page's send time, for the latency figure)."""
         t = msg.get("sent_at")
-        if isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t):
-            self.backend.stop(sent_at_ms=float(t))
+        if isinstance(t, int) and not isinstance(t, bool) and abs(t) < 2**53:
+            t = float(t)  # (an int of 400 digits is no float: math.isfinite raised first)
+        if isinstance(t, float) and math.isfinite(t):
+            self.backend.stop(sent_at_ms=t)
         else:
             self.backend.stop()
 
@@ -533,12 +555,22 @@ class AppServer:
                         json.dumps({"type": "state", **state}, allow_nan=False, default=float)
                     )
                     self.sent_states += 1
+                now = asyncio.get_running_loop().time()
+                reading = []
                 for ws in list(self._clients):
-                    for p in payload:
-                        try:
-                            await ws.send(p)
-                        except ConnectionClosed:
-                            break
+                    if _unsent(ws) <= STALLED_BYTES:
+                        reading.append(ws)
+                        self._stalled.pop(ws, None)
+                        continue
+                    since = self._stalled.setdefault(ws, now)
+                    if now - since > STALLED_CLOSE_S:
+                        sys.stderr.write(
+                            f"rehab app: a page read nothing for {STALLED_CLOSE_S:g} s: closed\n"
+                        )
+                        self._stalled.pop(ws, None)
+                        ws.transport.abort()
+                for p in payload:
+                    broadcast(reading, p)  # (no wait: each page's own buffer, bounded above)
             await asyncio.sleep(max(0.0, period - (asyncio.get_running_loop().time() - t0)))
 
     async def _main(self) -> None:

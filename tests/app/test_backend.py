@@ -465,3 +465,46 @@ def test_a_patients_plan_file_that_is_not_text_is_one_line(tmp_path):
         pfiles.read_plan_text(tmp_path, "P001")
     assert str(e.value).endswith("plan.toml: not a text file (UTF-8)")
     assert pfiles.read_plan_text(tmp_path, "P002") is None
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_a_preset_with_which_today_s_plan_could_not_start_is_refused(tmp_path):
+    """A preset safe by itself (square, level 1: 500 N/m, 3 N s/m) lowered the stiffness bound
+    of the week-1 plan's assist-as-needed square block (1250 N/m, below aan.k_max 1500): it
+    was saved, the next Start failed, and ``rehab app`` no longer started for the patient."""
+    b = SessionBackend(Config(), tmp_path, "P001", lerobot=False, realtime=False)
+    ok, _ = b.set_plan((ROOT / "plans" / "home-week1.toml").read_text())
+    assert ok
+    ok, text = b.set_preset("square", 1, 500.0, 3.0, "dr x")
+    assert not ok and "today's plan could not start" in text and "Nothing was changed" in text
+    assert b.presets()["square"]["1"]["damping"] != 3.0
+    # the app starts again for the patient, with the plan it had
+    again = SessionBackend(Config(), tmp_path, "P001", lerobot=False, realtime=False)
+    assert len(again.plan["block"]) == len(b.plan["block"])
+    ok, _ = b.set_preset("square", 1, 500.0, 20.0, "dr x")  # (a damping that keeps it: taken)
+    assert ok
+
+
+def test_a_plan_too_big_to_read_back_is_not_saved(tmp_path):
+    """A plan over the plan reader's 1 MiB was saved, and the app then refused to start."""
+    from rehabdata.errors import MAX_TEXT_FILE_BYTES
+
+    b = SessionBackend(Config(), tmp_path, "P001", lerobot=False, realtime=False)
+    block = '[[block]]\nexercise = "centre_out"\nlevel = 2\nrepetitions = 2\n'
+    text = 'name = "big"\n' + "#" * MAX_TEXT_FILE_BYTES + "\n" + block
+    ok, msg = b.set_plan(text)
+    assert not ok and f"at most {MAX_TEXT_FILE_BYTES}" in msg
+    SessionBackend(Config(), tmp_path, "P001", lerobot=False, realtime=False)  # (starts)
+
+
+def test_a_start_prepared_before_a_stop_is_not_run(tmp_path):
+    """ "Run this exercise" checks its plan on a worker thread before it starts: a STOP pressed
+    meanwhile found no session and nothing starting, and was forgotten; the exercise then
+    started (at level 1 moving the hand). A Start that began before a STOP is not run."""
+    b = SessionBackend(Config(), tmp_path, "P001", lerobot=False, realtime=False)
+    stops = b._stops
+    assert b.stop() == (False, "No session is running.")
+    ok, text = b.start(dict(PLAN), stops)
+    assert not ok and "STOP" in text and not b.starting

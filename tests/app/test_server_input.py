@@ -279,3 +279,78 @@ def test_a_start_waiting_behind_a_login_is_void_after_a_stop(app, monkeypatch):
         assert login["type"] == "login" and login["ok"] is False
         assert result["ok"] is False and "STOP" in result["message"], result
     assert [c[0] for c in b.calls] == ["stop"]
+
+
+def test_a_page_that_stops_reading_holds_up_no_other_page(monkeypatch):
+    """The live view went to each page in turn, waiting on each: one page that stopped reading
+    (a tablet asleep with its connection open) froze every other page's view for good (0
+    states a second after about 40 s, in the hunt). Now nothing waits on a page: one with
+    STALLED_BYTES unsent is skipped, and closed after STALLED_CLOSE_S."""
+    import base64
+    import os
+
+    monkeypatch.setattr(app_server, "STALLED_BYTES", 64 * 1024, raising=False)
+    monkeypatch.setattr(app_server, "STALLED_CLOSE_S", 1.5, raising=False)
+
+    class Big(_Backend):
+        def snapshot(self):
+            return {"pad": "x" * 20_000}  # (a megabyte a second: buffers fill in a second)
+
+    srv = AppServer(Big(), host="127.0.0.1", port=0, pin=PIN)
+    srv.start()
+    stalled = socket.socket()
+    try:
+        from websockets.sync.client import connect
+
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        stalled.connect(("127.0.0.1", srv.port))
+        key = base64.b64encode(os.urandom(16)).decode()
+        stalled.sendall(
+            f"GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+            "Sec-WebSocket-Version: 13\r\n\r\n".encode()
+        )  # (and never read again)
+        with connect(f"ws://127.0.0.1:{srv.port}/ws", max_size=None) as ws:
+            t_end = time.monotonic() + 6.0
+            late = []
+            while time.monotonic() < t_end:
+                m = json.loads(ws.recv(timeout=5))
+                if m["type"] == "state" and time.monotonic() > t_end - 2.0:
+                    late.append(m)
+            assert len(late) >= 40  # (50 a second: the stalled page holds up nothing)
+            assert len(srv._clients) == 1  # (the stalled one closed)
+    finally:
+        stalled.close()
+        srv.stop()
+
+
+@pytest.mark.parametrize("cmd", [[1], {"a": 1}, 3, None])
+def test_a_command_name_that_is_no_text_is_a_bad_request_and_stop_still_voids_starts(app, cmd):
+    """A ``cmd`` that was a list or an object raised in STOP's voiding of waiting Starts: the
+    page that pressed STOP was disconnected and a Start sent before the STOP ran after it."""
+    b, srv, url = app
+    from websockets.sync.client import connect
+
+    with connect(url) as ws:
+        ws.send(json.dumps({"cmd": cmd}))
+        r = _recv_type(ws, "result")
+        assert not r["ok"] and r["message"].startswith("bad request: cmd is"), r
+        ws.send(json.dumps({"cmd": "stop"}))
+        ws.send(json.dumps({"cmd": "start"}))
+        assert not _recv_type(ws, "result")["ok"]  # (the start, refused: the page is still on)
+    assert [c[0] for c in b.calls] == ["stop", "start"]
+
+
+@pytest.mark.parametrize("sent_at", ["10**400", "1" * 5000])
+def test_a_stop_is_taken_whatever_its_send_time(app, sent_at):
+    """A STOP whose send time was an integer too big for a float raised before it was taken
+    (OverflowError), and one of 5000 digits failed to parse at all."""
+    b, srv, url = app
+    from websockets.sync.client import connect
+
+    raw = '{"cmd": "stop", "sent_at": %s}' % (str(10**400) if sent_at == "10**400" else sent_at)
+    with connect(url) as ws:
+        ws.send(raw)
+        ws.send(json.dumps({"cmd": "start"}))
+        _recv_type(ws, "result")
+    assert b.calls[0] == ("stop",)

@@ -25,6 +25,9 @@ function connect() {
   ws.onopen = () => setStatus("warn", "Connected to the session app. Waiting for the robot…");
   ws.onclose = () => {
     setStatus("bad", "Lost contact with the session app. Reconnecting…");
+    // the new connection is locked on the server: ask for the PIN again
+    $("specialist").hidden = true;
+    $("login").hidden = false;
     setTimeout(connect, 1000);
   };
   ws.onmessage = (ev) => handle(JSON.parse(ev.data));
@@ -39,7 +42,8 @@ function handle(msg) {
     view.scene = msg;
     touch(100);
     fillExercises(msg.exercises || []);
-    if (msg.plan_text !== undefined) $("plan-text").value = msg.plan_text;
+    // (not over edits not yet saved: a reconnect sends the scene again)
+    if (msg.plan_text !== undefined && !view.planEdited) $("plan-text").value = msg.plan_text;
   } else if (msg.type === "trial") {
     view.trial = msg;
     view.track = [];
@@ -75,6 +79,7 @@ function handle(msg) {
     if (msg.target === "feedback") { showFeedback(msg.message); return; }
     const el = $(msg.target || "imp-msg");
     if (el) { el.textContent = msg.message; el.className = "msg " + (msg.ok ? "ok" : "err"); }
+    if (msg.target === "plan-msg" && msg.ok) view.planEdited = false;
     if (msg.presets) view.presets = msg.presets;
   }
 }
@@ -246,6 +251,14 @@ $("impedance").onsubmit = (e) => {
          stiffness: +$("imp-stiffness").value, damping: +$("imp-damping").value,
          who: $("imp-who").value });
 };
+$("plan-text").addEventListener("input", () => { view.planEdited = true; });
+// a connection that is open but brings no state (the app stalled): say so, not the last status
+setInterval(() => {
+  if (ws && ws.readyState === WebSocket.OPEN && view.lastAt &&
+      performance.now() - view.lastAt > 2000) {
+    setStatus("bad", "No live data from the session app.", "If this lasts, press STOP.");
+  }
+}, 500);
 $("plan").onsubmit = (e) => { e.preventDefault(); send({ cmd: "set_plan", text: $("plan-text").value }); };
 
 function fillExercises(list) {
