@@ -44,7 +44,12 @@ from rehabdata.recorders.manifest import (
     write_manifest,
 )
 from rehabdata.recorders.mcap_reader import read_mcap
-from rehabdata.recorders.mcap_writer import PROFILE, SESSION_METADATA, session_metadata_record
+from rehabdata.recorders.mcap_writer import (
+    PROFILE,
+    SESSION_METADATA,
+    being_recorded,
+    session_metadata_record,
+)
 
 
 class RecoverError(UserError):
@@ -230,6 +235,8 @@ def recover_session(folder: str | Path) -> dict[str, Any]:
     out: dict[str, Any] = {"session": str(folder), "status_before": manifest.get("status")}
     if not mcap.exists():
         raise RecoverError(f"{folder}: no session.mcap to recover")
+    if being_recorded(mcap):  # (its recorder would go on writing into the file kept aside)
+        raise RecoverError(f"{folder}: is being recorded now; recover it once the recording ends")
     before = read_mcap(mcap)
     # an MCAP the manifest recorded (bytes, SHA-256) that has changed since: damage done after
     # the recording, not a crash (a crash leaves no record, or one of the file as it was cut)

@@ -25,8 +25,10 @@ default) fsyncs, so a crash loses at most about one second. A truncated file is 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import stat
 import time
 from pathlib import Path
 from typing import Any
@@ -143,6 +145,25 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, default=_jsonable, separators=(",", ":")).encode()
 
 
+def being_recorded(path: str | Path) -> bool:
+    """Whether a recorder has the MCAP at ``path`` open for writing now (its lock is held)."""
+    try:  # (a named pipe or a device is no recording; never opened, never waited on)
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # (and with it the shared lock, if taken)
+    return False
+
+
 class McapSessionWriter:
     """Stream frames, events and session information of one session into an MCAP file.
 
@@ -165,6 +186,9 @@ class McapSessionWriter:
     ) -> None:
         self.path = Path(path)
         self._fh = open(self.path, "xb")  # noqa: SIM115 - closed in close()
+        # held while the file is open (and by the kernel no longer once the process is gone):
+        # what tells a live recording from one a crash left (being_recorded)
+        fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=f"rehabdata {__version__}")
         self.json_frames = json_frames

@@ -119,6 +119,7 @@ def recorder_main(
         lerobot=opts.get("lerobot", True),
         json_frames=opts.get("json_frames", True),
         fsync=opts.get("fsync", True),
+        reserved=opts.get("reserved", False),
     )
     live = make_live_view(cfg) if opts.get("live") else None
     if threading.current_thread() is threading.main_thread():  # (the viewer keeps Ctrl-C)

@@ -133,6 +133,7 @@ class SessionWriter:
         task_for: Callable[[np.ndarray], str] | None = None,
         started_utc: str | None = None,
         flush_period_s: float = 0.75,
+        reserved: bool = False,
     ) -> None:
         self.folder = Path(folder)
         self.plan = plan or {}
@@ -140,7 +141,11 @@ class SessionWriter:
         self.started_utc = started_utc
         self.session_id, self.patient_id = session_id, patient_id
         self.manifest = new_manifest(session_id, patient_id, cfg, self.plan, started_utc)
-        self.folder.mkdir(parents=True, exist_ok=False)
+        if reserved:  # made empty by the caller (rehabdata.session.reserve_session_folder)
+            if not self.folder.is_dir() or self.folder.is_symlink() or any(self.folder.iterdir()):
+                raise FileExistsError(f"{self.folder}: the reserved session folder is not empty")
+        else:
+            self.folder.mkdir(parents=True, exist_ok=False)
         write_manifest(self.folder, self.manifest)
         rate = float(cfg.control.rate_hz)
         info = {**session_info(self.manifest), "rate_hz": rate}

@@ -40,7 +40,7 @@ def session_folder(data_dir: str | Path, patient_id: str, session_id: str) -> Pa
             "letter or digit (a plain folder name that names no one)"
         )
     folder = Path(data_dir) / patient_id / session_id
-    if folder.exists():
+    if folder.exists() or folder.is_symlink():  # (a dangling link too: it cannot be made)
         raise SessionExistsError(
             f"{folder}: session exists already; recordings are never overwritten"
         )
@@ -52,6 +52,33 @@ def session_folder(data_dir: str | Path, patient_id: str, session_id: str) -> Pa
                 f"session id {session_id!r} is taken already, by {other}: give another"
             )
     return folder
+
+
+def reserve_session_folder(data_dir: str | Path, patient_id: str, session_id: str) -> Path:
+    """:func:`session_folder`, made at once (an empty folder) so that it is this run's: two
+    runs given the same session id at the same time cannot both pass the check and then write
+    into one folder (the second one's failed recorder marked the first one's live session
+    interrupted). The recorder is told the folder is reserved (``options["reserved"]``);
+    :func:`release_session_folder` removes it if no session began in it."""
+    folder = session_folder(data_dir, patient_id, session_id)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir()
+    except FileExistsError:
+        raise SessionExistsError(
+            f"{folder}: session exists already; recordings are never overwritten"
+        ) from None
+    return folder
+
+
+def release_session_folder(folder: Path) -> bool:
+    """Remove a reserved session folder in which no session began (it is still empty);
+    whether it was removed."""
+    try:
+        folder.rmdir()  # (only an empty folder: nothing recorded is removed)
+    except OSError:
+        return False
+    return True
 
 
 def write_session_from_frames(
@@ -373,8 +400,8 @@ def run_session(
     cfg = cfg or Config()
     plan = dict(plan or {})
     sid = session_id or new_session_id()
-    folder = session_folder(data_dir, patient_id, sid)
-    folder.parent.mkdir(parents=True, exist_ok=True)
+    folder = reserve_session_folder(data_dir, patient_id, sid)
+    options = {**(options or {}), "reserved": True}
     ctx = mp.get_context("spawn")
     shm = LoopShm.create(int(cfg.control.ring_frames))
     stop = ctx.Event()  # the recorder closes once the rings are empty
@@ -395,7 +422,7 @@ def run_session(
     try:
         rec = ctx.Process(
             target=recorder_main,
-            args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options or {}, stop),
+            args=(shm.name, str(folder), sid, patient_id, cfg.to_dict(), plan, options, stop),
             kwargs={"cut": cut},
             name="rehab-recorder",
         )
@@ -435,6 +462,15 @@ def run_session(
             signal.signal(sig, handler)
         shm.close()
         shm.unlink()
+        # (no manifest: the recorder never began the session; its reserved folder goes)
+        released = not (folder / "manifest.json").exists() and release_session_folder(folder)
+    if released:
+        if signals[0]:
+            raise KeyboardInterrupt
+        raise UserError(
+            f"{folder}: the recorder failed before the session began (exit code "
+            f"{rec.exitcode}); nothing was recorded"
+        )
     manifest = close_abandoned(folder, rec.exitcode, feeder.exitcode if feeder else None)
     if signals[0]:  # cut short by the user: the command says so (the session, closed by the
         # recorder, says so where the signal came before it closed: `cut`)

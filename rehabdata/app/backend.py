@@ -371,13 +371,12 @@ class SessionBackend:
         from rehabdata.recorders.manifest import new_session_id
         from rehabdata.recorders.process import recorder_main
         from rehabdata.ring import LoopShm
-        from rehabdata.session import session_folder
+        from rehabdata.session import release_session_folder, reserve_session_folder
 
         cfg = self.cfg
         sid = new_session_id()
-        folder = session_folder(self.data_dir, self.patient, sid)
-        folder.parent.mkdir(parents=True, exist_ok=True)
         runner = PlanRunner(cfg, plan_from_dict(plan, "app plan"), seed=self.seed)
+        folder = reserve_session_folder(self.data_dir, self.patient, sid)
         s = _Session(sid, folder, plan, runner)
         ctx = mp.get_context("spawn")
         s.queue = ctx.Queue()
@@ -393,7 +392,7 @@ class SessionBackend:
             s.recorder = ctx.Process(
                 target=recorder_main,
                 args=(s.shm.name, str(folder), sid, self.patient, cfg.to_dict(), info,
-                      {"lerobot": self.lerobot}, s.rec_stop, s.queue),
+                      {"lerobot": self.lerobot, "reserved": True}, s.rec_stop, s.queue),
                 name="rehab-recorder", daemon=True,
             )  # fmt: skip
             s.recorder.start()
@@ -429,6 +428,8 @@ class SessionBackend:
                     )
                 except Exception:  # noqa: BLE001 - the start's own error is the one to tell
                     pass
+            else:  # no session began in it: the reserved folder goes
+                release_session_folder(folder)
             raise
         s.started_ns = time.monotonic_ns()
         with self.lock:

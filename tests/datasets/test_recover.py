@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -366,6 +367,50 @@ def test_existing_session_refused(tmp_path):
     assert session_folder(tmp_path, "P002", "b") == tmp_path / "P002" / "b"
 
 
+def test_a_dangling_link_in_a_session_s_place_is_refused_in_one_line(tmp_path):
+    from rehabdata.session import SessionExistsError
+
+    (tmp_path / "P001").mkdir()
+    (tmp_path / "P001" / "a").symlink_to(tmp_path / "gone")
+    with pytest.raises(SessionExistsError, match="exists already"):
+        session_folder(tmp_path, "P001", "a")
+
+
+def test_two_runs_given_one_session_id_at_once_leave_the_first_one_s_session_alone(
+    tmp_path, monkeypatch
+):
+    # the race: both runs passed the check before either made the folder. The first one's
+    # session is live (its manifest says recording); the second must be refused, and neither
+    # write into it nor mark it interrupted (its recorder failed, and was taken for its own)
+    import rehabdata.session as session_mod
+    from rehabdata.recorders.manifest import new_manifest, read_manifest, write_manifest
+    from rehabdata.session import SessionExistsError, run_session
+
+    folder = tmp_path / "P001" / "same"
+    folder.mkdir(parents=True)
+    write_manifest(folder, new_manifest("same", "P001", Config(), {}))
+    before = (folder / "manifest.json").read_bytes()
+    monkeypatch.setattr(session_mod, "session_folder", lambda d, p, s: Path(d) / p / s)
+    plan = {"blocks": [{"exercise": "centre_out", "level": 1, "repetitions": 1}]}
+    with pytest.raises(SessionExistsError, match="exists already"):
+        run_session(tmp_path, "P001", plan=plan, session_id="same")
+    assert (folder / "manifest.json").read_bytes() == before
+    assert read_manifest(folder)["status"] == "recording"
+    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json"]
+
+
+def test_a_reserved_folder_in_which_no_session_began_is_removed(tmp_path):
+    from rehabdata.session import release_session_folder, reserve_session_folder
+
+    folder = reserve_session_folder(tmp_path, "P001", "r1")
+    assert folder.is_dir() and not any(folder.iterdir())
+    assert release_session_folder(folder) and not folder.exists()
+    folder = reserve_session_folder(tmp_path, "P001", "r2")
+    (folder / "manifest.json").write_text("{}")
+    assert not release_session_folder(folder)  # (a folder holding anything stays)
+    assert (folder / "manifest.json").exists()
+
+
 def _recorder_crash_run(tmp_path, seed, delay):
     from rehabdata.recorders.process import recorder_main
     from rehabdata.ring import LoopShm
@@ -530,3 +575,37 @@ def test_a_named_pipe_or_bad_json_in_a_session_is_one_line_not_a_hang(
             assert main(["info", str(folder)]) == 2
             err = capsys.readouterr().err
             assert err.count("\n") == 1 and "info.json" in err, err
+
+
+def test_a_session_still_being_recorded_is_not_recovered(tmp_path):
+    """``rehab recover`` on a session while it recorded rewrote the MCAP from what it held then
+    and set the file aside as damaged; the recorder went on writing into the file set aside,
+    and the session read as complete with a quarter of its frames. The recorder holds a lock
+    on its MCAP while it writes (gone with its process): a recovery is refused while it is
+    held, and nothing is touched."""
+    import fcntl
+
+    from rehabdata.datasets.recover import RecoverError
+    from rehabdata.recorders.manifest import write_manifest
+    from rehabdata.recorders.mcap_writer import McapSessionWriter, being_recorded
+
+    w = McapSessionWriter(tmp_path / "live.mcap", {"session_id": "x", "patient_id": "P001"})
+    assert being_recorded(tmp_path / "live.mcap")
+    w.close()
+    assert not being_recorded(tmp_path / "live.mcap")
+    fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    closed = read_manifest(folder)
+    mcap = folder / "session.mcap"
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
+    live_manifest = {**closed, "status": "recording", "ended_utc": None, "counts": {}}
+    live_manifest["files"] = {}  # (checksums come at the close)
+    write_manifest(folder, live_manifest)
+    data = mcap.read_bytes()
+    with open(mcap, "ab") as live:  # (as the recorder holds it)
+        fcntl.flock(live.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(RecoverError, match="being recorded now"):
+            recover_session(folder)
+    assert mcap.read_bytes() == data and not (folder / "session.mcap.damaged").exists()
+    assert read_manifest(folder)["status"] == "recording"
+    assert recover_session(folder)["status"] == "recovered"  # (once it is let go)
