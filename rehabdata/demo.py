@@ -467,6 +467,8 @@ def prepare_out(out: Path, force: bool) -> None:
             if (out / pid).is_dir() and not any((out / pid).iterdir()):
                 (out / pid).rmdir()
         for name in DEMO_FILES[::-1]:
+            if name not in record["files"]:
+                continue
             p = out / name
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -588,7 +590,9 @@ def run_demo(
         "sessions_planned": len(specs),
         "wrote": {
             "sessions": [f"{sp['patient_id']}/{sp['session_id']}" for sp in specs],
-            "files": list(DEMO_FILES),
+            # (what this run may write: no replay.rrd without a replay, so a user's own one
+            # there is not the demo's to remove)
+            "files": [f for f in DEMO_FILES if replay or f != "replay.rrd"],
         },
     }
     (out / MARKER).write_text(json.dumps(marker, indent=2) + "\n", encoding="utf-8")

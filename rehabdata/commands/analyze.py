@@ -23,6 +23,10 @@ def _analyze(args: argparse.Namespace) -> dict:
     if args.data and not args.no_store:
         existing_data_dir(args.data)  # a mistyped --data makes no new catalog
     s = load_session(path, source=args.source)
+    folder = (path.parent if path.is_file() else path).resolve()
+    session = (folder / "manifest.json").is_file()
+    if not session and not len(s.frames):
+        raise CatalogError(f"{path}: no frames could be read, and it is in no session folder")
     if not s.complete and not args.no_store and s.meta.get("status") in ("complete", "recovered"):
         # closed whole, cut short since: what the catalog holds of it was read from the whole
         # file, and is not replaced by what is left
@@ -44,9 +48,20 @@ def _analyze(args: argparse.Namespace) -> dict:
         )
     result = analyze_session(s)
     result["complete"] = bool(s.complete)
-    folder = (path.parent if path.is_file() else path).resolve()
     data = Path(args.data) if args.data else folder.parent.parent  # DATA/<patient>/<session>
-    if not args.no_store:
+    store = not args.no_store
+    if store and not session:  # (a stray file, a session's lerobot/: no catalog is made)
+        if args.data:
+            raise CatalogError(
+                f"{folder} is not a session folder (no manifest.json): not stored "
+                "(--no-store analyses without storing)"
+            )
+        sys.stderr.write(
+            f"rehab: warning: {folder} is not a session folder (no manifest.json): analysed, "
+            "not stored in a catalog\n"
+        )
+        store = False
+    if store:
         cat = Catalog(data)
         sid = result["session_id"]
         where = _known(cat, sid)

@@ -242,6 +242,31 @@ def test_analyze_says_when_the_recording_is_truncated_or_empty(tmp_path, capsys)
     assert "no frames could be read" in err
 
 
+def test_analyze_outside_a_session_folder_stores_nothing_and_says_so(tmp_path, capsys):
+    """An MCAP copied out of its session folder is analysed but not catalogued (there was a
+    catalog.sqlite made two folders above it, wherever that was); with --data it is refused,
+    and an empty stray file, with nothing to analyse and no manifest, is an error."""
+    _write(tmp_path, "P001", 0)
+    folder = tmp_path / "P001" / "20260101T100000-abcdef"
+    stray = tmp_path / "a" / "b" / "c"
+    stray.mkdir(parents=True)
+    (stray / "session.mcap").write_bytes((folder / "session.mcap").read_bytes())
+    assert main(["analyze", str(stray / "session.mcap"), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert len(json.loads(out)["trials"]) == 8 and "stored_in" not in json.loads(out)
+    assert err.startswith("rehab: warning:") and "not a session folder" in err
+    assert err.count("\n") == 1
+    assert not list(tmp_path.rglob("catalog.sqlite"))
+    assert main(["analyze", str(stray), "--data", str(tmp_path)]) == 2
+    assert "not a session folder (no manifest.json): not stored" in capsys.readouterr().err
+    assert not list(tmp_path.rglob("catalog.sqlite"))
+    (stray / "session.mcap").write_bytes(b"")
+    assert main(["analyze", str(stray / "session.mcap"), "--no-store"]) == 2
+    err = capsys.readouterr().err
+    assert "no frames could be read, and it is in no session folder" in err
+    assert err.count("\n") == 1
+
+
 def test_one_folder_spelt_two_ways_is_one_session_not_a_copy(tmp_path, monkeypatch, capsys):
     _write(tmp_path / "data", "P001", 0)
     monkeypatch.chdir(tmp_path)

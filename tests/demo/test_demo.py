@@ -199,6 +199,7 @@ def test_force_refuses_a_user_file_among_the_demos_own_and_removes_nothing(small
         "site/my-report.html",
         f"{session}/lerobot/mine.txt",
         f"{session}/.therapist-notes.txt",
+        "replay.rrd",  # (the user's own replay, saved there: this demo wrote none, --no-replay)
     ):
         out = tmp_path / rel.replace("/", "-")
         shutil.copytree(small_demo, out)
