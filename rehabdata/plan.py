@@ -53,7 +53,9 @@ from rehabdata.control import (
 from rehabdata.errors import UserError, read_text_file
 from rehabdata.exercises import (
     EXERCISES,
+    GAME_AREA,
     LEVELS,
+    MINJERK_PEAK,
     TASKS,
     Trial,
     TrialScore,
@@ -297,6 +299,15 @@ class PlanRunner:
             gen = generate(b.exercise, p, self.ws, self.dt_ref, self._rng(i))
             n = min(b.repetitions or 16, 16)
             v_max = self.cfg.safety.max_speed
+            if b.exercise == "game":  # (random targets: the worst pair, not the first 16)
+                d = 2 * GAME_AREA * max(self.ws.semi_axes)
+                v = MINJERK_PEAK * d / p["move_time"]
+                if v > v_max:
+                    raise UserError(
+                        f"its targets may lie {d:.2f} m apart, which the reference covers in "
+                        f"move_time {p['move_time']:g} s at up to {v:.2f} m/s, faster than the "
+                        f"safety limit {v_max:g} m/s (safety.max_speed): give it more time"
+                    )
             for _ in range(n):
                 trial = next(gen)
                 check_trial_in_workspace(trial, self.ws)
@@ -322,6 +333,23 @@ class PlanRunner:
                         f"= {k:g} N/m, above the limit {lim:g} N/m for its damping "
                         f"{lp.damping:g} N s/m"
                     )
+            if mode == "success" and a.k_min <= 0:
+                raise PlanError(
+                    f"{where}: assist-as-needed (success) multiplies the stiffness each block, "
+                    "so aan.k_min must be above 0 N/m (from 0 it would never rise again)"
+                )
+            if mode == "success" and a.success_step * (1.0 - a.success_target) >= 1.0:
+                raise PlanError(
+                    f"{where}: aan.success_step {a.success_step:g} x (1 - aan.success_target "
+                    f"{a.success_target:g}) is {a.success_step * (1 - a.success_target):g}, "
+                    "at least 1: a block without a miss would take the stiffness to 0"
+                )
+        if b.level == 4 and lp.perturbation_rate * lp.perturbation_duration >= 1.0:
+            raise PlanError(
+                f"{where}: perturbation_rate {lp.perturbation_rate:g}/s x perturbation_duration "
+                f"{lp.perturbation_duration:g} s is at least 1: the pulses would follow each "
+                "other without a pause (a force that never stops)"
+            )
         return p
 
     def _rng(self, i: int) -> np.random.Generator:

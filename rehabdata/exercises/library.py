@@ -80,6 +80,10 @@ DEFAULTS: dict[str, dict[str, float]] = {
     "game": {"reaction": 0.3, "move_time": 1.2, "time_limit": 2.5, "tolerance": 0.02},
 }
 _SIZE_KEYS = {"radius", "side", "width", "height", "amplitude"}
+#: the game's targets lie inside this share of the workspace ellipse (about its centre)
+GAME_AREA = 0.8
+#: peak over mean speed of a minimum-jerk movement (15/8; Flash & Hogan 1985)
+MINJERK_PEAK = 1.875
 #: the range of each parameter a plan may set (sizes [m] also have to fit the workspace);
 #: times [s] short enough to make the reference faster than the safety limit are refused by
 #: the plan's check of the reference speed (rehabdata.plan)
@@ -347,6 +351,12 @@ def exercise_params(name: str, params: dict[str, Any] | None, ws: Workspace) -> 
             f"target out of the workspace (at most {TRACKING_MAX_AMPLITUDE:.3f} of its "
             "semi-axes on both axes at once: 1/sqrt 2)"
         )
+    if name == "game" and p["time_limit"] < p["move_time"]:
+        raise UserError(
+            f"exercise game: parameter time_limit = {p['time_limit']:g} s is shorter than "
+            f"move_time = {p['move_time']:g} s (the target shows for time_limit: the reference "
+            "would not reach it)"
+        )
     a, b = ws.semi_axes
     fit = {
         "centre_out": ("radius", min(a, b)),
@@ -510,7 +520,7 @@ def generate(
         a, b = ws.semi_axes
         while True:
             for _ in range(100):
-                rr, th = math.sqrt(rng.uniform(0, 0.8**2)), rng.uniform(0, 2 * np.pi)
+                rr, th = math.sqrt(rng.uniform(0, GAME_AREA**2)), rng.uniform(0, 2 * np.pi)
                 goal = c + rr * np.array([a * math.cos(th), b * math.sin(th)])
                 if np.linalg.norm(goal - prev) > 0.05:
                     break

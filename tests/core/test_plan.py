@@ -413,6 +413,54 @@ def test_a_block_with_assist_as_needed_is_refused_when_its_gains_may_exceed_the_
         PlanRunner(cfg, plan_from_dict(plan))
 
 
+def test_a_success_rate_adaptation_that_could_reach_zero_stiffness_is_refused():
+    """The success rule multiplies the stiffness by 1 + step (target - rate) each block: from
+    k_min = 0 it never rises again, and a factor of 0 or less (a block without a miss) takes
+    it to k_min at once; both are refused before any torque, the usual settings run."""
+    plan = {"block": [{"exercise": "centre_out", "level": 2, "repetitions": 2, "aan": "success"}]}
+    PlanRunner(Config(), plan_from_dict(plan))
+    cfg = config_from_dict({"aan": {"k_min": 0.0}})
+    with pytest.raises(PlanError, match=r"aan\.k_min must be above 0"):
+        PlanRunner(cfg, plan_from_dict(plan))
+    PlanRunner(cfg, plan_from_dict({"block": [dict(plan["block"][0], aan="error")]}))  # additive
+    cfg = config_from_dict({"aan": {"success_step": 4.0, "success_target": 0.7}})
+    with pytest.raises(PlanError, match=r"is 1\.2, at least 1"):
+        PlanRunner(cfg, plan_from_dict(plan))
+
+
+def test_perturbations_that_would_follow_each_other_without_a_pause_are_refused():
+    plan = {"block": [{"exercise": "centre_out", "level": 4, "repetitions": 2}]}
+    cfg = config_from_dict({"impedance": {"perturbation_rate": 5.0, "perturbation_duration": 0.1}})
+    PlanRunner(cfg, plan_from_dict(plan))  # half the time under a pulse: allowed
+    cfg = config_from_dict({"impedance": {"perturbation_rate": 5.0, "perturbation_duration": 0.2}})
+    with pytest.raises(PlanError, match="without a pause"):
+        PlanRunner(cfg, plan_from_dict(plan))
+    plan["block"][0]["level"] = 3  # (no pulses below level 4)
+    PlanRunner(cfg, plan_from_dict(plan))
+
+
+def test_a_game_whose_farthest_targets_would_be_too_fast_is_refused():
+    """The game's targets are random: its check is the farthest two targets can lie apart
+    (across 0.8 of the workspace ellipse), not the first 16 drawn. A time_limit shorter than
+    the move_time (a target gone before the reference reaches it) is refused too."""
+    from rehabdata.exercises import GAME_AREA, MINJERK_PEAK, user_workspace
+    from rehabdata.kinematics import robot_from_config
+
+    cfg = Config()
+    ws = user_workspace(robot_from_config(cfg.robot), cfg.safety.min_dexterity)
+    d = 2 * GAME_AREA * max(ws.semi_axes)
+    slowest_refused = MINJERK_PEAK * d / cfg.safety.max_speed * 0.98
+    block = {"exercise": "game", "level": 3, "repetitions": 2,
+             "params": {"move_time": slowest_refused, "time_limit": 5.0}}  # fmt: skip
+    with pytest.raises(PlanError, match="faster than the safety limit"):
+        PlanRunner(cfg, plan_from_dict({"block": [block]}))
+    block["params"]["move_time"] = slowest_refused / 0.96
+    PlanRunner(cfg, plan_from_dict({"block": [block]}))
+    block["params"]["time_limit"] = block["params"]["move_time"] * 0.9
+    with pytest.raises(PlanError, match="time_limit = .* is shorter than move_time"):
+        PlanRunner(cfg, plan_from_dict({"block": [block]}))
+
+
 def test_perturbations_after_a_transition_are_applied_as_logged():
     """Level 4 pulses run on the block's trial time: after a long transition to the first
     trial, no burst of catch-up onsets (each logged, none applied); every NOTE is a pulse of
