@@ -169,6 +169,13 @@ def existing_data_dir(path: str | Path) -> Path:
     d = Path(path)
     if not d.exists():
         raise CatalogError(f"{d}: no such data folder")
+    from rehabdata.recorders.manifest import refuse_inside_session
+
+    refuse_inside_session(d, "the catalog")  # (it would be made inside the recording)
+    if d.is_dir() and any((c / "manifest.json").is_file() for c in d.iterdir() if c.is_dir()):
+        raise CatalogError(  # (its sessions would be taken for patients, and none indexed)
+            f"{d}: a patient's folder; give the data folder that holds it ({d.parent})"
+        )
     return d
 
 
@@ -192,11 +199,18 @@ class Catalog:
     """The session catalog (see module doc and docs/metrics.md)."""
 
     def __init__(self, url_or_dir: str | Path) -> None:
+        from rehabdata.recorders.manifest import refuse_inside_session
+
         s = str(url_or_dir)
         if "://" in s:
             url = s
+            if s.startswith("sqlite") and "://" in s:  # (its file: never in a recording)
+                path = s.split("://", 1)[1].split("?", 1)[0]
+                if path.startswith("/") and path not in ("/", "/:memory:"):
+                    refuse_inside_session(Path(path[1:]).parent, "the catalog")
         else:
             f = _sqlite_file(Path(s))
+            refuse_inside_session(f.parent, "the catalog")
             f.parent.mkdir(parents=True, exist_ok=True)
             url = f"sqlite:///{f}"
         self.url = url

@@ -7,6 +7,7 @@ import datetime as dt
 import errno
 import functools
 import http.server
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -54,32 +55,41 @@ def _dashboard(args: argparse.Namespace) -> dict | None:
 
     if not args.out and not args.serve:
         raise DashboardError("give --out SITE/ to build the site, or --serve to serve it")
+    from rehabdata.datasets.catalog import existing_data_dir
+
     if not Path(args.data).is_dir():
         raise DashboardError(f"{args.data}: no such data folder")
+    existing_data_dir(args.data)  # (not a session's or a patient's folder)
     today = _today(args.today)
     if args.out:  # a folder of the user's, or the data folder, is never written into
         check_out(Path(args.out), args.data)
+        if args.catalog and "://" not in args.catalog:
+            cat, site = Path(args.catalog).resolve(), Path(args.out).resolve()
+            if cat == site or site in cat.parents:  # (published with the site: every score)
+                raise DashboardError(
+                    f"--catalog {args.catalog} is inside --out {args.out}: the site would carry "
+                    "the catalog; keep it outside"
+                )
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rehab-dashboard-"))
     try:
         server = make_server(out, args.port) if args.serve else None  # fail fast: a busy port
-    except DashboardError:
-        if not args.out:
-            out.rmdir()  # (the empty temporary folder made for it)
-        raise
-    print(f"building the dashboard from {args.data} into {out}", file=sys.stderr)
-    result = build(args.data, out, catalog=args.catalog, today=today)
-    if server is None:
-        return result
-    host, port = server.server_address[:2]
-    url = f"http://{host}:{port}/index.html"
-    print(f"serving {out} at {url} (Ctrl-C stops)", file=sys.stderr, flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
+        print(f"building the dashboard from {args.data} into {out}", file=sys.stderr)
+        result = build(args.data, out, catalog=args.catalog, today=today)
+        if server is None:
+            return result
+        host, port = server.server_address[:2]
+        url = f"http://{host}:{port}/index.html"
+        print(f"serving {out} at {url} (Ctrl-C stops)", file=sys.stderr, flush=True)
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.server_close()
+        return {**result, "url": url}
     finally:
-        server.server_close()
-    return {**result, "url": url}
+        if not args.out:  # the temporary site of --serve goes with the server
+            shutil.rmtree(out, ignore_errors=True)
 
 
 def _render(result: dict, args: argparse.Namespace) -> None:

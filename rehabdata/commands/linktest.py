@@ -117,6 +117,24 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         raise UserError(f"--seconds {args.seconds}: must be a positive number")
     if not 10 <= args.rate <= 2000:
         raise UserError(f"--rate {args.rate}: must be in [10, 2000] Hz")
+    if args.sim and args.port:  # (one of the two would be ignored)
+        raise UserError("--sim and --port: give one (--sim runs the emulator, --port a board)")
+    if not args.sim:
+        given = [
+            o
+            for o, v in (
+                ("--inject", args.inject),
+                ("--process", args.process),
+                ("--transport", args.transport),
+                ("--seed", args.seed),
+            )
+            if v
+        ]
+        if given:  # (options of the emulator, which a board run would ignore)
+            verb = "needs" if len(given) == 1 else "need"
+            raise UserError(f"{' and '.join(given)} {verb} --sim (options of the emulator)")
+    args.transport = args.transport or "pty"
+    args.seed = args.seed or 0
     cfg = load_config(args.config)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=args.rate))
     limit = cfg.safety.max_joint_torque
@@ -145,8 +163,6 @@ def _run_with(args: argparse.Namespace, cfg: Any, faults: Any, realtime: bool) -
     from rehabdata.drivers.emulator import EmulatorProcess, emulator_for
 
     if not args.sim:
-        if args.inject:
-            raise UserError("--inject needs --sim (faults are injected by the emulator)")
         url = args.port or cfg.link.port
         emu = None
     elif args.process:
@@ -265,10 +281,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=5.0, help="how long to run (s)")
     p.add_argument("--inject", metavar="SPEC", help="faults, e.g. bitflip=1e-3,disconnect@3")
     p.add_argument("--rate", type=float, default=250.0, help="control rate (Hz)")
-    p.add_argument("--transport", choices=("pty", "socket"), default="pty")
+    p.add_argument("--transport", choices=("pty", "socket"), help="with --sim (default pty)")
     p.add_argument("--process", action="store_true", help="run the emulator in its own process")
     p.add_argument("--config", metavar="FILE", help="config file (default: built-in defaults)")
-    p.add_argument("--seed", type=seed_arg, default=0)
+    p.add_argument("--seed", type=seed_arg, help="with --sim: the emulator's seed (default 0)")
     p.add_argument("--kp", type=float, default=2.0, help="hold-position stiffness (N m/rad)")
     p.add_argument("--kd", type=float, default=0.05, help="hold-position damping (N m s/rad)")
     p.add_argument("--bias", type=float, default=0.05, help="constant joint torque (N m)")

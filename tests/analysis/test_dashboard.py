@@ -90,6 +90,45 @@ def test_missing_data_folder_is_a_clear_error(tmp_path, capsys):
     assert "no such data folder" in err and err.count("\n") == 1
 
 
+def test_a_catalog_inside_the_site_is_refused(data, tmp_path, capsys):
+    """The site is for publishing: a catalog inside it (every score of every patient) would go
+    with it."""
+    out = tmp_path / "site"
+    argv = ["dashboard", "--data", str(data), "--out", str(out)]
+    assert cli.main([*argv, "--catalog", str(out / "cat.sqlite")]) == 2
+    err = capsys.readouterr().err
+    assert "is inside --out" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_the_temporary_site_of_serve_goes_with_the_server(data, monkeypatch, capsys):
+    from rehabdata.commands import dashboard as cmd
+
+    class Server:  # stopped at once, as by Ctrl-C
+        server_address = ("127.0.0.1", 1)
+
+        def serve_forever(self):
+            raise KeyboardInterrupt
+
+        def server_close(self):
+            pass
+
+    sites = []
+    real_build = D.build
+
+    def build(data_dir, out, **kw):
+        sites.append(Path(out))
+        r = real_build(data_dir, out, **kw)
+        assert (Path(out) / "index.html").is_file()  # (built, then served)
+        return r
+
+    monkeypatch.setattr(cmd, "make_server", lambda site, port: Server())
+    monkeypatch.setattr(D, "build", build)
+    assert cli.main(["dashboard", "--data", str(data), "--serve", "--json"]) == 0
+    capsys.readouterr()
+    assert len(sites) == 1 and not sites[0].exists()
+
+
 def test_port_in_use_is_a_clear_error(data, tmp_path, capsys):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

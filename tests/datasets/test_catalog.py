@@ -10,6 +10,7 @@ import pytest
 from rehabdata.analysis import reach_sim
 from rehabdata.cli import main
 from rehabdata.datasets.catalog import Catalog, CatalogError
+from rehabdata.errors import UserError
 
 
 def _write(d, patient, i, impairment=0.3, **kw):
@@ -240,6 +241,33 @@ def test_analyze_says_when_the_recording_is_truncated_or_empty(tmp_path, capsys)
     assert json.loads(out)["trials"] == [] and json.loads(out)["complete"] is False
     assert err.startswith("rehab: warning:") and err.count("\n") == 1, err
     assert "no frames could be read" in err
+
+
+def test_a_session_or_patient_folder_given_for_the_data_folder_makes_no_catalog(tmp_path, capsys):
+    """A session's folder given as the data folder made a catalog inside the recording (and a
+    patient's made one there, holding no session: its sessions were read as patients)."""
+    _write(tmp_path, "P001", 0)
+    session = tmp_path / "P001" / "20260101T100000-abcdef"
+    before = sorted(p.name for p in session.iterdir())
+    cases = ((session, "inside the session folder"), (session.parent, "a patient's folder"))
+    for where, what in cases:
+        for argv in (
+            ["catalog", "index", str(where)],
+            ["progress", "--patient", "P001", "--data", str(where)],
+            ["catalog", "note", str(where), "P001", "x"],
+            ["dashboard", "--data", str(where), "--out", str(tmp_path / "site")],
+        ):
+            assert main(argv) == 2, argv
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and what in err, (argv, err)
+    # a catalog named by path or URL inside a recording
+    for cat in (session / "cat.sqlite", f"sqlite:///{session}/cat.sqlite", session / "sub"):
+        with pytest.raises(UserError, match="never goes into a recording"):
+            Catalog(cat)
+    assert sorted(p.name for p in session.iterdir()) == before
+    assert not list(tmp_path.rglob("*.sqlite")) and not (tmp_path / "site").exists()
+    Catalog(f"sqlite:///{tmp_path}/ok.sqlite").close()  # (outside: made)
+    assert (tmp_path / "ok.sqlite").exists()
 
 
 def test_analyze_outside_a_session_folder_stores_nothing_and_says_so(tmp_path, capsys):

@@ -84,6 +84,20 @@ def test_bad_arguments_are_one_line_errors(capsys) -> None:
         assert err.endswith("3: disconnect@3 comes after the run's end (2 s)\n"), err
 
 
+def test_options_of_which_one_would_be_ignored_are_refused(capsys) -> None:
+    """--port with --sim, or the emulator's options without it, were ignored in silence: a
+    run on the emulator taken for one on the board, or the faults asked for never injected."""
+    for argv, what in (
+        (["--sim", "--port", "/dev/ttyACM0"], "--sim and --port: give one"),
+        (["--port", "/dev/ttyACM0", "--process"], "--process needs --sim"),
+        (["--port", "x", "--transport", "socket", "--seed", "3"], "--transport and --seed need"),
+        (["--port", "x", "--inject", "drop=1e-3"], "--inject needs --sim"),
+    ):
+        assert main(["link-test", "--seconds", "1", *argv]) == 2, argv
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and what in err and out == "", err
+
+
 def test_a_fault_after_the_plans_end_is_refused(tmp_path, capsys) -> None:
     """With a plan, the run ends where the plan does, before --seconds' default bound (1.2 x
     the plan and 5 s more): a fault timed between the two would never be injected."""
