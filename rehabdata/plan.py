@@ -159,6 +159,22 @@ def _block(d: dict[str, Any], where: str, defaults: dict[str, Any]) -> Block:
     aan = d.get("aan", defaults.get("aan"))
     if aan is not None and aan not in ("off", "error", "success"):
         raise PlanError(f"{where}.aan = {aan!r} must be 'off', 'error' or 'success'")
+    # a block's own setting that its level would ignore is refused (a plan-wide default just
+    # does not apply there, and is not kept on the block)
+    if level == 4:
+        if d.get("spasm_damping") is True:
+            raise PlanError(
+                f"{where}.spasm_damping: spasm damping runs at levels 1-3, not level 4 (whose "
+                "pulses are the exercise)"
+            )
+        sd = None if "spasm_damping" not in d else sd
+    if level not in (1, 2) and not assessment:
+        if d.get("aan") not in (None, "off"):
+            raise PlanError(
+                f"{where}.aan = {d['aan']!r}: assist-as-needed adapts levels 1 and 2, not "
+                f"level {level}"
+            )
+        aan = None if "aan" not in d else aan
     params = d.get("params", {})
     if not isinstance(params, dict):
         raise PlanError(f"{where}.params must be a table")
@@ -296,6 +312,18 @@ class PlanRunner:
         where = f"{self.plan.source or 'plan'}: block[{i}] ({b.exercise})"
         try:
             p = exercise_params(b.exercise, b.params, self.ws)
+            if b.seconds is not None and b.exercise in ("free", "tracking"):
+                # long trials, run whole (a 20 s block ran its 30 s trial whole, a 45 s block
+                # two): by default the block is split into equal trials of at most the default
+                # duration; a duration given that is longer than the block is refused
+                if "duration" not in b.params:
+                    n = max(math.ceil(b.seconds / p["duration"] - 1e-9), 1)
+                    p["duration"] = max(b.seconds / n, 1.0)
+                elif p["duration"] > b.seconds + 1e-9:
+                    raise UserError(
+                        f"params.duration = {p['duration']:g} s is longer than the block "
+                        f"(seconds = {b.seconds:g}), and a trial runs whole: give one that fits"
+                    )
             gen = generate(b.exercise, p, self.ws, self.dt_ref, self._rng(i))
             n = min(b.repetitions or 16, 16)
             v_max = self.cfg.safety.max_speed

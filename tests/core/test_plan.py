@@ -11,6 +11,7 @@ import pytest
 from rehabdata.aan import error_based_update, success_rate_update
 from rehabdata.config import Config, config_from_dict
 from rehabdata.control import ControlState
+from rehabdata.exercises import DEFAULTS
 from rehabdata.plan import (
     PlanError,
     PlanRunner,
@@ -437,6 +438,52 @@ def test_perturbations_that_would_follow_each_other_without_a_pause_are_refused(
         PlanRunner(cfg, plan_from_dict(plan))
     plan["block"][0]["level"] = 3  # (no pulses below level 4)
     PlanRunner(cfg, plan_from_dict(plan))
+
+
+def test_a_block_setting_its_level_ignores_is_refused_and_a_plan_wide_one_kept_off_it():
+    """Spasm damping runs at levels 1-3 and assist-as-needed at 1-2: a block's own setting for
+    another level did nothing, in silence. A plan-wide default just does not apply there (and
+    a plan handed on as a dict does not carry it into the block, to be refused on reading)."""
+    four = {"exercise": "centre_out", "level": 4, "repetitions": 2}
+    with pytest.raises(PlanError, match=r"block\[0\]\.spasm_damping: .*levels 1-3"):
+        plan_from_dict({"block": [dict(four, spasm_damping=True)]})
+    with pytest.raises(PlanError, match=r"block\[0\]\.aan = 'error': .*not level 4"):
+        plan_from_dict({"block": [dict(four, aan="error")]})
+    with pytest.raises(PlanError, match=r"not level 3"):
+        plan_from_dict({"block": [dict(four, level=3, aan="success")]})
+    plan = plan_from_dict({"spasm_damping": True, "aan": "error", "block": [four]})
+    assert plan.blocks[0].spasm_damping is None and plan.blocks[0].aan is None
+    assert plan_from_dict(plan_to_dict(plan)) == plan
+    plan = plan_from_dict({"block": [dict(four, spasm_damping=False, aan="off")]})  # (no-ops)
+    assert plan_from_dict(plan_to_dict(plan)) == plan
+
+
+@pytest.mark.parametrize("exercise", ["free", "tracking"])
+def test_a_seconds_block_of_long_trials_ends_with_its_seconds(exercise):
+    """A free or tracking trial runs whole (20-30 s by default): a 20 s block ran one 30 s
+    trial and a 45 s block two. The default duration now splits the block into equal trials;
+    a duration given that is longer than the block is refused."""
+    default = DEFAULTS[exercise]["duration"]
+    for secs in (20.0, 45.0, 2 * default, 0.5):
+        trials = max(math.ceil(secs / default), 1)
+        plan = {"block": [{"exercise": exercise, "level": 3, "seconds": secs}]}
+        r = PlanRunner(Config(), plan_from_dict(plan))
+        assert r.params[0]["duration"] == pytest.approx(max(secs / trials, 1.0))
+        assert r.params[0]["duration"] <= default
+    block = {"exercise": exercise, "level": 3, "seconds": 10, "params": {"duration": 12}}
+    with pytest.raises(PlanError, match=r"params\.duration = 12 s is longer than the block"):
+        PlanRunner(Config(), plan_from_dict({"block": [block]}))
+    block["params"]["duration"] = 4  # (given, fits: kept)
+    assert PlanRunner(Config(), plan_from_dict({"block": [block]})).params[0]["duration"] == 4
+
+
+@pytest.mark.parametrize("secs", [20.0, 45.0])
+def test_a_free_block_runs_for_its_seconds(secs):
+    plan = {"block": [{"exercise": "free", "level": 3, "seconds": secs}]}
+    r = PlanRunner(Config(), plan_from_dict(plan))
+    outs = _drive(r, r.ws.c.copy(), int(90 / 0.004))
+    assert outs[-1].done
+    assert len(outs) * 0.004 == pytest.approx(secs, abs=1.5)  # (30 and 60 s before)
 
 
 def test_a_game_whose_farthest_targets_would_be_too_fast_is_refused():
