@@ -172,11 +172,25 @@ def existing_data_dir(path: str | Path) -> Path:
     from rehabdata.recorders.manifest import refuse_inside_session
 
     refuse_inside_session(d, "the catalog")  # (it would be made inside the recording)
-    if d.is_dir() and any((c / "manifest.json").is_file() for c in d.iterdir() if c.is_dir()):
-        raise CatalogError(  # (its sessions would be taken for patients, and none indexed)
-            f"{d}: a patient's folder; give the data folder that holds it ({d.parent})"
-        )
+    if d.is_dir():  # a patient's folder: sessions in it, and no patient folders
+        kids = [c for c in d.iterdir() if c.is_dir()]
+        sessions = [c for c in kids if _holds_session(c)]
+        if sessions and not any(_holds_session(g) for c in kids for g in _folders(c)):
+            raise CatalogError(  # (its sessions would be taken for patients, and none indexed)
+                f"{d}: a patient's folder; give the data folder that holds it ({d.parent})"
+            )
     return d
+
+
+def _holds_session(d: Path) -> bool:
+    return (d / "manifest.json").is_file() or (d / "session.mcap").is_file()
+
+
+def _folders(d: Path) -> list[Path]:
+    try:
+        return [c for c in d.iterdir() if c.is_dir()]
+    except OSError:
+        return []
 
 
 def existing_catalog(location: str | Path) -> str | Path:
@@ -187,6 +201,20 @@ def existing_catalog(location: str | Path) -> str | Path:
     if "://" not in s and not _sqlite_file(Path(s)).exists():
         raise CatalogError(f"{s}: no such catalog")
     return location
+
+
+def catalog_file(location: str | Path) -> Path | None:
+    """The SQLite file a catalog location names (a folder, a ``.sqlite``/``.db`` file or an
+    ``sqlite:///`` URL), or None (another database, or SQLite in memory)."""
+    s = str(location)
+    if "://" not in s:
+        return _sqlite_file(Path(s))
+    if not s.startswith("sqlite"):
+        return None
+    path = s.split("://", 1)[1].split("?", 1)[0]
+    if not path.startswith("/") or path in ("/", "/:memory:"):
+        return None
+    return Path(path[1:])
 
 
 def _sqlite_file(d: Path) -> Path:
@@ -202,15 +230,12 @@ class Catalog:
         from rehabdata.recorders.manifest import refuse_inside_session
 
         s = str(url_or_dir)
+        f = catalog_file(s)
+        if f is not None:  # (its file: never in a recording)
+            refuse_inside_session(f.parent, "the catalog")
         if "://" in s:
             url = s
-            if s.startswith("sqlite") and "://" in s:  # (its file: never in a recording)
-                path = s.split("://", 1)[1].split("?", 1)[0]
-                if path.startswith("/") and path not in ("/", "/:memory:"):
-                    refuse_inside_session(Path(path[1:]).parent, "the catalog")
         else:
-            f = _sqlite_file(Path(s))
-            refuse_inside_session(f.parent, "the catalog")
             f.parent.mkdir(parents=True, exist_ok=True)
             url = f"sqlite:///{f}"
         self.url = url

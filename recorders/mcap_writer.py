@@ -189,6 +189,7 @@ class McapSessionWriter:
         # held while the file is open (and by the kernel no longer once the process is gone):
         # what tells a live recording from one a crash left (being_recorded)
         fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        self._lock_fd: int | None = None
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=f"rehabdata {__version__}")
         self.json_frames = json_frames
@@ -337,10 +338,17 @@ class McapSessionWriter:
         self._last_flush_wall = time.monotonic_ns()
         self._last_flush_data = None
 
-    def close(self, final_info: dict[str, Any] | None = None) -> dict[str, int]:
-        """Write the end-of-session message, the summary and the footer; close the file."""
+    def close(
+        self, final_info: dict[str, Any] | None = None, *, keep_lock: bool = False
+    ) -> dict[str, int]:
+        """Write the end-of-session message, the summary and the footer; close the file.
+
+        ``keep_lock``: the file's lock (:func:`being_recorded`) is held on until :meth:`unlock`
+        (the session writer completes the manifest first: until then it is being recorded)."""
         if self.closed:
             return self.stats()
+        if keep_lock and self._lock_fd is None:
+            self._lock_fd = os.dup(self._fh.fileno())  # (the same open file: the same lock)
         self._write_block()
         t = self._last_t
         if not self._started:
@@ -354,6 +362,12 @@ class McapSessionWriter:
         self._fh.close()
         self.closed = True
         return self.stats()
+
+    def unlock(self) -> None:
+        """Let go of the lock :meth:`close` kept (``keep_lock``)."""
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is not None:
+            os.close(fd)
 
     def abort(self) -> None:
         """Close the file without a summary (as a crash would, but flushing what is pending)."""

@@ -228,7 +228,12 @@ class SessionWriter:
         counts = self.counts()
         if self.started_utc and "ended_utc" not in extra:
             extra["ended_utc"] = utc_after(self.started_utc, counts["duration_s"])
-        self.mcap.close({"status": status, "counts": counts})
+        # (locked until the manifest is complete: `rehab recover` of a session whose MCAP is
+        # closed and whose manifest still says recording would race this write)
+        self.mcap.close({"status": status, "counts": counts}, keep_lock=True)
         self.closed = True
-        self.manifest = finish_manifest(self.folder, self.manifest, status, counts, **extra)
+        try:
+            self.manifest = finish_manifest(self.folder, self.manifest, status, counts, **extra)
+        finally:
+            self.mcap.unlock()
         return self.manifest

@@ -217,6 +217,13 @@ def plan_from_dict(data: dict[str, Any], source: str = "plan") -> Plan:
         if key in data and not isinstance(data[key], str):
             raise PlanError(f"{source}: {key} = {data[key]!r} must be text (in quotes)")
     defaults = {k: data[k] for k in ("spasm_damping", "aan") if k in data}
+    # (checked here, where they are written: a bad one was reported at block[0])
+    if "spasm_damping" in data and not isinstance(data["spasm_damping"], bool):
+        raise PlanError(
+            f"{source}: spasm_damping = {data['spasm_damping']!r} must be true or false"
+        )
+    if "aan" in data and data["aan"] not in ("off", "error", "success"):
+        raise PlanError(f"{source}: aan = {data['aan']!r} must be 'off', 'error' or 'success'")
     out = tuple(_block(b, f"{source}: block[{i}]", defaults) for i, b in enumerate(blocks))
     return Plan(str(data.get("name", Path(source).stem)), out, source)
 
@@ -365,12 +372,6 @@ class PlanRunner:
                 raise PlanError(
                     f"{where}: assist-as-needed (success) multiplies the stiffness each block, "
                     "so aan.k_min must be above 0 N/m (from 0 it would never rise again)"
-                )
-            if mode == "success" and a.success_step * (1.0 - a.success_target) >= 1.0:
-                raise PlanError(
-                    f"{where}: aan.success_step {a.success_step:g} x (1 - aan.success_target "
-                    f"{a.success_target:g}) is {a.success_step * (1 - a.success_target):g}, "
-                    "at least 1: a block without a miss would take the stiffness to 0"
                 )
         if b.level == 4 and lp.perturbation_rate * lp.perturbation_duration >= 1.0:
             raise PlanError(

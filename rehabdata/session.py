@@ -402,10 +402,14 @@ def run_session(
     sid = session_id or new_session_id()
     folder = reserve_session_folder(data_dir, patient_id, sid)
     options = {**(options or {}), "reserved": True}
-    ctx = mp.get_context("spawn")
-    shm = LoopShm.create(int(cfg.control.ring_frames))
-    stop = ctx.Event()  # the recorder closes once the rings are empty
-    cut = ctx.Event()  # set on Ctrl-C or SIGTERM: the recorder closes the session interrupted
+    try:
+        ctx = mp.get_context("spawn")
+        shm = LoopShm.create(int(cfg.control.ring_frames))
+        stop = ctx.Event()  # the recorder closes once the rings are empty
+        cut = ctx.Event()  # set on Ctrl-C or SIGTERM: the recorder closes the session cut short
+    except BaseException:  # (/dev/shm full, say: the empty folder would block a retry)
+        release_session_folder(folder)
+        raise
     # Ctrl-C and SIGTERM (rehabdata.cli) stop the loop and let the recorder close the session;
     # a second one leaves at once (the processes then close on their own: rt.watch_parent)
     signals = [0]

@@ -278,7 +278,13 @@ class SessionBackend:
             text = pfiles.read_plan_text(data_dir, patient) or DEFAULT_PLAN
             self.plan_source = "patient plan" if text != DEFAULT_PLAN else "default plan"
         self.plan_text = text
-        self.plan = parse_plan_text(text, self.cfg, self.plan_source)
+        try:
+            self.plan = parse_plan_text(text, self.cfg, self.plan_source)
+        except UserError as e:  # (the patient's own plan.toml: which file is wrong, too)
+            if self.plan_source != "patient plan":
+                raise
+            where = pfiles.patient_dir(data_dir, patient) / pfiles.PLAN_NAME
+            raise UserError(f"{where}: {e}") from None
         self.lock = threading.RLock()
         self.session: _Session | None = None
         self.starting = False
@@ -379,9 +385,13 @@ class SessionBackend:
         folder = reserve_session_folder(self.data_dir, self.patient, sid)
         s = _Session(sid, folder, plan, runner)
         ctx = mp.get_context("spawn")
-        s.queue = ctx.Queue()
-        s.rec_stop = ctx.Event()  # set when the control process is gone (see _monitor)
-        s.shm = LoopShm.create(int(cfg.control.ring_frames))
+        try:
+            s.queue = ctx.Queue()
+            s.rec_stop = ctx.Event()  # set when the control process is gone (see _monitor)
+            s.shm = LoopShm.create(int(cfg.control.ring_frames))
+        except BaseException:  # (/dev/shm full, say: the empty folder would stay behind)
+            release_session_folder(folder)
+            raise
         with self.lock:
             self._launching = s
             if self._stop_pending:

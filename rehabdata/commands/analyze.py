@@ -50,12 +50,10 @@ def _analyze(args: argparse.Namespace) -> dict:
     result["complete"] = bool(s.complete)
     data = Path(args.data) if args.data else folder.parent.parent  # DATA/<patient>/<session>
     store = not args.no_store
-    if store and not session:  # (a stray file, a session's lerobot/: no catalog is made)
-        if args.data:
-            raise CatalogError(
-                f"{folder} is not a session folder (no manifest.json): not stored "
-                "(--no-store analyses without storing)"
-            )
+    if store and not session and not args.data:
+        # a stray file, a session's lerobot/: no catalog is made two folders above it (with
+        # --data, one without its manifest is stored if it is that data folder's, as `catalog
+        # index` takes it)
         sys.stderr.write(
             f"rehab: warning: {folder} is not a session folder (no manifest.json): analysed, "
             "not stored in a catalog\n"

@@ -55,7 +55,7 @@ def _dashboard(args: argparse.Namespace) -> dict | None:
 
     if not args.out and not args.serve:
         raise DashboardError("give --out SITE/ to build the site, or --serve to serve it")
-    from rehabdata.datasets.catalog import existing_data_dir
+    from rehabdata.datasets.catalog import catalog_file, existing_data_dir
 
     if not Path(args.data).is_dir():
         raise DashboardError(f"{args.data}: no such data folder")
@@ -63,9 +63,10 @@ def _dashboard(args: argparse.Namespace) -> dict | None:
     today = _today(args.today)
     if args.out:  # a folder of the user's, or the data folder, is never written into
         check_out(Path(args.out), args.data)
-        if args.catalog and "://" not in args.catalog:
-            cat, site = Path(args.catalog).resolve(), Path(args.out).resolve()
-            if cat == site or site in cat.parents:  # (published with the site: every score)
+        cat = catalog_file(args.catalog) if args.catalog else None
+        if cat is not None:
+            cat, site = cat.resolve(), Path(args.out).resolve()
+            if site in cat.parents:  # (published with the site: every score)
                 raise DashboardError(
                     f"--catalog {args.catalog} is inside --out {args.out}: the site would carry "
                     "the catalog; keep it outside"

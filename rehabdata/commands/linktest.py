@@ -128,13 +128,13 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
                 ("--transport", args.transport),
                 ("--seed", args.seed),
             )
-            if v
+            if v is not None and v is not False
         ]
         if given:  # (options of the emulator, which a board run would ignore)
             verb = "needs" if len(given) == 1 else "need"
             raise UserError(f"{' and '.join(given)} {verb} --sim (options of the emulator)")
     args.transport = args.transport or "pty"
-    args.seed = args.seed or 0
+    args.seed = 0 if args.seed is None else args.seed
     cfg = load_config(args.config)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=args.rate))
     limit = cfg.safety.max_joint_torque

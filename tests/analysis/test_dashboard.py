@@ -95,9 +95,10 @@ def test_a_catalog_inside_the_site_is_refused(data, tmp_path, capsys):
     with it."""
     out = tmp_path / "site"
     argv = ["dashboard", "--data", str(data), "--out", str(out)]
-    assert cli.main([*argv, "--catalog", str(out / "cat.sqlite")]) == 2
-    err = capsys.readouterr().err
-    assert "is inside --out" in err and err.count("\n") == 1
+    for cat in (str(out / "cat.sqlite"), f"sqlite:///{out}/sub/cat.sqlite", str(out)):
+        assert cli.main([*argv, "--catalog", cat]) == 2
+        err = capsys.readouterr().err
+        assert "is inside --out" in err and err.count("\n") == 1
     assert not out.exists()
 
 

@@ -508,3 +508,10 @@ def test_a_start_prepared_before_a_stop_is_not_run(tmp_path):
     assert b.stop() == (False, "No session is running.")
     ok, text = b.start(dict(PLAN), stops)
     assert not ok and "STOP" in text and not b.starting
+
+
+def test_a_bad_plan_toml_of_the_patient_is_named_in_the_error(tmp_path):
+    (tmp_path / "P001").mkdir()
+    (tmp_path / "P001" / "plan.toml").write_text("[[block]]\nexercise = 'spiral'\n")
+    with pytest.raises(UserError, match=r"P001/plan\.toml: patient plan: block\[0\]\.exercise"):
+        SessionBackend(Config(), tmp_path, "P001")

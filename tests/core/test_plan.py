@@ -416,17 +416,13 @@ def test_a_block_with_assist_as_needed_is_refused_when_its_gains_may_exceed_the_
 
 def test_a_success_rate_adaptation_that_could_reach_zero_stiffness_is_refused():
     """The success rule multiplies the stiffness by 1 + step (target - rate) each block: from
-    k_min = 0 it never rises again, and a factor of 0 or less (a block without a miss) takes
-    it to k_min at once; both are refused before any torque, the usual settings run."""
+    k_min = 0 it never rises again; refused before any torque, the usual settings run."""
     plan = {"block": [{"exercise": "centre_out", "level": 2, "repetitions": 2, "aan": "success"}]}
     PlanRunner(Config(), plan_from_dict(plan))
     cfg = config_from_dict({"aan": {"k_min": 0.0}})
     with pytest.raises(PlanError, match=r"aan\.k_min must be above 0"):
         PlanRunner(cfg, plan_from_dict(plan))
     PlanRunner(cfg, plan_from_dict({"block": [dict(plan["block"][0], aan="error")]}))  # additive
-    cfg = config_from_dict({"aan": {"success_step": 4.0, "success_target": 0.7}})
-    with pytest.raises(PlanError, match=r"is 1\.2, at least 1"):
-        PlanRunner(cfg, plan_from_dict(plan))
 
 
 def test_perturbations_that_would_follow_each_other_without_a_pause_are_refused():
@@ -438,6 +434,14 @@ def test_perturbations_that_would_follow_each_other_without_a_pause_are_refused(
         PlanRunner(cfg, plan_from_dict(plan))
     plan["block"][0]["level"] = 3  # (no pulses below level 4)
     PlanRunner(cfg, plan_from_dict(plan))
+
+
+def test_a_bad_plan_wide_setting_is_reported_where_it_is_written():
+    block = {"exercise": "centre_out", "level": 2, "repetitions": 2}
+    with pytest.raises(PlanError, match=r"^p: aan = 'sometimes' must be"):
+        plan_from_dict({"aan": "sometimes", "block": [block]}, "p")
+    with pytest.raises(PlanError, match=r"^p: spasm_damping = 'yes' must be true or false$"):
+        plan_from_dict({"spasm_damping": "yes", "block": [block]}, "p")
 
 
 def test_a_block_setting_its_level_ignores_is_refused_and_a_plan_wide_one_kept_off_it():

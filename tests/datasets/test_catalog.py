@@ -268,6 +268,12 @@ def test_a_session_or_patient_folder_given_for_the_data_folder_makes_no_catalog(
     assert not list(tmp_path.rglob("*.sqlite")) and not (tmp_path / "site").exists()
     Catalog(f"sqlite:///{tmp_path}/ok.sqlite").close()  # (outside: made)
     assert (tmp_path / "ok.sqlite").exists()
+    # a session folder copied into the data folder beside the patients' is no patient folder
+    import shutil
+
+    shutil.copytree(session, tmp_path / "stray")
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 0
+    capsys.readouterr()
 
 
 def test_analyze_outside_a_session_folder_stores_nothing_and_says_so(tmp_path, capsys):
@@ -286,8 +292,12 @@ def test_analyze_outside_a_session_folder_stores_nothing_and_says_so(tmp_path, c
     assert err.count("\n") == 1
     assert not list(tmp_path.rglob("catalog.sqlite"))
     assert main(["analyze", str(stray), "--data", str(tmp_path)]) == 2
-    assert "not a session folder (no manifest.json): not stored" in capsys.readouterr().err
-    assert not list(tmp_path.rglob("catalog.sqlite"))
+    assert "is already in the catalog for" in capsys.readouterr().err  # (the original)
+    assert list(tmp_path.rglob("catalog.sqlite")) == [tmp_path / "catalog.sqlite"]
+    # one whose manifest is lost, in its place in the data folder: stored, as indexed
+    (folder / "manifest.json").unlink()
+    assert main(["analyze", str(folder), "--data", str(tmp_path), "--json"]) == 0
+    assert "stored_in" in json.loads(capsys.readouterr().out)
     (stray / "session.mcap").write_bytes(b"")
     assert main(["analyze", str(stray / "session.mcap"), "--no-store"]) == 2
     err = capsys.readouterr().err

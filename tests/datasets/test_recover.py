@@ -593,6 +593,11 @@ def test_a_session_still_being_recorded_is_not_recovered(tmp_path):
     assert being_recorded(tmp_path / "live.mcap")
     w.close()
     assert not being_recorded(tmp_path / "live.mcap")
+    w = McapSessionWriter(tmp_path / "kept.mcap", {"session_id": "y", "patient_id": "P001"})
+    w.close(keep_lock=True)  # (held on while the session writer completes the manifest)
+    assert being_recorded(tmp_path / "kept.mcap")
+    w.unlock()
+    assert not being_recorded(tmp_path / "kept.mcap")
     fr, ev = synthetic_frames(n_trials=4, trial_s=1.0, rest_s=0.3)
     folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
     closed = read_manifest(folder)
@@ -609,3 +614,25 @@ def test_a_session_still_being_recorded_is_not_recovered(tmp_path):
     assert mcap.read_bytes() == data and not (folder / "session.mcap.damaged").exists()
     assert read_manifest(folder)["status"] == "recording"
     assert recover_session(folder)["status"] == "recovered"  # (once it is let go)
+
+
+def test_a_session_is_being_recorded_until_its_manifest_is_complete(tmp_path, monkeypatch):
+    """The MCAP closes first and the manifest is completed after (the checksums of every file):
+    a recovery in between took a session whose manifest still said recording, unlocked, for a
+    crashed one, and raced the recorder's write of its manifest."""
+    from rehabdata.recorders import session_writer as sw
+    from rehabdata.recorders.mcap_writer import being_recorded
+
+    seen = []
+    real = sw.finish_manifest
+
+    def finish(folder, *a, **kw):
+        seen.append(being_recorded(Path(folder) / "session.mcap"))
+        return real(folder, *a, **kw)
+
+    monkeypatch.setattr(sw, "finish_manifest", finish)
+    fr, ev = synthetic_frames(n_trials=1, trial_s=0.3, rest_s=0.1)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, Config(), {}, session_id="a")
+    assert seen == [True]
+    assert not being_recorded(folder / "session.mcap")
+    assert read_manifest(folder)["status"] == "complete"

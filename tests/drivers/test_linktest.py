@@ -92,6 +92,7 @@ def test_options_of_which_one_would_be_ignored_are_refused(capsys) -> None:
         (["--port", "/dev/ttyACM0", "--process"], "--process needs --sim"),
         (["--port", "x", "--transport", "socket", "--seed", "3"], "--transport and --seed need"),
         (["--port", "x", "--inject", "drop=1e-3"], "--inject needs --sim"),
+        (["--port", "x", "--seed", "0"], "--seed needs --sim"),
     ):
         assert main(["link-test", "--seconds", "1", *argv]) == 2, argv
         out, err = capsys.readouterr()
