@@ -182,6 +182,14 @@ def existing_data_dir(path: str | Path) -> Path:
     return d
 
 
+def _utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:  # (a file name's undecodable bytes, kept as surrogates)
+        return False
+    return True
+
+
 def _holds_session(d: Path) -> bool:
     return (d / "manifest.json").is_file() or (d / "session.mcap").is_file()
 
@@ -277,6 +285,14 @@ class Catalog:
         report: dict[str, Any] = {"indexed": [], "unchanged": 0, "failed": [], "interrupted": []}
         bar = _progress(progress, len(folders), "indexing sessions")
         for folder in folders:
+            if not _utf8(str(folder)):  # (the catalog stores paths as text: it could not)
+                report["failed"].append({
+                    "path": str(folder).encode("utf-8", "backslashreplace").decode(),
+                    "error": "its path is not valid UTF-8 (a name in another encoding): rename "
+                    "the folder to index it",
+                })  # fmt: skip
+                bar.advance()
+                continue
             fp = _fingerprint(folder)
             if known.get(str(folder)) == fp:
                 report["unchanged"] += 1

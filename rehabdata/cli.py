@@ -139,6 +139,16 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM (a service manager, `kill`) ends a command as Ctrl-C does: `rehab record` and
     # `rehab run` then stop the loop and close the session instead of leaving them running
     prev = None
+    for a in sys.argv[1:] if argv is None else argv:
+        try:
+            str(a).encode("utf-8")
+        except UnicodeEncodeError:  # (a file name's bytes in another encoding: the catalog,
+            # the datasets and the JSON output all need text; one line, not a traceback)
+            shown = str(a).encode("utf-8", "backslashreplace").decode()
+            sys.stderr.write(
+                f"rehab: error: {shown}: not valid UTF-8 (a name in another encoding); rename it\n"
+            )
+            return 2
     if threading.current_thread() is threading.main_thread():
         prev = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:

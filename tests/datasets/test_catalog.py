@@ -339,3 +339,24 @@ def test_a_session_damaged_since_it_was_closed_does_not_replace_its_stored_analy
     after = cat.trials(stored["session_id"])
     assert json.dumps(after, sort_keys=True) == json.dumps(before, sort_keys=True)
     assert main(["analyze", str(folder), "--json", "--no-store"]) == 0  # (what is left)
+
+
+def test_a_path_that_is_not_utf8_is_one_line_not_a_traceback(tmp_path, capsys):
+    """A file name in another encoding (its bytes kept as surrogates) cannot be stored in the
+    catalog, nor written as JSON: recover, catalog index and progress ended in tracebacks."""
+    import os
+    import shutil
+
+    _write(tmp_path, "P001", 0)
+    good = tmp_path / "P001" / "20260101T100000-abcdef"
+    bad = tmp_path / "P001" / os.fsdecode(b"s\xfe")
+    shutil.copytree(good, bad)
+    for argv in (["recover", str(bad)], ["analyze", str(bad), "--json"]):
+        assert main(argv) == 2, argv
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and "not valid UTF-8" in err and "s\\udcfe" in err, err
+    shutil.rmtree(good)  # (its session id would be the copy's)
+    assert main(["catalog", "index", str(tmp_path), "--json"]) == 1  # (a session not indexed)
+    r = json.loads(capsys.readouterr().out)
+    assert r["indexed"] == [] and len(r["failed"]) == 1
+    assert "not valid UTF-8" in r["failed"][0]["error"]
