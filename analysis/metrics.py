@@ -54,6 +54,8 @@ FILTER_DESCRIPTION = filter_description()
 
 def _vec(x, name: str, min_len: int = 1) -> np.ndarray:
     a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        raise MetricError(f"{name} must be one-dimensional, got a single number")
     if a.ndim != 1:
         a = a.reshape(-1) if a.size == a.shape[0] else a
     if a.ndim != 1:

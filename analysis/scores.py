@@ -199,6 +199,8 @@ def trial_metrics(
         out["assistance_fraction"] = nan
     if not seg.moved or seg.final_offset - seg.onset < 3:
         return out
+    if not float(np.linalg.norm(target - start)) > 0:  # (no start-target line: no reach to
+        return out  # measure; its deviation raised, and stopped the whole session's analysis)
     sl = slice(seg.onset, seg.final_offset)
     vs, ps = v[sl], pos[sl]
     dev = m.perpendicular_deviations(ps, start, target)

@@ -197,7 +197,7 @@ def segment_reach(
     n = v.size
     if n == 0:
         raise MetricError("cannot segment an empty trial")
-    if fs <= 0:
+    if not fs > 0 or not np.isfinite(fs):  # (NaN too)
         raise MetricError(f"sampling rate fs must be positive, got {fs}")
     if not 0 <= target_on < n:
         raise MetricError(f"target_on = {target_on} outside the trial (0..{n - 1})")

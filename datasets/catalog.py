@@ -182,6 +182,19 @@ def existing_data_dir(path: str | Path) -> Path:
     return d
 
 
+def _start_time(ts: Any) -> _dt.datetime:
+    """A session's start for sorting (UTC; a missing or unreadable one first)."""
+    from rehabdata.recorders.manifest import parse_utc
+
+    try:
+        return parse_utc(str(ts)) if ts else _EARLIEST
+    except ValueError:
+        return _EARLIEST
+
+
+_EARLIEST = _dt.datetime.min.replace(tzinfo=_dt.UTC)
+
+
 def _utf8(text: str) -> bool:
     try:
         text.encode("utf-8")
@@ -517,7 +530,9 @@ class Catalog:
             rows = db.execute(q).scalars().all()
             grades = _assistance(db, patient_id=patient_id)
             out = [_session_dict(r, grades.get(r.session_id)) for r in rows]
-        out.sort(key=lambda r: (r["started_at"] or "", r["session_id"]))
+        # in time order, not text order: a start written with an offset (+09:00) sorted by its
+        # local hour among the others' UTC ones, and progress took the wrong session for last
+        out.sort(key=lambda r: (_start_time(r["started_at"]), r["session_id"]))
         return out
 
     def session(self, session_id: str) -> dict:

@@ -275,3 +275,12 @@ def test_lowpass_then_differentiate_recovers_the_analytic_velocity():
     with pytest.raises(m.MetricError):
         m.lowpass(np.zeros(50), fs, fc=200)
     assert "filtfilt" in m.FILTER_DESCRIPTION
+
+
+def test_a_single_number_or_a_nan_rate_is_a_metric_error():
+    from rehabdata.analysis.segmentation import segment_reach
+
+    for f in (lambda: m.sparc(5.0, 100), lambda: m.n_speed_peaks(np.float64(1)),
+              lambda: segment_reach(np.ones(10), float("nan"))):  # fmt: skip
+        with pytest.raises(m.MetricError):
+            f()

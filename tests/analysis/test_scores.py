@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from rehabdata.analysis import reach_sim
@@ -354,3 +355,18 @@ def test_a_robot_that_resists_the_hand_is_not_taking_over():
     # by the path: the share of it covered beyond x = 0.07 m, where the robot resisted
     assert ami(half) == pytest.approx(0.5, abs=0.02)
     assert ami(np.zeros_like(along)) == 1.0
+
+
+def test_a_trial_whose_start_is_its_target_gives_no_reach_metrics_not_an_error():
+    """No start-target line: its deviation raised, and one such trial stopped the analysis of
+    the whole session."""
+    from rehabdata.analysis.scores import trial_metrics
+
+    fs = 250.0
+    t = np.arange(0, 2.0, 1 / fs)
+    s = np.clip((t - 0.3) / 0.9, 0, 1)
+    s = 10 * s**3 - 15 * s**4 + 6 * s**5
+    pos = np.c_[0.1 * np.sin(np.pi * s), np.zeros_like(t)]  # out 10 cm and back
+    out = trial_metrics(t, pos, pos[0], fs=fs)
+    assert math.isnan(out["max_perpendicular_deviation"]) and math.isnan(out["sparc"])
+    assert math.isfinite(out["reaction_time"])  # (what needs no target line is still given)

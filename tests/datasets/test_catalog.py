@@ -360,3 +360,24 @@ def test_a_path_that_is_not_utf8_is_one_line_not_a_traceback(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["indexed"] == [] and len(r["failed"]) == 1
     assert "not valid UTF-8" in r["failed"][0]["error"]
+
+
+def test_sessions_are_in_time_order_whatever_their_time_zone(tmp_path):
+    """A start written with an offset sorted by its local hour among the UTC ones: progress
+    took an earlier session for the last."""
+    from rehabdata.analysis.progress import patient_progress
+
+    starts = {
+        "s0": "2026-01-01T10:00:00Z",
+        "s1": "2026-01-02T10:00:00+09:00",
+        "s2": "2026-01-02T05:00:00Z",
+    }  # fmt: skip  (s1 is 01:00Z: before s2)
+    for i, (sid, start) in enumerate(starts.items()):
+        fr, ev = reach_sim.session_frames(8, impairment=0.2 + 0.2 * i, seed=i)
+        reach_sim.write_session(tmp_path, "P001", fr, ev, session_id=sid, started_utc=start,
+                                lerobot=False)  # fmt: skip
+    cat = Catalog(tmp_path)
+    cat.index(tmp_path)
+    assert [s["session_id"] for s in cat.sessions("P001")] == ["s0", "s1", "s2"]
+    last = patient_progress(cat, "P001")
+    assert last["sessions"][-1]["session_id"] == "s2"
