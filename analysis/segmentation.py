@@ -28,8 +28,12 @@ METRICS.md (after Kinarm Standard Tests, Visually Guided Reaching):
   ratio and smoothness read hundreds of standard deviations off. A hand that goes that far
   but never along the start -> target direction (the wrong way) gets the speed-only rule. The
   search may go back before the target appeared (negative reaction time);
-- primary offset: the first sample after onset from which the speed stays below the threshold
-  for ``hold_s`` (100 ms);
+- primary offset: the first sample after onset from which the hand stays at rest for ``hold_s``
+  (100 ms). At rest: the speed is at or below the threshold, or the hand goes nowhere (its
+  extent over ``hold_s`` centred on the sample is at most the threshold times ``hold_s``: the
+  speed rule applied to where the hand got to, which for a steady movement is its speed). A
+  tremor while the hand holds at the target keeps the speed above threshold but goes nowhere:
+  without this the movement ran on through the hold;
 - final offset: the start of the last sub-threshold stretch that lasts ``hold_s`` (or the trial
   end, when the trial ends while moving: ``complete`` is False);
 - phases: REACTION = target appearance .. onset, MOVEMENT = onset .. primary offset,
@@ -123,6 +127,19 @@ def _runs_below(below: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
+def _going_nowhere(pos: np.ndarray, th: float, need: int, fs: float) -> np.ndarray:
+    """Samples about which the hand's extent over ``need`` samples (its largest coordinate
+    range, the window centred) is at most ``th`` [m/s] times their duration."""
+    n = pos.shape[0]
+    if need < 2 or n < need:
+        return np.zeros(n, bool)
+    h = need // 2
+    p = np.pad(pos, ((h, need - 1 - h), (0, 0)), mode="edge")
+    w = np.lib.stride_tricks.sliding_window_view(p, need, axis=0)  # (n, 2, need)
+    extent = (w.max(axis=2) - w.min(axis=2)).max(axis=1)
+    return extent <= th * (need - 1) / fs
+
+
 def _onset_speed(v, pos, fs, onset_fc) -> np.ndarray:
     """Speed for onset detection: from ``pos`` low-passed at ``onset_fc`` (components, so a
     tremor stays an oscillation through zero), else ``v`` itself low-passed."""
@@ -214,6 +231,14 @@ def segment_reach(
     if peak <= 0 or peak <= th:
         return none
     above = v > th
+    need = max(1, int(round(hold_s * fs)))
+    if pos is not None:
+        # a hand that goes nowhere is at rest whatever its speed: a tremor while it holds at
+        # the target kept the speed above threshold, and the movement "ran on" through the
+        # hold (6-17 speed peaks, no hold). At rest where the hand's extent over hold_s about
+        # the sample, over hold_s, is at or below the threshold: the speed rule applied to
+        # where the hand got to, which for a steady movement is its speed
+        above &= ~_going_nowhere(pos, th, need, float(fs))
     vo = _onset_speed(v, pos, float(fs), onset_fc)
     th_on = th
     if vo is not v:
@@ -247,7 +272,6 @@ def segment_reach(
             onset = target_on + int(np.argmax(above_on[target_on:]))
         rule = "speed"
     extra = (th_on if vo is not v else None, rule)
-    need = max(1, int(round(hold_s * fs)))
     starts, ends = _runs_below(~above)
     # the onset speed may cross its threshold before the metric speed does: offsets are runs
     # after the metric speed is above threshold

@@ -138,8 +138,8 @@ def _now() -> str:
 #: every session's fingerprint, so a catalog made by an older analysis analyses its sessions
 #: again at the next index instead of keeping old scores beside new ones. Raise it whenever a
 #: stored figure changes meaning (2: the speed-peak count scored, interrupted trials, the
-#: success rate, moved_fraction)
-ANALYSIS_VERSION = 2
+#: success rate, moved_fraction; 3: a hand that goes nowhere is at rest, whatever its speed)
+ANALYSIS_VERSION = 3
 
 
 def _fingerprint(folder: Path) -> str:
