@@ -25,6 +25,7 @@ from rehabdata.errors import UserError
 from rehabdata.recorders.lerobot_writer import LeRobotFastWriter
 from rehabdata.recorders.manifest import read_manifest
 from rehabdata.recorders.mcap_reader import read_mcap
+from rehabdata.recorders.mcap_writer import being_recorded
 from rehabdata.recorders.session_writer import TrialSplitter, channel_widths, trial_task
 
 
@@ -34,15 +35,21 @@ class ExportError(UserError):
 
 def _trials(frames: Any, events: list[dict[str, Any]]) -> tuple[list, int]:
     """The session's whole trials, and how many were left out (0 or 1: the last one, when it
-    has no TRIAL_END event; every earlier trial ended where the next began)."""
+    has no TRIAL_END event at the tick after its last frame; every earlier trial ended where
+    the next began). The recorder writes events as they come and frames in batches, so a file
+    cut by a crash (or still being written) can hold a trial's TRIAL_END but not all of its
+    frames: that trial is not whole."""
     split = TrialSplitter()
     trials = split.feed(frames)
     last = split.flush()
     if last is None:
         return trials, 0
-    k = int(last["trial_index"][0])
-    if any(e.get("kind") == "TRIAL_END" and e.get("trial_index") == k for e in events):
-        return [*trials, last], 0
+    k, end = int(last["trial_index"][0]), int(last["tick"][-1])
+    for e in events:
+        if e.get("kind") == "TRIAL_END" and e.get("trial_index") == k:
+            tick = e.get("tick")
+            if tick is None or int(tick) <= end + 1:
+                return [*trials, last], 0
     return trials, 1
 
 
@@ -75,6 +82,8 @@ def _load(s: str | Path) -> tuple[Path, dict[str, Any]]:
     mcap = folder / "session.mcap" if folder.is_dir() else folder
     if not mcap.is_file():
         raise ExportError(f"{folder}: no session.mcap in this folder")
+    if being_recorded(mcap):  # (its last trials are still being written)
+        raise ExportError(f"{folder}: is being recorded now; export it once the recording ends")
     manifest = read_manifest(mcap.parent) if (mcap.parent / "manifest.json").exists() else {}
     return mcap, manifest
 

@@ -164,9 +164,7 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
         raise SessionLoadError(f"{info_path}: not a LeRobot info.json (not a JSON object)")
     version = (info.get("rehabdata") or {}).get("schema_version", schema.SCHEMA_VERSION)
     schema.check_schema_version(version, str(info_path))
-    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
-    n_ep = int(info.get("total_episodes", len(files)))
-    files = files[:n_ep] if len(files) > n_ep else files  # ignore an orphan written after commit
+    files = _data_files(root, info)
     if files:
         tables = [_read_parquet(f) for f in files]
         n = sum(t.num_rows for t in tables)
@@ -211,6 +209,29 @@ def structured_lerobot(path: str | Path) -> tuple[np.ndarray, dict]:
     if isinstance(info.get("robot_type"), str):  # (the robot's kind, when no manifest says more)
         meta.setdefault("robot_type", info["robot_type"])
     return fr, meta
+
+
+def _data_files(root: Path, info: dict) -> list[Path]:
+    """The data files of the dataset's committed episodes: those its episodes table names (a
+    missing one is an error: an episode lost, which a glob skipped in silence), else, for a
+    table without file columns, the first ``total_episodes`` files found (an orphan written
+    after the last commit left out)."""
+    from rehabdata.recorders.lerobot_writer import DATA_PATH
+
+    chunks, numbers = _episode_columns(root, ["data/chunk_index", "data/file_index"])
+    if chunks and len(chunks) == len(numbers):
+        named = sorted({(int(c), int(f)) for c, f in zip(chunks, numbers, strict=True)})
+        files = [root / DATA_PATH.format(chunk_index=c, file_index=f) for c, f in named]
+        for f in files:
+            if not f.is_file():
+                raise SessionLoadError(
+                    f"{f}: missing, though the episodes table names it (an episode's frames "
+                    "are lost)"
+                )
+        return files
+    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    n_ep = int(info.get("total_episodes", len(files)))
+    return files[:n_ep] if len(files) > n_ep else files
 
 
 def _episode_columns(root: Path, columns: list[str]) -> list[list[Any]]:

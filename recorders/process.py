@@ -124,6 +124,7 @@ def recorder_main(
     live = make_live_view(cfg) if opts.get("live") else None
     if threading.current_thread() is threading.main_thread():  # (the viewer keeps Ctrl-C)
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop stops on Ctrl-C; we close after
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)  # (a hang-up too: it reaches the group)
     tap = None
     if tap_queue is not None:
         from .app_tap import AppTap

@@ -151,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if threading.current_thread() is threading.main_thread():
         prev = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+        # a hang-up (the terminal or the SSH session gone) too: by default it killed the
+        # command where it stood (an export's partial folder stayed, a session stayed open)
+        prev_hup = signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
     try:
         result = func(args)
     except UserError as e:
@@ -179,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if prev is not None:
             signal.signal(signal.SIGTERM, prev)
+            signal.signal(signal.SIGHUP, prev_hup)
     code = 0
     if isinstance(result, dict) and result.get("ok") is False:
         code = 1

@@ -1364,6 +1364,7 @@ def stop_on_signals(loop: ControlLoop) -> None:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGHUP, on_signal)  # (a terminal or SSH session gone: its default kills)
     rt.watch_parent(rt.sigterm_self)
 
 

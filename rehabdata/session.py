@@ -421,7 +421,10 @@ def run_session(
 
     prev = {}
     if threading.current_thread() is threading.main_thread():
-        prev = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        prev = {
+            sig: signal.signal(sig, on_signal)
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        }
     feeder = None
     try:
         rec = ctx.Process(

@@ -11,14 +11,16 @@ from rehabdata.cli import add_json
 def session_info(folder: Path) -> dict:
     from rehabdata.recorders.manifest import read_manifest
     from rehabdata.recorders.mcap_reader import read_mcap
+    from rehabdata.recorders.mcap_writer import being_recorded
 
     m = read_manifest(folder)
     s = read_mcap(folder / "session.mcap")
     fr = s.frames
     trials = sorted({int(t) for t in fr["trial_index"] if t >= 0}) if len(fr) else []
     status = m["status"]
-    if status == "recording":
-        status = "interrupted"  # nobody closed it (a live recording would still be writing)
+    live = status == "recording" and being_recorded(folder / "session.mcap")
+    if status == "recording" and not live:
+        status = "interrupted"  # nobody closed it, and no recorder holds it
     sizes = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file():
@@ -37,6 +39,7 @@ def session_info(folder: Path) -> dict:
         "status": status,
         "manifest_status": m["status"],
         "mcap_complete": s.complete,
+        "being_recorded": live,
         "frames": len(fr),
         "expected_frames": _expected_frames(m),
         "trials": len(trials),
@@ -66,6 +69,12 @@ def _info(args: argparse.Namespace) -> dict:
 
 def _render(r: dict, args: argparse.Namespace) -> None:
     frames = f"{r['frames']} frames"
+    if r.get("being_recorded"):  # (its file ends where the recorder has got to: no damage)
+        print(
+            f"{r['session']}: being recorded now, {r['frames']} frames so far, {r['trials']} "
+            f"trials, {r['duration_s']:.1f} s, {r['bytes']['total'] / 1e6:.2f} MB"
+        )
+        return
     if not r["mcap_complete"]:
         expected = r.get("expected_frames")
         of = f" of the {expected} the manifest recorded" if expected is not None else ""

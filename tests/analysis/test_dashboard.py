@@ -416,3 +416,33 @@ def test_each_session_shows_the_workspace_of_its_own_robot(tmp_path):
     assert drawn["sP001"].shape != drawn["sP002"].shape or not np.allclose(
         drawn["sP001"], drawn["sP002"]
     )
+
+
+def test_a_hang_up_ends_serve_as_ctrl_c_does(data, tmp_path):
+    """A hang-up (the terminal or the SSH session gone) killed a command where it stood, by
+    default: its temporary site, or an export's partial folder, stayed behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rehabdata", "dashboard", "--data", str(data), "--serve",
+         "--port", "0"],
+        stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        t_end = time.monotonic() + 60
+        for line in p.stderr:
+            if "serving" in line or time.monotonic() > t_end:
+                break
+        assert "serving" in line
+        site = Path(line.split()[1])
+        assert (site / "index.html").is_file()
+        p.send_signal(signal.SIGHUP)
+        assert p.wait(30) == 0
+    finally:
+        p.kill()
+    assert not site.exists()

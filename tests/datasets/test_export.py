@@ -229,3 +229,38 @@ def test_a_trial_cut_off_before_its_end_is_not_an_episode(tmp_path, capsys):
     )  # fmt: skip
     with pytest.raises(ExportError, match="cut off before its end"):
         export_lerobot([fo], tmp_path / "none")
+
+
+def test_a_trial_whose_end_was_written_before_its_frames_is_not_whole(tmp_path, capsys):
+    """The recorder writes events as they come and frames in batches: a file cut by a crash can
+    hold a trial's TRIAL_END (and later trials' events) but only part of its frames. That part
+    was exported as a whole trial (584 of 1075 frames), with no trial counted as cut off."""
+    fr, ev = synthetic_frames(n_trials=3, trial_s=1.0, rest_s=0.3)
+    rows = np.flatnonzero(fr["trial_index"] == 1)
+    cut = int(rows[len(rows) // 2])  # (half of trial 1's frames; all the events)
+    folder = write_session_from_frames(tmp_path, "P001", fr[:cut], ev, session_id="c",
+                                       lerobot=False)  # fmt: skip
+    r = export_lerobot([folder], tmp_path / "out")
+    assert r["sessions"][0]["cut_off_trials"] == 1 and r["episodes"] == 1
+
+
+def test_a_session_still_being_recorded_is_not_exported(tmp_path, capsys):
+    """Its last trials are still being written (an export took 2 frames of one for a trial);
+    `rehab info` says it is being recorded, not "interrupted, damaged: run rehab recover"."""
+    import fcntl
+
+    from rehabdata.recorders.manifest import read_manifest, write_manifest
+
+    fr, ev = synthetic_frames(n_trials=2, trial_s=0.5, rest_s=0.2)
+    folder = write_session_from_frames(tmp_path, "P001", fr, ev, session_id="live",
+                                       lerobot=False)  # fmt: skip
+    write_manifest(folder, {**read_manifest(folder), "status": "recording"})
+    with open(folder / "session.mcap", "ab") as live:  # (as its recorder holds it)
+        fcntl.flock(live.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(ExportError, match="is being recorded now"):
+            export_lerobot([folder], tmp_path / "out")
+        assert main(["info", str(folder)]) == 0
+        assert "being recorded now" in capsys.readouterr().out
+    assert not (tmp_path / "out").exists()
+    assert main(["info", str(folder)]) == 0  # (no recorder holds it now: nobody closed it)
+    assert ": interrupted," in capsys.readouterr().out

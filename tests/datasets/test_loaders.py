@@ -91,3 +91,20 @@ def test_what_is_not_a_session_is_named_so(tmp_path):
     for p, what in ((f, "a file"), (empty, "a folder")):
         with pytest.raises(loaders.SessionLoadError, match=f"{what}, not a session"):
             loaders.load_session(p)
+
+
+def test_an_episode_whose_frames_are_lost_is_an_error_and_an_orphan_is_left_out(session, tmp_path):
+    """The loader globbed the data files: a missing episode file was skipped in silence (23 of
+    24 trials analysed, the wrong trial numbers), and a missing one beside an orphan written
+    after the last commit slipped the orphan in for it."""
+    import shutil
+
+    folder = tmp_path / "copy"
+    shutil.copytree(session[0], folder)
+    data = folder / "lerobot" / "data" / "chunk-000"
+    orphan = data / "file-006.parquet"  # (an episode written, not committed: a crash)
+    shutil.copy(data / "file-005.parquet", orphan)
+    assert len(loaders.load_session_lerobot(folder).trials) == 6  # (the orphan left out)
+    (data / "file-002.parquet").unlink()
+    with pytest.raises(loaders.SessionLoadError, match=r"file-002\.parquet: missing"):
+        loaders.load_session_lerobot(folder)
