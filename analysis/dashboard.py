@@ -35,6 +35,7 @@ import numpy as np
 
 from rehabdata.analysis.metrics import finite_or_none as _num  # (a stored value)
 from rehabdata.config import PatientConfig
+from rehabdata.datasets.catalog import start_time
 from rehabdata.errors import UserError
 
 ASSETS = Path(__file__).with_name("dashboard_assets")
@@ -242,10 +243,13 @@ def _trends(cat, patient_id: str, sessions: list[dict], progress: Mapping) -> di
         series = {}
         for assisted in (False, True):
             part = sub[sub["assisted"].astype(bool) == assisted]
-            pts = sorted(
-                (when[sid], float(v) * scale)
-                for sid, v in zip(part["session_id"], part["value"], strict=True)
-                if sid in when and _num(v) is not None
+            pts = sorted(  # (in time, not text, order: a start with an offset)
+                (
+                    (when[sid], float(v) * scale)
+                    for sid, v in zip(part["session_id"], part["value"], strict=True)
+                    if sid in when and _num(v) is not None
+                ),
+                key=lambda p: start_time(p[0]),
             )
             series["assisted" if assisted else "unassisted"] = {
                 "date": [p[0] for p in pts],

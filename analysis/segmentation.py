@@ -29,9 +29,10 @@ METRICS.md (after Kinarm Standard Tests, Visually Guided Reaching):
   but never along the start -> target direction (the wrong way) gets the speed-only rule. The
   search may go back before the target appeared (negative reaction time);
 - primary offset: the first sample after onset from which the hand stays at rest for ``hold_s``
-  (100 ms). At rest: the speed is at or below the threshold, or the hand goes nowhere (its
-  extent over ``hold_s`` centred on the sample is at most the threshold times ``hold_s``: the
-  speed rule applied to where the hand got to, which for a steady movement is its speed). A
+  (100 ms). At rest: the speed is at or below the threshold, or (with ``pos``) the hand goes
+  nowhere: its extent over :data:`REST_WINDOW_S` centred on the sample is at most the threshold
+  times the window's duration (the speed rule applied to where the hand got to, which for a
+  steady movement is its speed) and at most ``rel_threshold`` of the hand's excursion. A
   tremor while the hand holds at the target keeps the speed above threshold but goes nowhere:
   without this the movement ran on through the hold;
 - final offset: the start of the last sub-threshold stretch that lasts ``hold_s`` (or the trial
@@ -53,6 +54,9 @@ from rehabdata.schema import Phase
 
 #: Start zone of the start-zone onset rule, as a fraction of the start-target distance.
 START_ZONE_FRACTION = 0.10
+#: Window [s] of the rest rule (a hand that goes nowhere is at rest, whatever its speed): at
+#: least a period of a 4-5 Hz tremor, so that its to and fro is seen as going nowhere.
+REST_WINDOW_S = 0.25
 #: Low-pass cut-off [Hz] of the onset speed (onset detection only; metrics use 10 Hz).
 ONSET_FC = 5.0
 
@@ -127,17 +131,22 @@ def _runs_below(below: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
-def _going_nowhere(pos: np.ndarray, th: float, need: int, fs: float) -> np.ndarray:
-    """Samples about which the hand's extent over ``need`` samples (its largest coordinate
-    range, the window centred) is at most ``th`` [m/s] times their duration."""
+def _going_nowhere(pos: np.ndarray, th: float, need: int, fs: float, most: float) -> np.ndarray:
+    """Samples about which the hand's extent over ``need`` samples (the diagonal of the box its
+    path fills, so the same in every direction; the window centred, cut at the trial's ends)
+    is at most ``th`` [m/s] times the window's duration, and at most ``most`` [m] (a share of
+    the hand's excursion: a movement shorter than the window is not at rest for fitting in
+    it)."""
     n = pos.shape[0]
     if need < 2 or n < need:
         return np.zeros(n, bool)
     h = need // 2
-    p = np.pad(pos, ((h, need - 1 - h), (0, 0)), mode="edge")
+    p = np.pad(pos, ((h, need - 1 - h), (0, 0)), mode="edge")  # (the edge adds no extent)
     w = np.lib.stride_tricks.sliding_window_view(p, need, axis=0)  # (n, 2, need)
-    extent = (w.max(axis=2) - w.min(axis=2)).max(axis=1)
-    return extent <= th * (need - 1) / fs
+    extent = np.linalg.norm(w.max(axis=2) - w.min(axis=2), axis=1)
+    i = np.arange(n)
+    covered = np.minimum(i + need - h, n) - np.maximum(i - h, 0)  # samples really in it
+    return (extent <= th * (covered - 1) / fs) & (extent <= most)
 
 
 def _onset_speed(v, pos, fs, onset_fc) -> np.ndarray:
@@ -238,7 +247,9 @@ def segment_reach(
         # hold (6-17 speed peaks, no hold). At rest where the hand's extent over hold_s about
         # the sample, over hold_s, is at or below the threshold: the speed rule applied to
         # where the hand got to, which for a steady movement is its speed
-        above &= ~_going_nowhere(pos, th, need, float(fs))
+        reach = float(np.linalg.norm(pos - pos[0], axis=1).max())  # (the hand's excursion)
+        w = max(2, int(round(REST_WINDOW_S * fs)))
+        above &= ~_going_nowhere(pos, th, w, float(fs), rel_threshold * reach)
     vo = _onset_speed(v, pos, float(fs), onset_fc)
     th_on = th
     if vo is not v:

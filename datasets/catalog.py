@@ -182,7 +182,7 @@ def existing_data_dir(path: str | Path) -> Path:
     return d
 
 
-def _start_time(ts: Any) -> _dt.datetime:
+def start_time(ts: Any) -> _dt.datetime:
     """A session's start for sorting (UTC; a missing or unreadable one first)."""
     from rehabdata.recorders.manifest import parse_utc
 
@@ -532,7 +532,7 @@ class Catalog:
             out = [_session_dict(r, grades.get(r.session_id)) for r in rows]
         # in time order, not text order: a start written with an offset (+09:00) sorted by its
         # local hour among the others' UTC ones, and progress took the wrong session for last
-        out.sort(key=lambda r: (_start_time(r["started_at"]), r["session_id"]))
+        out.sort(key=lambda r: (start_time(r["started_at"]), r["session_id"]))
         return out
 
     def session(self, session_id: str) -> dict:

@@ -218,10 +218,19 @@ def _data_files(root: Path, info: dict) -> list[Path]:
     after the last commit left out)."""
     from rehabdata.recorders.lerobot_writer import DATA_PATH
 
-    chunks, numbers = _episode_columns(root, ["data/chunk_index", "data/file_index"])
-    if chunks and len(chunks) == len(numbers):
-        named = sorted({(int(c), int(f)) for c, f in zip(chunks, numbers, strict=True)})
-        files = [root / DATA_PATH.format(chunk_index=c, file_index=f) for c, f in named]
+    n_ep = int(info.get("total_episodes", 0))
+    eps, chunks, numbers = _episode_columns(
+        root, ["episode_index", "data/chunk_index", "data/file_index"]
+    )
+    if eps and len(eps) == len(chunks) == len(numbers):
+        # (only committed episodes: the table is written before info.json, the commit)
+        named = sorted({
+            (int(c), int(f))
+            for e, c, f in zip(eps, chunks, numbers, strict=True)
+            if int(e) < n_ep
+        })  # fmt: skip
+        path = str(info.get("data_path") or DATA_PATH)
+        files = [root / path.format(chunk_index=c, file_index=f) for c, f in named]
         for f in files:
             if not f.is_file():
                 raise SessionLoadError(

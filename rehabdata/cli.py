@@ -129,6 +129,13 @@ def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def hangup_is_ours() -> bool:
+    """Whether this process should take SIGHUP as SIGTERM: it has one, and nobody set it to be
+    ignored (``nohup``: a recording started so must outlive the terminal)."""
+    hup = getattr(signal, "SIGHUP", None)
+    return hup is not None and signal.getsignal(hup) is not signal.SIG_IGN
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -138,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # SIGTERM (a service manager, `kill`) ends a command as Ctrl-C does: `rehab record` and
     # `rehab run` then stop the loop and close the session instead of leaving them running
-    prev = None
+    prev = prev_hup = None
     for a in sys.argv[1:] if argv is None else argv:
         try:
             str(a).encode("utf-8")
@@ -152,8 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         prev = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
         # a hang-up (the terminal or the SSH session gone) too: by default it killed the
-        # command where it stood (an export's partial folder stayed, a session stayed open)
-        prev_hup = signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
+        # command where it stood (an export's partial folder stayed, a session stayed open);
+        # under nohup (ignored) it stays ignored
+        if hangup_is_ours():
+            prev_hup = signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
     try:
         result = func(args)
     except UserError as e:
@@ -182,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if prev is not None:
             signal.signal(signal.SIGTERM, prev)
+        if prev_hup is not None:
             signal.signal(signal.SIGHUP, prev_hup)
     code = 0
     if isinstance(result, dict) and result.get("ok") is False:

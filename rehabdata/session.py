@@ -421,10 +421,10 @@ def run_session(
 
     prev = {}
     if threading.current_thread() is threading.main_thread():
-        prev = {
-            sig: signal.signal(sig, on_signal)
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-        }
+        from rehabdata.cli import hangup_is_ours
+
+        sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hangup_is_ours() else [])
+        prev = {sig: signal.signal(sig, on_signal) for sig in sigs}
     feeder = None
     try:
         rec = ctx.Process(

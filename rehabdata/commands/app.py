@@ -57,7 +57,10 @@ def _app(args: argparse.Namespace) -> dict:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGHUP, on_signal)
+    from rehabdata.cli import hangup_is_ours
+
+    if hangup_is_ours():  # (not under nohup)
+        signal.signal(signal.SIGHUP, on_signal)
     url = server.start()
     print(f"rehab app for {args.patient}: open {url}", file=sys.stderr, flush=True)
     if server.priority_refused:

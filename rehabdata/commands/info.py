@@ -23,8 +23,13 @@ def session_info(folder: Path) -> dict:
         status = "interrupted"  # nobody closed it, and no recorder holds it
     sizes = {}
     for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            sizes[p.relative_to(folder).as_posix()] = p.stat().st_size
+        if p.name.endswith(".tmp"):  # (a writer's file about to be renamed: not the session's)
+            continue
+        try:
+            if p.is_file():
+                sizes[p.relative_to(folder).as_posix()] = p.stat().st_size
+        except FileNotFoundError:  # (renamed or removed since it was listed: a live writer)
+            pass
     lr = folder / "lerobot" / "meta" / "info.json"
     episodes = None
     if lr.exists() or lr.is_symlink():

@@ -418,11 +418,10 @@ def test_each_session_shows_the_workspace_of_its_own_robot(tmp_path):
     )
 
 
-def test_a_hang_up_ends_serve_as_ctrl_c_does(data, tmp_path):
-    """A hang-up (the terminal or the SSH session gone) killed a command where it stood, by
-    default: its temporary site, or an export's partial folder, stayed behind."""
+def _serve(data, tmp_path, **kw):
+    """``rehab dashboard --serve`` in a child, once it serves: (process, site folder)."""
     import os
-    import signal
+    import select
     import subprocess
     import sys
     import time
@@ -431,17 +430,50 @@ def test_a_hang_up_ends_serve_as_ctrl_c_does(data, tmp_path):
     p = subprocess.Popen(
         [sys.executable, "-m", "rehabdata", "dashboard", "--data", str(data), "--serve",
          "--port", "0"],
-        stderr=subprocess.PIPE, text=True, env=env,
+        stderr=subprocess.PIPE, text=True, env=env, **kw,
     )  # fmt: skip
+    t_end, line = time.monotonic() + 60, ""
+    while "serving" not in line and time.monotonic() < t_end:
+        ready, _, _ = select.select([p.stderr], [], [], max(t_end - time.monotonic(), 0))
+        if not ready:
+            break
+        line = p.stderr.readline()
+        if not line:  # (it ended)
+            break
+    if "serving" not in line:
+        p.kill()
+        raise AssertionError(f"the dashboard did not serve: {line!r}")
+    return p, Path(line.split()[1])
+
+
+def test_a_hang_up_ends_serve_as_ctrl_c_does(data, tmp_path):
+    """A hang-up (the terminal or the SSH session gone) killed a command where it stood, by
+    default: its temporary site, or an export's partial folder, stayed behind."""
+    import signal
+
+    p, site = _serve(data, tmp_path)
     try:
-        t_end = time.monotonic() + 60
-        for line in p.stderr:
-            if "serving" in line or time.monotonic() > t_end:
-                break
-        assert "serving" in line
-        site = Path(line.split()[1])
         assert (site / "index.html").is_file()
         p.send_signal(signal.SIGHUP)
+        assert p.wait(30) == 0
+    finally:
+        p.kill()
+    assert not site.exists()
+
+
+def test_under_nohup_a_hang_up_is_left_ignored(data, tmp_path):
+    """nohup sets SIGHUP to be ignored, so that what it started outlives the terminal: the
+    handler that ends a command on a hang-up must not undo that."""
+    import signal
+    import subprocess
+
+    p, site = _serve(data, tmp_path,
+                     preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))  # fmt: skip
+    try:
+        p.send_signal(signal.SIGHUP)
+        with pytest.raises(subprocess.TimeoutExpired):
+            p.wait(2)  # (still serving)
+        p.send_signal(signal.SIGTERM)
         assert p.wait(30) == 0
     finally:
         p.kill()

@@ -282,3 +282,53 @@ def test_trial_metrics_reaction_time_is_robust_to_tremor():
     rt0 = trial_metrics(t, clean, TARGET, start=START, fs=FS_ROBOT)["reaction_time"]
     assert rt == pytest.approx(0.5 + tau10(), abs=0.030)
     assert rt0 == pytest.approx(0.5 + tau10(), abs=0.012)
+
+
+def _reach_path(angle: float, fs: float = 250.0, tremor_m: float = 0.0, creep: float = 0.0):
+    """0.3 s still, a 0.9 s minimum-jerk reach of 0.14 m at ``angle``, then 1.2 s at the target
+    (with a 5 Hz tremor of ``tremor_m`` across the reach, or creeping on at ``creep`` m/s);
+    positions and their speed."""
+    t = np.arange(0, 2.4, 1 / fs)
+    s = np.clip((t - 0.3) / 0.9, 0, 1)
+    d = 0.14 * (10 * s**3 - 15 * s**4 + 6 * s**5) + creep * np.clip(t - 1.2, 0, None)
+    u = np.array([math.cos(angle), math.sin(angle)])
+    pos = d[:, None] * u + tremor_m * np.sin(2 * np.pi * 5 * t)[:, None] * np.array([-u[1], u[0]])
+    v = np.linalg.norm(np.gradient(pos, 1 / fs, axis=0), axis=1)
+    return pos, v
+
+
+def test_the_rest_rule_is_the_same_in_every_direction():
+    """The hand's extent is the diagonal of the box its path fills: a reach at 45 degrees was
+    at rest 4 samples early with each coordinate's range alone."""
+    offsets = set()
+    for deg in (0, 30, 45, 90, 135, 200):
+        a = math.radians(deg)
+        pos, v = _reach_path(a)
+        seg = segment_reach(v, 250.0, pos=pos, target=0.14 * np.array([math.cos(a), math.sin(a)]))
+        offsets.add((seg.onset, seg.offset, seg.final_offset))
+    assert len(offsets) == 1, offsets
+
+
+def test_a_tremor_at_the_target_is_a_hold_not_movement():
+    """The speed rule alone never found the hand at rest: a 5 Hz, 1 mm tremor keeps its speed
+    above 10 % of the peak, and the movement ran on through the hold."""
+    target = np.array([0.14, 0.0])
+    pos, v = _reach_path(0.0)
+    still = segment_reach(v, 250.0, pos=pos, target=target)
+    pos, v = _reach_path(0.0, tremor_m=0.001)
+    blind = segment_reach(v, 250.0)  # the speed rule alone: no 100 ms below the threshold
+    assert blind.final_offset == len(v) and not blind.complete
+    shaky = segment_reach(v, 250.0, pos=pos, target=target)
+    assert shaky.complete and shaky.hold_time > 1.0
+    assert abs(shaky.final_offset - still.final_offset) <= 0.05 * 250
+
+
+def test_a_hand_still_creeping_at_the_end_is_not_at_rest():
+    """At the trial's end the window is cut: its limit is for the samples really in it, not
+    the whole window's (a hand creeping at 1.25 x the threshold read as at rest there)."""
+    target = np.array([0.14, 0.0])
+    pos, v = _reach_path(0.0)
+    creep = 1.25 * 0.1 * v.max()
+    pos, v = _reach_path(0.0, creep=creep)
+    seg = segment_reach(v, 250.0, pos=pos, target=target)
+    assert seg.final_offset == len(v) and not seg.complete

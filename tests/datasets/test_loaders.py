@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -105,6 +107,13 @@ def test_an_episode_whose_frames_are_lost_is_an_error_and_an_orphan_is_left_out(
     orphan = data / "file-006.parquet"  # (an episode written, not committed: a crash)
     shutil.copy(data / "file-005.parquet", orphan)
     assert len(loaders.load_session_lerobot(folder).trials) == 6  # (the orphan left out)
+    info = folder / "lerobot" / "meta" / "info.json"
+    meta = json.loads(info.read_text())
+    # a crash between the episodes table and info.json (the commit): the table names an
+    # episode that is not committed, and it is not read
+    info.write_text(json.dumps({**meta, "total_episodes": meta["total_episodes"] - 1}))
+    assert len(loaders.load_session_lerobot(folder).trials) == 5
+    info.write_text(json.dumps(meta))
     (data / "file-002.parquet").unlink()
     with pytest.raises(loaders.SessionLoadError, match=r"file-002\.parquet: missing"):
         loaders.load_session_lerobot(folder)
