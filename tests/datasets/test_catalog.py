@@ -381,3 +381,7 @@ def test_sessions_are_in_time_order_whatever_their_time_zone(tmp_path):
     assert [s["session_id"] for s in cat.sessions("P001")] == ["s0", "s1", "s2"]
     last = patient_progress(cat, "P001")
     assert last["sessions"][-1]["session_id"] == "s2"
+    from rehabdata.analysis.dashboard import _trends  # (the dashboard's trend plots too)
+
+    dates = _trends(cat, "P001", cat.sessions("P001"), {})["score"]["unassisted"]["date"]
+    assert dates == [starts[k] for k in ("s0", "s1", "s2")]
