@@ -174,8 +174,8 @@ def existing_data_dir(path: str | Path) -> Path:
     refuse_inside_session(d, "the catalog")  # (it would be made inside the recording)
     if d.is_dir():  # a patient's folder: sessions in it, and no patient folders
         kids = [c for c in d.iterdir() if c.is_dir()]
-        sessions = [c for c in kids if _holds_session(c)]
-        if sessions and not any(_holds_session(g) for c in kids for g in _folders(c)):
+        sessions = [c for c in kids if _is_session(c)]
+        if sessions and not any(_is_session(g) for c in kids for g in _folders(c)):
             raise CatalogError(  # (its sessions would be taken for patients, and none indexed)
                 f"{d}: a patient's folder; give the data folder that holds it ({d.parent})"
             )
@@ -201,10 +201,6 @@ def _utf8(text: str) -> bool:
     except UnicodeEncodeError:  # (a file name's undecodable bytes, kept as surrogates)
         return False
     return True
-
-
-def _holds_session(d: Path) -> bool:
-    return (d / "manifest.json").is_file() or (d / "session.mcap").is_file()
 
 
 def _folders(d: Path) -> list[Path]:
@@ -685,8 +681,9 @@ def same_folder(a: str | Path, b: str | Path) -> bool:
         return Path(a).resolve() == Path(b).resolve()
 
 
-def _is_session(path: str) -> bool:
-    """A session folder is still there (a catalog row's path may be of a folder since moved)."""
+def _is_session(path: str | Path) -> bool:
+    """``path`` is a session folder (one holding a manifest or a session.mcap): still there, for
+    a catalog row's path of a folder since moved."""
     p = Path(path)
     return (p / "manifest.json").is_file() or (p / "session.mcap").is_file()
 

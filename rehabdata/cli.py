@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rehabdata import __version__, commands
+from rehabdata import __version__, commands, rt
 from rehabdata.drivers.errors import DriverError
 from rehabdata.errors import UserError
 
@@ -129,13 +129,6 @@ def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def hangup_is_ours() -> bool:
-    """Whether this process should take SIGHUP as SIGTERM: it has one, and nobody set it to be
-    ignored (``nohup``: a recording started so must outlive the terminal)."""
-    hup = getattr(signal, "SIGHUP", None)
-    return hup is not None and signal.getsignal(hup) is not signal.SIG_IGN
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -161,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         # a hang-up (the terminal or the SSH session gone) too: by default it killed the
         # command where it stood (an export's partial folder stayed, a session stayed open);
         # under nohup (ignored) it stays ignored
-        if hangup_is_ours():
+        if rt.hangup_is_ours():
             prev_hup = signal.signal(signal.SIGHUP, _sigterm_as_interrupt)
     try:
         result = func(args)

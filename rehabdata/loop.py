@@ -1364,9 +1364,7 @@ def stop_on_signals(loop: ControlLoop) -> None:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    from rehabdata.cli import hangup_is_ours
-
-    if hangup_is_ours():  # (a terminal or SSH session gone: its default kills; not under nohup)
+    if rt.hangup_is_ours():  # (a terminal or SSH session gone: its default kills; not under nohup)
         signal.signal(signal.SIGHUP, on_signal)
     rt.watch_parent(rt.sigterm_self)
 

@@ -348,6 +348,13 @@ def watch_parent(action: Any) -> bool:
 WATCH_STACK_BYTES = 256 << 10
 
 
+def hangup_is_ours() -> bool:
+    """Whether this process should take SIGHUP as SIGTERM: it has one, and nobody set it to be
+    ignored (``nohup``: what was started so must outlive the terminal)."""
+    hup = getattr(signal, "SIGHUP", None)
+    return hup is not None and signal.getsignal(hup) is not signal.SIG_IGN
+
+
 def sigterm_self() -> None:
     """Send this process SIGTERM (its handler stops the loop cleanly): :func:`watch_parent`'s
     action for a control process."""

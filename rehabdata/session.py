@@ -421,7 +421,7 @@ def run_session(
 
     prev = {}
     if threading.current_thread() is threading.main_thread():
-        from rehabdata.cli import hangup_is_ours
+        from rehabdata.rt import hangup_is_ours
 
         sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hangup_is_ours() else [])
         prev = {sig: signal.signal(sig, on_signal) for sig in sigs}

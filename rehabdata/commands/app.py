@@ -57,7 +57,7 @@ def _app(args: argparse.Namespace) -> dict:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    from rehabdata.cli import hangup_is_ours
+    from rehabdata.rt import hangup_is_ours
 
     if hangup_is_ours():  # (not under nohup)
         signal.signal(signal.SIGHUP, on_signal)

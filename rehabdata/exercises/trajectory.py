@@ -87,7 +87,10 @@ def nearest_on_polyline(x: float, y: float, path) -> tuple[float, float, float, 
 
 
 def _short(x: float, y: float, pts: list) -> tuple[float, float, float, float, float]:
-    """:func:`nearest_on_polyline` on a short list of points: one pass, no set-up."""
+    """:func:`nearest_on_polyline` on a short list of points: one pass, no set-up. (The same
+    projection as :func:`_scan`, written out again on purpose: going through :func:`_segments`
+    and :func:`_scan` took 1.6 us a call on a centre-out path where this takes 0.5, on the
+    control tick.)"""
     ax, ay = pts[0]
     best = bnx = bny = btx = bty = math.nan
     first = True
